@@ -1,0 +1,3 @@
+from harvestd.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""One module per `harvestd` command; each exposes `main(args, config) -> int`."""

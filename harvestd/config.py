@@ -1,0 +1,379 @@
+"""Typed, frozen configuration loaded from TOML and validated at start-up.
+
+Every key has a default here; `config.toml` in the repository lists them all with a comment each and
+a test keeps the two equal. A file need only name what it changes. Validation is driven by the
+dataclass annotations (bool, int, float, str, Literal, fixed-length tuples) plus per-field bounds,
+so a wrong key fails with a message naming it, e.g.
+``config.toml: arm.port: expected an integer 1-65535, got "abc"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from harvestd.errors import ConfigError
+
+
+def _opt(
+    default: Any, lo: float | None = None, hi: float | None = None, *, length: int | None = None, min_length: int = 0
+) -> Any:
+    """A field with bounds (inclusive) on the value, or on every element of a tuple."""
+    return field(default=default, metadata={"lo": lo, "hi": hi, "length": length, "min_length": min_length})
+
+
+POSITIVE = 1e-12  # lower bound for values that must be strictly positive
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    driver: Literal["aubo", "sim"] = "aubo"
+    host: str = "192.168.1.10"
+    port: int = _opt(30004, 1, 65535)
+    model: Literal["aubo_i3", "aubo_i5", "aubo_i10", "aubo_i12", "aubo_i16"] = "aubo_i3"
+    robot_name: str = "rob1"
+    use_controller_kinematics: bool = False
+    connect_timeout_s: float = _opt(2.0, POSITIVE, 60.0)
+    connect_retries: int = _opt(5, 0, 1000)
+    call_timeout_s: float = _opt(0.5, POSITIVE, 60.0)
+    reconnect_backoff_min_s: float = _opt(0.1, POSITIVE, 60.0)
+    reconnect_backoff_max_s: float = _opt(5.0, POSITIVE, 600.0)
+    joint_max_speed: tuple[float, ...] = _opt((2.596, 2.596, 2.596, 3.110, 3.110, 3.110), POSITIVE, 10.0, length=6)
+    joint_max_acceleration: tuple[float, ...] = _opt((8.0,) * 6, POSITIVE, 100.0, length=6)
+    joint_max_jerk: tuple[float, ...] = _opt((80.0,) * 6, POSITIVE, 10000.0, length=6)
+    joint_lower_limit_deg: tuple[float, ...] = _opt((-175.0,) * 6, -360.0, 360.0, length=6)
+    joint_upper_limit_deg: tuple[float, ...] = _opt((175.0,) * 6, -360.0, 360.0, length=6)
+    home_deg: tuple[float, ...] = _opt((0.0, -15.0, -105.0, 0.0, -90.0, 0.0), -360.0, 360.0, length=6)
+    home_speed: float = _opt(1.0, POSITIVE, 10.0)
+    home_acceleration: float = _opt(2.0, POSITIVE, 100.0)
+    servo_lookahead_s: float = _opt(0.05, 0.03, 0.2)
+    servo_gain: float = _opt(150.0, 100.0, 200.0)
+    stop_acceleration: float = _opt(10.0, POSITIVE, 100.0)
+
+
+@dataclass(frozen=True)
+class ToolConfig:
+    length: float = _opt(0.24, POSITIVE, 1.0)
+    radius: float = _opt(0.03, POSITIVE, 0.2)
+    link_radius: float = _opt(0.045, POSITIVE, 0.2)
+    truss_radius: float = _opt(0.06, POSITIVE, 0.3)
+    truss_top: float = _opt(0.02, 0.0, 1.0)
+    truss_bottom: float = _opt(0.20, POSITIVE, 1.0)
+    gripper_output: int = _opt(0, 0, 15)
+    cutter_output: int = _opt(1, 0, 15)
+    cut_dwell_s: float = _opt(0.5, 0.0, 10.0)
+    release_dwell_s: float = _opt(0.3, 0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    driver: Literal["realsense", "sim"] = "realsense"
+    serial: str = ""
+    width: int = _opt(640, 16, 4096)
+    height: int = _opt(480, 16, 4096)
+    fps: int = _opt(30, 1, 300)
+    frame_timeout_s: float = _opt(1.0, POSITIVE, 60.0)
+    max_frame_age_s: float = _opt(0.25, POSITIVE, 60.0)
+    reset_after_failures: int = _opt(3, 1, 1000)
+    base_from_camera_xyz: tuple[float, ...] = _opt((0.30, 0.05, 0.40), -10.0, 10.0, length=3)
+    base_from_camera_quat_xyzw: tuple[float, ...] = _opt((0.1707, 0.723, -0.6515, -0.1538), -1.0, 1.0, length=4)
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    weights: str = ""
+    format: Literal["auto", "harvestd", "torchscript", "onnx"] = "auto"
+    class_names: tuple[str, ...] = _opt(("ripe_truss", "unripe_truss", "pick_point"), min_length=1)
+    pick_point_class: str = "pick_point"
+    ripe_class: str = "ripe_truss"
+    input_size: int = _opt(320, 32, 2048)
+    score_threshold: float = _opt(0.35, 0.0, 1.0)
+    nms_iou: float = _opt(0.5, 0.0, 1.0)
+    threads: int = _opt(1, 1, 64)
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    crop_half_extent: tuple[float, ...] = _opt((0.25, 0.25, 0.30), POSITIVE, 5.0, length=3)
+    outlier_radius: float = _opt(0.012, POSITIVE, 1.0)
+    outlier_min_neighbours: int = _opt(4, 1, 1000)
+    voxel_size: float = _opt(0.005, POSITIVE, 0.5)
+    dbscan_eps: float = _opt(0.025, POSITIVE, 1.0)
+    dbscan_min_samples: int = _opt(6, 1, 10000)
+    beta: float = _opt(2.0, 0.0, 100.0)
+    min_stem_points: int = _opt(25, 5, 100000)
+    stem_radius: float = _opt(0.008, POSITIVE, 0.2)
+    depth_window_px: int = _opt(5, 1, 51)
+    cloud_stride_px: int = _opt(2, 1, 16)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    yaw_step_deg: float = _opt(5.0, 0.1, 90.0)
+    yaw_range_deg: tuple[float, ...] = _opt((-90.0, 90.0), -180.0, 180.0, length=2)
+    mu1: float = _opt(1.0, 0.0, 1000.0)
+    mu2: float = _opt(5.0, 0.0, 1000.0)
+    d1: float = _opt(0.03, 0.0, 1.0)
+    d2: float = _opt(0.02, 0.0, 1.0)
+    entry_distance: float = _opt(0.12, 0.0, 1.0)
+    exit_distance: float = _opt(0.18, 0.0, 1.0)
+    max_lift: float = _opt(0.15, 0.0, 1.0)
+    place_point: tuple[float, ...] = _opt((0.35, 0.15, 0.25), -10.0, 10.0, length=3)
+    timeout_s: float = _opt(5.0, POSITIVE, 600.0)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Task-priority controller of eq. 7-15; names follow the paper."""
+
+    alpha: float = _opt(0.15, 0.0, 10.0)
+    gamma: float = _opt(6.0, POSITIVE, 1000.0)
+    sigma: float = _opt(0.06, POSITIVE, 10.0)
+    alpha2: float = _opt(1.0, 0.0, 10.0)
+    gamma2: float = _opt(6.0, POSITIVE, 1000.0)
+    sigma2: float = _opt(0.05, POSITIVE, 10.0)
+    h: float = _opt(0.0, -1.0, 1.0)
+    d3: float = _opt(0.06, 0.0, 1.0)
+    position_gain: float = _opt(4.0, POSITIVE, 1000.0)
+    orientation_gain: float = _opt(4.0, POSITIVE, 1000.0)
+    yaw_gain: float = _opt(2.0, 0.0, 1000.0)
+    max_tcp_speed: float = _opt(0.5, POSITIVE, 10.0)
+    damping: float = _opt(0.05, 0.0, 10.0)
+    singular_threshold: float = _opt(0.01, 0.0, 10.0)
+    position_tolerance: float = _opt(0.002, POSITIVE, 1.0)
+    angle_tolerance_deg: float = _opt(1.0, POSITIVE, 90.0)
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    rate_hz: float = _opt(125.0, 1.0, 1000.0)
+    reply_timeout_s: float = _opt(0.024, POSITIVE, 5.0)
+    max_missed_replies: int = _opt(2, 0, 1000)
+    realtime_priority: int = _opt(80, 0, 99)
+    switch_interval_s: float = _opt(0.0005, 1e-5, 0.1)
+    state_poll_hz: float = _opt(10.0, 0.1, 1000.0)
+
+
+@dataclass(frozen=True)
+class HarvestConfig:
+    autostart: bool = False
+    max_retries: int = _opt(1, 0, 100)
+    bunches: int = _opt(0, 0, 100000)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    seed: int = _opt(1, 0, 2**31 - 1)
+    trusses: int = _opt(6, 1, 100)
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    mode: Literal["peer", "client"] = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    allow_commands: bool = False
+    multicast_scouting: bool = False
+    max_command_bytes: int = _opt(4096, 16, 1 << 20)
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    path: str = ""
+    chunk_size: int = _opt(262144, 1024, 1 << 30)
+    image_every: int = _opt(1, 1, 10000)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated controller when `arm.driver = "sim"` (it listens on loopback only)."""
+
+    port: int = _opt(0, 0, 65535)
+    cycle_s: float = _opt(0.005, 1e-4, 0.1)
+
+
+@dataclass(frozen=True)
+class Config:
+    robot_id: str = "harvester-1"
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    tool: ToolConfig = field(default_factory=ToolConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    harvest: HarvestConfig = field(default_factory=HarvestConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+    def with_sim(self) -> Config:
+        """`--sim`: the simulated controller and camera."""
+        return dataclasses.replace(
+            self, arm=dataclasses.replace(self.arm, driver="sim"), camera=dataclasses.replace(self.camera, driver="sim")
+        )
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """The defaults, updated by the TOML file at `path` when one is given."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return parse_config(text, source=str(path))
+
+
+def parse_config(text: str, source: str = "config.toml") -> Config:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    config = _build(Config, raw, source, prefix="")
+    _check_cross_field(config, source)
+    return config
+
+
+def _build(cls: type, raw: dict[str, Any], source: str, prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        raise ConfigError(f"{source}: {prefix}{unknown[0]}: unknown key")
+    values: dict[str, Any] = {}
+    for name, value in raw.items():
+        key = f"{prefix}{name}"
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}: {key}: expected a table, got {_show(value)}")
+            values[name] = _build(hint, value, source, prefix=f"{key}.")
+        else:
+            values[name] = _convert(value, hint, fields[name].metadata, source, key)
+    return cls(**values)
+
+
+def _convert(value: Any, hint: Any, meta: typing.Mapping[str, Any], source: str, key: str) -> Any:
+    lo, hi = meta.get("lo"), meta.get("hi")
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        choices = typing.get_args(hint)
+        if value not in choices:
+            raise ConfigError(
+                f"{source}: {key}: expected one of {', '.join(json.dumps(c) for c in choices)}, got {_show(value)}"
+            )
+        return value
+    if origin is tuple:
+        element = typing.get_args(hint)[0]
+        length, min_length = meta.get("length"), meta.get("min_length", 0)
+        count = f"{length} " if length else ""
+        what = f"a list of {count}{_noun(element, lo, hi, plural=True)}"
+        if not isinstance(value, list) or (length is not None and len(value) != length) or len(value) < min_length:
+            raise ConfigError(f"{source}: {key}: expected {what}, got {_show(value)}")
+        try:
+            return tuple(_scalar(v, element, lo, hi) for v in value)
+        except ValueError:
+            raise ConfigError(f"{source}: {key}: expected {what}, got {_show(value)}") from None
+    if isinstance(hint, type | types.UnionType):
+        try:
+            return _scalar(value, hint, lo, hi)
+        except ValueError:
+            raise ConfigError(
+                f"{source}: {key}: expected {_article(_noun(hint, lo, hi))}, got {_show(value)}"
+            ) from None
+    raise TypeError(f"unsupported config annotation {hint!r} for {key}")  # a bug in this module
+
+
+def _scalar(value: Any, kind: type, lo: float | None, hi: float | None) -> Any:
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ValueError
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ValueError
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ValueError
+        value = float(value)
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ValueError
+    return value
+
+
+def _noun(kind: type, lo: float | None, hi: float | None, plural: bool = False) -> str:
+    name = {bool: "boolean", int: "integer", float: "number", str: "string"}[kind] + ("s" if plural else "")
+    if kind in (int, float) and lo is not None and hi is not None:
+        low = "> 0" if lo == POSITIVE else None
+        if low:
+            return f"{name} {low} and <= {_num(hi)}"
+        return f"{name} {_num(lo)}-{_num(hi)}"
+    return name
+
+
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else repr(x)
+
+
+def _article(noun: str) -> str:
+    return ("an " if noun[0] in "aeiou" else "a ") + noun
+
+
+def _show(value: Any) -> str:
+    try:
+        return json.dumps(value)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def _check_cross_field(config: Config, source: str) -> None:
+    arm = config.arm
+    for i, (lo, hi) in enumerate(zip(arm.joint_lower_limit_deg, arm.joint_upper_limit_deg, strict=True)):
+        if lo >= hi:
+            raise ConfigError(
+                f"{source}: arm.joint_lower_limit_deg: joint {i + 1} lower limit {_num(lo)} is not "
+                f"below the upper limit {_num(hi)}"
+            )
+    for i, (q, lo, hi) in enumerate(
+        zip(arm.home_deg, arm.joint_lower_limit_deg, arm.joint_upper_limit_deg, strict=True)
+    ):
+        if not lo <= q <= hi:
+            raise ConfigError(
+                f"{source}: arm.home_deg: joint {i + 1} at {_num(q)} is outside its limits [{_num(lo)}, {_num(hi)}]"
+            )
+    if arm.reconnect_backoff_min_s > arm.reconnect_backoff_max_s:
+        raise ConfigError(f"{source}: arm.reconnect_backoff_min_s: above arm.reconnect_backoff_max_s")
+    if config.tool.truss_top >= config.tool.truss_bottom:
+        raise ConfigError(f"{source}: tool.truss_top: must be above (less than) tool.truss_bottom")
+    lo_yaw, hi_yaw = config.planner.yaw_range_deg
+    if lo_yaw >= hi_yaw:
+        raise ConfigError(f"{source}: planner.yaw_range_deg: the first value must be below the second")
+    names = config.detector.class_names
+    for key in ("pick_point_class", "ripe_class"):
+        if getattr(config.detector, key) not in names:
+            raise ConfigError(
+                f"{source}: detector.{key}: {json.dumps(getattr(config.detector, key))} is not in detector.class_names"
+            )
+    quat = config.camera.base_from_camera_quat_xyzw
+    if abs(math.sqrt(sum(c * c for c in quat)) - 1.0) > 1e-3:
+        raise ConfigError(f"{source}: camera.base_from_camera_quat_xyzw: not a unit quaternion")
+    if not config.robot_id or any(c in config.robot_id for c in "/*$?# "):
+        raise ConfigError(
+            f"{source}: robot_id: expected a non-empty name without '/', '*', '$', '?', '#' or spaces, "
+            f"got {_show(config.robot_id)}"
+        )

@@ -1,0 +1,13 @@
+"""Errors a user can cause. The CLI prints their message in one line and exits 2."""
+
+
+class HarvestdError(Exception):
+    """A problem with the user's input or set-up, reported without a traceback."""
+
+
+class ConfigError(HarvestdError):
+    """The configuration file is unreadable or a key is wrong."""
+
+
+class SceneError(HarvestdError):
+    """A scene file is unreadable or malformed."""

@@ -1,0 +1,87 @@
+"""Configuration: the shipped config.toml equals the defaults, and every bad value names its key."""
+
+from pathlib import Path
+
+import pytest
+
+from harvestd.cli import main
+from harvestd.config import Config, load_config, parse_config
+from harvestd.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_shipped_config_lists_exactly_the_defaults():
+    assert load_config(REPO / "config.toml") == Config()
+
+
+def test_every_key_of_the_schema_is_in_the_shipped_file():
+    text = (REPO / "config.toml").read_text()
+    import dataclasses
+    import tomllib
+
+    raw = tomllib.loads(text)
+    for section in dataclasses.fields(Config):
+        value = getattr(Config(), section.name)
+        if dataclasses.is_dataclass(value):
+            assert set(raw[section.name]) == {f.name for f in dataclasses.fields(value)}, section.name
+        else:
+            assert section.name in raw
+
+
+def test_partial_file_keeps_other_defaults():
+    config = parse_config("[arm]\nport = 40000\n")
+    assert config.arm.port == 40000
+    assert config.arm.host == Config().arm.host
+    assert config.planner == Config().planner
+
+
+def test_values_are_frozen_and_typed():
+    config = parse_config('[arm]\njoint_max_speed = [1, 1, 1, 2, 2, 2]\n[zenoh]\nconnect = ["tcp/10.0.0.2:7447"]\n')
+    assert config.arm.joint_max_speed == (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)
+    assert all(isinstance(v, float) for v in config.arm.joint_max_speed)
+    assert config.zenoh.connect == ("tcp/10.0.0.2:7447",)
+    with pytest.raises(AttributeError):
+        config.arm.port = 1  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[arm]\nport = "abc"', 'config.toml: arm.port: expected an integer 1-65535, got "abc"'),
+        ("[arm]\nport = 70000", "config.toml: arm.port: expected an integer 1-65535, got 70000"),
+        ("[arm]\nport = 1.5", "config.toml: arm.port: expected an integer 1-65535, got 1.5"),
+        ("[arm]\nportt = 1", "config.toml: arm.portt: unknown key"),
+        ("colour = 1", "config.toml: colour: unknown key"),
+        ("arm = 1", "config.toml: arm: expected a table, got 1"),
+        ("[arm]\njoint_max_speed = [-1, 1, 1, 1, 1, 1]", "config.toml: arm.joint_max_speed: expected a list of 6"),
+        ("[arm]\njoint_max_speed = [1, 1]", "config.toml: arm.joint_max_speed: expected a list of 6"),
+        ('[arm]\nmodel = "aubo_i13"', "config.toml: arm.model: expected one of"),
+        ('[harvest]\nautostart = "yes"', 'config.toml: harvest.autostart: expected a boolean, got "yes"'),
+        ("[planner]\nd1 = -0.1", "config.toml: planner.d1: expected a number 0-1, got -0.1"),
+        ("[servo]\nrate_hz = nan", "config.toml: servo.rate_hz: expected a number"),
+        ("[zenoh]\nconnect = [7447]", "config.toml: zenoh.connect: expected a list of strings, got [7447]"),
+        ("[arm]\nhome_deg = [0, 0, 0, 0, 0, 200]", "config.toml: arm.home_deg: joint 6 at 200 is outside its limits"),
+        ('[detector]\npick_point_class = "stem"', "config.toml: detector.pick_point_class"),
+        ('robot_id = "a/b"', "config.toml: robot_id: expected a non-empty name"),
+        ("[arm\nport = 1", "config.toml: not valid TOML"),
+    ],
+)
+def test_bad_values_name_the_key(text, message):
+    with pytest.raises(ConfigError) as info:
+        parse_config(text)
+    assert str(info.value).startswith(message)
+    assert "\n" not in str(info.value)
+
+
+def test_cli_prints_one_line_and_exits_2(tmp_path, capsys):
+    bad = tmp_path / "config.toml"
+    bad.write_text('[arm]\nport = "abc"\n')
+    assert main(["plan", "--config", str(bad), str(tmp_path / "scene.json")]) == 2
+    err = capsys.readouterr().err
+    assert err == f'{bad}: arm.port: expected an integer 1-65535, got "abc"\n'
+
+
+def test_missing_config_file_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "nope.toml")
