@@ -1,0 +1,164 @@
+"""Jerk-limited joint streaming with ruckig: the last stage before a joint target leaves harvestd.
+
+Both the offline rollout of `harvestd plan` and the servo loop pass every tick through a
+`JointLimiter`, so a planned trajectory and the stream the arm receives obey the same speed,
+acceleration, jerk and position limits. The limiter keeps its own (ideal) joint state; each step
+asks ruckig for the state one period later that moves toward the tick's wish as fast as the limits
+allow:
+- `step_velocity(qd)`: the controller's joint velocity command (ruckig's velocity interface);
+- `step_track(q, qd)`: a sample of a precomputed stream, reached exactly one period later when the
+  limits permit, so a stream already within limits passes through unchanged;
+- `step_stop()`: brake to rest at the acceleration and jerk limits.
+Position limits: a step is taken only if ruckig can still brake to rest from the state it leads to
+without leaving the joint range (checked on the brake trajectory's position extrema); otherwise the
+limiter brakes now. Since braking from a state that can brake stays within range, no command ever
+leaves it, whatever the wish.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Trajectory
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Kinematic limits of the six joints (rad, rad/s, rad/s^2, rad/s^3)."""
+
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    max_velocity: tuple[float, ...]
+    max_acceleration: tuple[float, ...]
+    max_jerk: tuple[float, ...]
+
+    @classmethod
+    def from_arm_config(cls, arm: object) -> JointLimits:
+        """From `harvestd.config.ArmConfig` (degrees there, radians here)."""
+        return cls(
+            lower=tuple(np.radians(arm.joint_lower_limit_deg)),  # type: ignore[attr-defined]
+            upper=tuple(np.radians(arm.joint_upper_limit_deg)),  # type: ignore[attr-defined]
+            max_velocity=tuple(arm.joint_max_speed),  # type: ignore[attr-defined]
+            max_acceleration=tuple(arm.joint_max_acceleration),  # type: ignore[attr-defined]
+            max_jerk=tuple(arm.joint_max_jerk),  # type: ignore[attr-defined]
+        )
+
+    def contains(self, q: FloatArray, margin: float = 0.0) -> bool:
+        return bool(np.all(q >= np.asarray(self.lower) + margin) and np.all(q <= np.asarray(self.upper) - margin))
+
+
+class LimiterError(RuntimeError):
+    """ruckig refused the input (a bug upstream, e.g. a non-finite command)."""
+
+
+class JointLimiter:
+    """One ruckig instance at the servo period, holding the streamed joint state."""
+
+    def __init__(self, limits: JointLimits, dt: float, q0: FloatArray) -> None:
+        self.limits = limits
+        self.dt = dt
+        self._lower = np.asarray(limits.lower, dtype=float)
+        self._upper = np.asarray(limits.upper, dtype=float)
+        self._vmax = np.asarray(limits.max_velocity, dtype=float)
+        self._amax = np.asarray(limits.max_acceleration, dtype=float)
+        self._otg = Ruckig(6, dt)
+        self._inp = InputParameter(6)
+        self._out = OutputParameter(6)
+        self._inp.max_velocity = list(limits.max_velocity)
+        self._inp.max_acceleration = list(limits.max_acceleration)
+        self._inp.max_jerk = list(limits.max_jerk)
+        self._brake = InputParameter(6)
+        self._brake.control_interface = ControlInterface.Velocity
+        self._brake.max_velocity = self._inp.max_velocity
+        self._brake.max_acceleration = self._inp.max_acceleration
+        self._brake.max_jerk = self._inp.max_jerk
+        self._brake.target_velocity = [0.0] * 6
+        self._brake.target_acceleration = [0.0] * 6
+        self._brake_otg = Ruckig(6)
+        self._brake_trajectory = Trajectory(6)
+        self.reset(q0)
+
+    @property
+    def q(self) -> FloatArray:
+        return np.array(self._inp.current_position)
+
+    @property
+    def qd(self) -> FloatArray:
+        return np.array(self._inp.current_velocity)
+
+    @property
+    def qdd(self) -> FloatArray:
+        return np.array(self._inp.current_acceleration)
+
+    @property
+    def at_rest(self) -> bool:
+        return bool(np.all(np.abs(self.qd) < 1e-6) and np.all(np.abs(self.qdd) < 1e-6))
+
+    def reset(self, q: FloatArray, qd: FloatArray | None = None, qdd: FloatArray | None = None) -> None:
+        """Start again from a measured state (after a stop, or when the arm was moved by other means)."""
+        self._inp.current_position = [float(x) for x in q]
+        self._inp.current_velocity = [0.0] * 6 if qd is None else [float(x) for x in qd]
+        self._inp.current_acceleration = [0.0] * 6 if qdd is None else [float(x) for x in qdd]
+        self._otg.reset()
+
+    def step_velocity(self, qd_wish: FloatArray) -> FloatArray:
+        """The next joint position when the controller asks for joint velocity `qd_wish`."""
+        qd_wish = _finite(qd_wish, "velocity command")
+        self._inp.control_interface = ControlInterface.Velocity
+        self._inp.target_velocity = [float(x) for x in np.clip(qd_wish, -self._vmax, self._vmax)]
+        self._inp.target_acceleration = [0.0] * 6
+        self._inp.minimum_duration = None
+        return self._update()
+
+    def step_track(
+        self, q_target: FloatArray, qd_target: FloatArray | None = None, qdd_target: FloatArray | None = None
+    ) -> FloatArray:
+        """The next joint position toward a stream sample, arriving one period later if the limits allow."""
+        q_target = np.clip(_finite(q_target, "position target"), self._lower, self._upper)
+        qd_target = np.zeros(6) if qd_target is None else _finite(qd_target, "velocity target")
+        qdd_target = np.zeros(6) if qdd_target is None else _finite(qdd_target, "acceleration target")
+        self._inp.control_interface = ControlInterface.Position
+        self._inp.target_position = [float(x) for x in q_target]
+        self._inp.target_velocity = [float(x) for x in np.clip(qd_target, -self._vmax, self._vmax)]
+        self._inp.target_acceleration = [float(x) for x in np.clip(qdd_target, -self._amax, self._amax)]
+        self._inp.minimum_duration = self.dt
+        return self._update()
+
+    def step_stop(self) -> FloatArray:
+        """The next joint position while braking to rest."""
+        return self.step_velocity(np.zeros(6))
+
+    def _update(self) -> FloatArray:
+        result = self._otg.update(self._inp, self._out)
+        if result not in (Result.Working, Result.Finished):
+            raise LimiterError(f"ruckig: {result}")
+        if not self._can_brake_within_range(self._out.new_position, self._out.new_velocity, self._out.new_acceleration):
+            self._inp.control_interface = ControlInterface.Velocity
+            self._inp.target_velocity = [0.0] * 6
+            self._inp.target_acceleration = [0.0] * 6
+            self._inp.minimum_duration = None
+            result = self._otg.update(self._inp, self._out)
+            if result not in (Result.Working, Result.Finished):
+                raise LimiterError(f"ruckig: {result}")
+        self._out.pass_to_input(self._inp)
+        return np.array(self._out.new_position)
+
+    def _can_brake_within_range(self, q: list[float], qd: list[float], qdd: list[float]) -> bool:
+        self._brake.current_position = q
+        self._brake.current_velocity = qd
+        self._brake.current_acceleration = qdd
+        if self._brake_otg.calculate(self._brake, self._brake_trajectory) not in (Result.Working, Result.Finished):
+            return False
+        extrema = self._brake_trajectory.position_extrema
+        return all(lo <= b.min and b.max <= hi for b, lo, hi in zip(extrema, self._lower, self._upper, strict=True))
+
+
+def _finite(values: FloatArray, what: str) -> FloatArray:
+    array = np.asarray(values, dtype=float)
+    if array.shape != (6,) or not np.all(np.isfinite(array)):
+        raise LimiterError(f"{what} must be 6 finite numbers, got {array.tolist()}")
+    return array
