@@ -1,0 +1,164 @@
+"""Reading and writing detector weights: the harvestd format, TorchScript and ONNX.
+
+The harvestd format is a `torch.save` dictionary (read back with `weights_only=True`, so a weight file
+cannot run code): `{"format": "harvestd-yolo", "version": 1, "arch": {...}, "class_names": [...],
+"input_size": S, "state_dict": {...}}`. TorchScript and ONNX files are the network *with* its grid
+decoding (`YoloExport`), emitting the exported-YOLO layout `[1, N, 5 + C]` that `detector.parse_output`
+reads, the same as a user's YOLOv5-style export.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import torch
+
+from harvestd.errors import HarvestdError
+from harvestd.vision.yolo import YoloArch, YoloExport, YoloNet
+
+FORMAT_TAG = "harvestd-yolo"
+FORMAT_VERSION = 1
+ONNX_OPSET = 13
+
+
+@dataclass(frozen=True)
+class HarvestdWeights:
+    net: YoloNet
+    class_names: tuple[str, ...]
+    input_size: int
+
+
+def save_weights(net: YoloNet, path: str | Path, class_names: tuple[str, ...], input_size: int) -> None:
+    # Half precision halves the file; the network is evaluated in float32 after loading.
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}
+    torch.save(
+        {
+            "format": FORMAT_TAG,
+            "version": FORMAT_VERSION,
+            "arch": net.arch.to_json(),
+            "class_names": list(class_names),
+            "input_size": int(input_size),
+            "state_dict": state,
+        },
+        Path(path),
+    )
+
+
+def load_weights(path: str | Path) -> HarvestdWeights:
+    """A harvestd weight file -> the network in eval mode; any problem is a `HarvestdError` naming the file."""
+    path = Path(path)
+    _require_file(path)
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types (pickle, zip, runtime) for a corrupt file
+        raise HarvestdError(
+            f"detector weights {path}: not a readable harvestd weight file ({error_summary(exc)})"
+        ) from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT_TAG:
+        raise HarvestdError(f"detector weights {path}: not a harvestd weight file (no '{FORMAT_TAG}' tag)")
+    if data.get("version") != FORMAT_VERSION:
+        raise HarvestdError(f"detector weights {path}: unsupported version {data.get('version')!r}")
+    try:
+        class_names = tuple(str(c) for c in data["class_names"])
+        net = YoloNet(len(class_names), YoloArch.from_json(data["arch"]))
+        net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in data["state_dict"].items()})
+        input_size = int(data["input_size"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise HarvestdError(f"detector weights {path}: malformed harvestd weight file ({error_summary(exc)})") from None
+    return HarvestdWeights(net=net.eval(), class_names=class_names, input_size=input_size)
+
+
+def is_torchscript_archive(path: Path) -> bool:
+    """TorchScript archives carry a `code/` folder; `torch.save` zips do not."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any("/code/" in name for name in archive.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
+    path = Path(path)
+    _require_file(path)
+    try:
+        return torch.jit.load(str(path), map_location="cpu").eval()
+    except Exception as exc:  # torch.jit.load raises RuntimeError or ValueError, with C++ detail
+        raise HarvestdError(
+            f"detector weights {path}: not a readable TorchScript model ({error_summary(exc)})"
+        ) from None
+
+
+def load_onnx(path: str | Path) -> cv2.dnn.Net:
+    path = Path(path)
+    _require_file(path)
+    try:
+        net = cv2.dnn.readNetFromONNX(str(path))
+    except cv2.error as exc:
+        raise HarvestdError(f"detector weights {path}: not a readable ONNX model ({error_summary(exc)})") from None
+    if net.empty():
+        raise HarvestdError(f"detector weights {path}: OpenCV read an empty ONNX network")
+    return net
+
+
+def export_torchscript(net: YoloNet, path: str | Path, input_size: int) -> None:
+    """Trace the network with its decoding for a fixed input size."""
+    module = YoloExport(net.eval(), input_size).eval()
+    example = torch.zeros(1, 3, input_size, input_size)
+    with torch.no_grad():
+        traced = torch.jit.trace(module, example)
+    traced.save(str(path))
+
+
+def export_onnx(net: YoloNet, path: str | Path, input_size: int) -> None:
+    """Export through torch's TorchScript-based ONNX exporter (OpenCV's DNN reads opset 13)."""
+    module = YoloExport(net.eval(), input_size).eval()
+    example = torch.zeros(1, 3, input_size, input_size)
+    with _without_onnx_package(), torch.no_grad():
+        torch.onnx.export(
+            module,
+            (example,),
+            str(path),
+            dynamo=False,
+            opset_version=ONNX_OPSET,
+            input_names=["images"],
+            output_names=["output0"],
+        )
+
+
+@contextlib.contextmanager
+def _without_onnx_package() -> Iterator[None]:
+    """Let torch's exporter run without the `onnx` Python package.
+
+    The C++ exporter writes the whole model; the package is needed only to splice in custom onnxscript
+    functions, which this network has none of. Without the package installed, that step is skipped.
+    """
+    if importlib.util.find_spec("onnx") is not None:
+        yield
+        return
+    from torch.onnx._internal.torchscript_exporter import onnx_proto_utils
+
+    original = onnx_proto_utils._add_onnxscript_fn
+    onnx_proto_utils._add_onnxscript_fn = lambda model_bytes, custom_opsets: model_bytes
+    try:
+        yield
+    finally:
+        onnx_proto_utils._add_onnxscript_fn = original
+
+
+def _require_file(path: Path) -> None:
+    if not path.is_file():
+        raise HarvestdError(f"detector weights {path}: no such file")
+
+
+def error_summary(exc: BaseException) -> str:
+    text = str(exc).strip()
+    for line in text.splitlines():
+        if line.strip():
+            return line.strip()[:200]
+    return type(exc).__name__
