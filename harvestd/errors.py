@@ -11,3 +11,7 @@ class ConfigError(HarvestdError):
 
 class SceneError(HarvestdError):
     """A scene file is unreadable or malformed."""
+
+
+class ControllerError(HarvestdError):
+    """The arm controller is unreachable at start-up (after bounded retries) or refuses to power up and home."""
