@@ -1,0 +1,427 @@
+"""AUBO i-series kinematics: a Pinocchio model of the modified-DH chain and its closed-form inverse.
+
+The chain (SPEC section 2) is Craig's modified DH, link `i` being
+`RotX(alpha[i]) TransX(a[i]) RotY(beta[i]) RotZ(q[i] + theta_offset[i]) TransZ(d[i])`, where
+`alpha[i]`, `a[i]` are the table's `alpha(i-1)`, `a(i-1)`. `beta` is the parallel-axis calibration
+angle (Hayati) of the controller's `getKinematicsParam`; it is zero on the published tables. Each
+link's fixed part is the placement of a revolute-z joint, so Pinocchio's joint frame `i` is DH frame
+`i` and the model gives FK and Jacobians directly. The TCP is DH frame 6 (the flange) moved
+`tool_length` along its z axis.
+
+Inverse kinematics is closed-form because joints 2, 3, 4 are parallel: the wrist point `p5`
+(where the axes of joints 5 and 6 meet, `d6` behind the flange) lies in the arm plane, which sits at
+distance `d2` from the J1 axis, giving two `q1`; the angle between the flange z axis and the arm-plane
+normal gives two `q5`; `q6` follows from the flange x, y axes; and a planar 2-link problem gives two
+elbows for `q2, q3`, `q4` closing the orientation. The up to 8 branches are computed together as
+numpy arrays; every representation `q +- 2 pi` within the limits is a separate solution.
+
+Singular poses return one valid representative of the continuum instead of NaN: the shoulder
+singularity (`p5` at distance `d2` from the J1 axis: the two `q1` merge), the stretched or folded
+elbow (`q3 = 0` or `pi`: the two elbows merge) and the wrist singularity (`sin q5 = 0`: joint 6 is
+parallel to joints 2-4 and only `q6 - (q2 - q3 + q4)` or its sum is defined; `q6` is then taken from
+`q_ref`, or 0, and the others close the pose).
+
+With calibrated parameters (`getKinematicsParam(real=true)`) the exact assumptions break by
+fractions of a millimetre: the closed form on the nearest exact table seeds a damped Newton
+refinement on the calibrated model, so `ik` stays exact (to 1e-12) on either kind of table.
+
+An `ArmKinematics` holds one Pinocchio `Data` buffer: use one instance per thread.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from harvestd.control.transforms import homogeneous, orientation_error, rot_x, rot_y, rot_z
+
+if TYPE_CHECKING:
+    from harvestd.config import Config
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+TAU = 2.0 * math.pi
+
+# alpha(i-1) and theta offsets of every i-series arm; only the lengths differ between models.
+NOMINAL_ALPHA = (0.0, -math.pi / 2, math.pi, math.pi, -math.pi / 2, math.pi / 2)
+NOMINAL_THETA_OFFSET = (math.pi, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0)
+
+# Published lengths (m): d1, d2, a2, a3, d5, d6.
+MODEL_LENGTHS: dict[str, tuple[float, float, float, float, float, float]] = {
+    "aubo_i3": (0.157, 0.119, 0.266, 0.2565, 0.1025, 0.094),
+    "aubo_i5": (0.122, 0.1215, 0.408, 0.376, 0.1025, 0.094),
+    "aubo_i10": (0.1632, 0.2013, 0.647, 0.6005, 0.1025, 0.094),
+    "aubo_i12": (0.163, 0.191, 0.580, 0.5525, 0.1175, 0.1035),
+    "aubo_i16": (0.163, 0.191, 0.480, 0.370, 0.1175, 0.1035),
+}
+
+# A calibrated table may deviate from the exact structure by this much and still seed from the closed form.
+_MAX_ANGLE_DEVIATION = 0.05  # rad
+_MAX_LENGTH_DEVIATION = 0.01  # m
+_EXACT = 1e-12  # deviations below this keep the closed form exact
+# Reach tolerance on the sine/cosine arguments: a pose outside by ~1e-10 m (rounding) is clamped onto the boundary.
+_REACH_TOLERANCE = 1e-9
+_WRIST_SINGULAR = 1e-12  # |sin q5| below this: q6 is free
+_DISTINCT = 1e-6  # rad: solutions closer than this (in every joint) are one
+# The 8 closed-form branches: shoulder (q1), wrist flip (sign of q5), elbow (sign of q3).
+_BRANCH_SHOULDER = np.array([1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])
+_BRANCH_WRIST = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
+_BRANCH_ELBOW = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
+
+
+def _six_floats(values: Any, what: str) -> tuple[float, ...]:
+    if (
+        isinstance(values, str | bytes)
+        or not hasattr(values, "__len__")
+        or len(values) != 6
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values)
+    ):
+        raise ValueError(f"{what}: expected 6 finite numbers, got {values!r}")
+    return tuple(float(v) for v in values)
+
+
+def _angle_deviation(angle: float, nominal: float) -> float:
+    return abs((angle - nominal + math.pi) % TAU - math.pi)
+
+
+@dataclass(frozen=True)
+class DHParams:
+    """Modified (Craig) DH table; entry `i` is joint `i + 1`: `alpha(i)`, `a(i)` (of the previous link), `d(i+1)`."""
+
+    alpha: tuple[float, ...]
+    a: tuple[float, ...]
+    d: tuple[float, ...]
+    theta_offset: tuple[float, ...]
+    beta: tuple[float, ...] = (0.0,) * 6
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "a", "d", "theta_offset", "beta"):
+            object.__setattr__(self, name, _six_floats(getattr(self, name), f"DHParams.{name}"))
+
+    @classmethod
+    def for_model(cls, name: str) -> DHParams:
+        """The published table of an i-series model (`aubo_i3`, `aubo_i5`, `aubo_i10`, `aubo_i12`, `aubo_i16`)."""
+        try:
+            d1, d2, a2, a3, d5, d6 = MODEL_LENGTHS[name]
+        except KeyError:
+            raise ValueError(f"unknown arm model {name!r}; expected one of {', '.join(MODEL_LENGTHS)}") from None
+        return cls(
+            alpha=NOMINAL_ALPHA,
+            a=(0.0, 0.0, a2, a3, 0.0, 0.0),
+            d=(d1, d2, 0.0, 0.0, d5, d6),
+            theta_offset=NOMINAL_THETA_OFFSET,
+        )
+
+    @classmethod
+    def from_controller(cls, params: Mapping[str, Any]) -> DHParams:
+        """The reply of `getKinematicsParam`: `{"a", "alpha", "d", "theta", "beta"}`, six values each.
+
+        `theta` holds the joint offsets; `beta` (parallel-axis tilt about y) may be absent, meaning zero.
+        """
+        if not isinstance(params, Mapping):
+            raise ValueError(f"getKinematicsParam: expected an object, got {params!r}")
+        columns: dict[str, tuple[float, ...]] = {}
+        for key in ("a", "alpha", "d", "theta", "beta"):
+            if key not in params:
+                if key == "beta":
+                    columns[key] = (0.0,) * 6
+                    continue
+                raise ValueError(f"getKinematicsParam: missing {key!r}")
+            columns[key] = _six_floats(params[key], f"getKinematicsParam: {key}")
+        return cls(
+            alpha=columns["alpha"], a=columns["a"], d=columns["d"], theta_offset=columns["theta"], beta=columns["beta"]
+        )
+
+    def structure_deviation(self) -> tuple[float, float]:
+        """Largest departure (rad, m) from the exact i-series structure that the closed form assumes."""
+        angles = [_angle_deviation(x, n) for x, n in zip(self.alpha, NOMINAL_ALPHA, strict=True)]
+        angles += [_angle_deviation(x, n) for x, n in zip(self.theta_offset, NOMINAL_THETA_OFFSET, strict=True)]
+        angles += [abs(b) for b in self.beta]
+        lengths = [abs(self.a[i]) for i in (0, 1, 4, 5)]
+        return max(angles), max(lengths)
+
+    def closed_form_lengths(self) -> tuple[float, float, float, float, float, float]:
+        """`d1, d2, a2, a3, d5, d6` of the nearest exact table.
+
+        `d3` and `d4` only shift the arm plane along the parallel axes (z3 = -z2, z4 = z2), so they fold
+        exactly into the plane's offset `d2 - d3 + d4`.
+        """
+        a, d = self.a, self.d
+        return d[0], d[1] - d[2] + d[3], a[2], a[3], d[4], d[5]
+
+
+def _link_placement(dh: DHParams, i: int) -> pin.SE3:
+    """The fixed part of link `i`: RotX(alpha) TransX(a) RotY(beta) RotZ(offset) TransZ(d)."""
+    T = (
+        homogeneous(rot_x(dh.alpha[i]), (0.0, 0.0, 0.0))
+        @ homogeneous(np.eye(3), (dh.a[i], 0.0, 0.0))
+        @ homogeneous(rot_y(dh.beta[i]) @ rot_z(dh.theta_offset[i]), (0.0, 0.0, 0.0))
+        @ homogeneous(np.eye(3), (0.0, 0.0, dh.d[i]))
+    )
+    return pin.SE3(T[:3, :3], T[:3, 3])
+
+
+def _wrap(q: FloatArray) -> FloatArray:
+    """Angles into [-pi, pi)."""
+    return (q + math.pi) % TAU - math.pi
+
+
+def _distinct_modulo_tau(q: FloatArray) -> FloatArray:
+    """Rows of `q` (n, 6) without repeats, two rows being one when they agree modulo 2 pi in every joint."""
+    if len(q) < 2:
+        return q
+    diff = np.abs(_wrap(q[:, None, :] - q[None, :, :])).max(axis=-1)
+    repeat = np.triu(diff < _DISTINCT, k=1).any(axis=0)  # row j repeats an earlier row i < j
+    return q[~repeat]
+
+
+def _joints(q: ArrayLike) -> FloatArray:
+    array = np.asarray(q, dtype=float)
+    if array.shape != (6,) or not np.all(np.isfinite(array)):
+        raise ValueError(f"joint vector must be 6 finite numbers, got {np.asarray(q).tolist()}")
+    return array
+
+
+def _transform(T: ArrayLike) -> FloatArray:
+    array = np.asarray(T, dtype=float)
+    if array.shape != (4, 4) or not np.all(np.isfinite(array)):
+        raise ValueError(f"pose must be a finite 4x4 matrix, got shape {array.shape}")
+    return array
+
+
+class ArmKinematics:
+    """FK, Jacobians and all inverse-kinematics solutions of one i-series arm with its tool."""
+
+    def __init__(self, dh: DHParams, lower: ArrayLike, upper: ArrayLike, tool_length: float = 0.24) -> None:
+        self.dh = dh
+        self.lower = _joints(lower)
+        self.upper = _joints(upper)
+        if np.any(self.lower >= self.upper):
+            raise ValueError(f"joint lower limits {self.lower.tolist()} must be below the upper {self.upper.tolist()}")
+        if not math.isfinite(tool_length):
+            raise ValueError(f"tool_length must be finite, got {tool_length}")
+        self.tool_length = float(tool_length)
+        angle_dev, length_dev = dh.structure_deviation()
+        if angle_dev > _MAX_ANGLE_DEVIATION or length_dev > _MAX_LENGTH_DEVIATION:
+            raise ValueError(
+                f"not an AUBO i-series DH table: it departs from the i-series structure by {angle_dev:.3g} rad "
+                f"and {length_dev:.3g} m (at most {_MAX_ANGLE_DEVIATION} rad and {_MAX_LENGTH_DEVIATION} m)"
+            )
+        self.closed_form_exact = angle_dev < _EXACT and length_dev < _EXACT
+        self._lengths = dh.closed_form_lengths()
+
+        self.model = pin.Model()
+        self.model.name = "aubo"
+        parent = 0
+        for i in range(6):
+            parent = self.model.addJoint(parent, pin.JointModelRZ(), _link_placement(dh, i), f"joint{i + 1}")
+        self.model.lowerPositionLimit = self.lower.copy()
+        self.model.upperPositionLimit = self.upper.copy()
+        self._flange = self.model.addFrame(pin.Frame("flange", 6, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+        tool = pin.SE3(np.eye(3), np.array([0.0, 0.0, self.tool_length]))
+        self._tcp = self.model.addFrame(pin.Frame("tcp", 6, tool, pin.FrameType.OP_FRAME))
+        self._data = self.model.createData()
+        self._tool = tool.homogeneous
+        self._tool_inverse = tool.inverse().homogeneous
+
+        # Multiples of 2 pi that can bring an angle of [-pi, pi) within each joint's limits.
+        self._shifts = [
+            [TAU * k for k in (-1, 0, 1) if lo - TAU * k <= math.pi and hi - TAU * k >= -math.pi]
+            for lo, hi in zip(self.lower, self.upper, strict=True)
+        ]
+        self._shift_grid = np.array(list(itertools.product(*self._shifts)), dtype=float).reshape(-1, 6)
+        self._shift_table = np.full((6, 3), np.nan)
+        for j, shifts in enumerate(self._shifts):
+            self._shift_table[j, : len(shifts)] = shifts
+
+    @classmethod
+    def from_config(cls, config: Config, dh: DHParams | None = None) -> ArmKinematics:
+        """The configured model (or `dh`, e.g. read from the controller), joint limits and tool length."""
+        arm = config.arm
+        return cls(
+            DHParams.for_model(arm.model) if dh is None else dh,
+            np.radians(arm.joint_lower_limit_deg),
+            np.radians(arm.joint_upper_limit_deg),
+            config.tool.length,
+        )
+
+    # Forward kinematics and Jacobians (Pinocchio)
+
+    def fk(self, q: ArrayLike) -> FloatArray:
+        """TCP pose (4x4, base frame)."""
+        return self._frame_pose(_joints(q), self._tcp)
+
+    def fk_flange(self, q: ArrayLike) -> FloatArray:
+        """Flange (DH frame 6) pose: what the controller's `getTcpPose` reports."""
+        return self._frame_pose(_joints(q), self._flange)
+
+    def frame_poses(self, q: ArrayLike) -> FloatArray:
+        """DH frames 0 (base) to 6 (flange) as a (7, 4, 4) array."""
+        pin.forwardKinematics(self.model, self._data, _joints(q))
+        return np.stack([placement.homogeneous for placement in self._data.oMi])
+
+    def jacobian(self, q: ArrayLike, point: Literal["tcp", "flange"] = "tcp") -> FloatArray:
+        """(6, 6) Jacobian of the TCP or flange origin: rows [linear; angular], base-frame axes."""
+        if point not in ("tcp", "flange"):
+            raise ValueError(f"point must be 'tcp' or 'flange', got {point!r}")
+        frame = self._tcp if point == "tcp" else self._flange
+        return np.array(pin.computeFrameJacobian(self.model, self._data, _joints(q), frame, pin.LOCAL_WORLD_ALIGNED))
+
+    def point_jacobian(self, q: ArrayLike, frame: int, offset: ArrayLike) -> FloatArray:
+        """(3, 6) linear Jacobian (base-frame axes) of the point at `offset` in DH frame `frame` (0-6)."""
+        if not (isinstance(frame, int | np.integer) and 0 <= frame <= 6):
+            raise ValueError(f"frame must be a DH frame index 0-6, got {frame!r}")
+        r_local = np.asarray(offset, dtype=float)
+        if r_local.shape != (3,):
+            raise ValueError(f"offset must be 3 numbers, got {np.asarray(offset).tolist()}")
+        if frame == 0:
+            return np.zeros((3, 6))
+        pin.computeJointJacobians(self.model, self._data, _joints(q))
+        J = pin.getJointJacobian(self.model, self._data, int(frame), pin.LOCAL_WORLD_ALIGNED)
+        r = self._data.oMi[int(frame)].rotation @ r_local
+        return J[:3] + np.cross(J[3:].T, r).T  # v_point = v_origin + omega x r
+
+    def manipulability(self, q: ArrayLike) -> float:
+        """sqrt(det(J J^T)) of the TCP Jacobian (eq. 5); for the square 6x6 Jacobian that is |det J|."""
+        return abs(float(np.linalg.det(self.jacobian(q))))
+
+    def within_limits(self, q: ArrayLike) -> bool:
+        q = _joints(q)
+        return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
+
+    # Inverse kinematics
+
+    def ik(self, T_tcp: ArrayLike, q_ref: ArrayLike | None = None) -> FloatArray:
+        """All joint solutions (n, 6) within limits that put the TCP at `T_tcp`; (0, 6) if none.
+
+        Solutions are distinct (by more than 1e-6 rad in some joint), sorted by distance to `q_ref` when
+        given. At a wrist singularity `q_ref[5]` picks the representative of the free `q6`.
+        """
+        return self.ik_flange(_transform(T_tcp) @ self._tool_inverse, q_ref)
+
+    def ik_flange(self, T_flange: ArrayLike, q_ref: ArrayLike | None = None) -> FloatArray:
+        """All solutions (n, 6) within limits for a flange (DH frame 6) pose, as `ik`."""
+        T = _transform(T_flange)
+        reference = None if q_ref is None else _joints(q_ref)
+        q6_free = 0.0 if reference is None else float(reference[5])
+        candidates, valid = self._closed_form(T[None], np.array([q6_free]))
+        q = candidates[0][valid[0]]
+        if not self.closed_form_exact:
+            q = _wrap(self._refine_seeds(q, T, self._flange))
+        q = _distinct_modulo_tau(q)
+        if len(self._shift_grid) > 1:
+            q = (q[:, None, :] + self._shift_grid).reshape(-1, 6)
+        q = q[((q >= self.lower) & (q <= self.upper)).all(axis=1)]
+        if reference is not None and len(q) > 1:
+            q = q[np.argsort(((q - reference) ** 2).sum(axis=1), kind="stable")]
+        return q
+
+    def reachable(self, T_tcp: ArrayLike) -> BoolArray:
+        """Whether each TCP pose of a (..., 4, 4) stack has an IK solution within limits (vectorised).
+
+        Decided on the closed form's exact table, so with calibrated parameters it is exact only to their
+        sub-millimetre deviations: meant for workspace maps and planning filters.
+        """
+        T = np.asarray(T_tcp, dtype=float)
+        if T.shape[-2:] != (4, 4):
+            raise ValueError(f"poses must be a (..., 4, 4) array, got shape {T.shape}")
+        flat = (T.reshape(-1, 4, 4)) @ self._tool_inverse
+        q, valid = self._closed_form(flat, np.zeros(len(flat)))
+        shifted = q[..., None] + self._shift_table  # (N, 8, 6, 3), NaN where no shift applies
+        lower, upper = self.lower[:, None], self.upper[:, None]
+        joint_ok = ((shifted >= lower) & (shifted <= upper)).any(axis=-1).all(axis=-1)
+        return (valid & joint_ok).any(axis=-1).reshape(T.shape[:-2])
+
+    def refine(
+        self, q_seed: ArrayLike, T_tcp: ArrayLike, iterations: int = 20, tolerance: float = 1e-12
+    ) -> FloatArray | None:
+        """Damped Newton from `q_seed` to the TCP pose `T_tcp` on this (possibly calibrated) model.
+
+        Returns the joint vector once the pose error (m, rad) is below `tolerance`, None if it does not
+        converge within `iterations` (unreachable, or a seed too far). Joint limits are not applied.
+        """
+        return self._refine(_joints(q_seed).copy(), _transform(T_tcp), self._tcp, iterations, tolerance)
+
+    def _frame_pose(self, q: FloatArray, frame: int) -> FloatArray:
+        pin.forwardKinematics(self.model, self._data, q)
+        return pin.updateFramePlacement(self.model, self._data, frame).homogeneous
+
+    def _refine(
+        self, q: FloatArray, T: FloatArray, frame: int, iterations: int = 20, tolerance: float = 1e-12
+    ) -> FloatArray | None:
+        damping = 1e-12
+        for _ in range(iterations + 1):
+            pin.forwardKinematics(self.model, self._data, q)
+            current = pin.updateFramePlacement(self.model, self._data, frame)
+            error = np.concatenate((T[:3, 3] - current.translation, orientation_error(T[:3, :3], current.rotation)))
+            if np.linalg.norm(error) < tolerance:
+                return q
+            J = pin.computeFrameJacobian(self.model, self._data, q, frame, pin.LOCAL_WORLD_ALIGNED)
+            q = q + J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), error)
+        return None
+
+    def _refine_seeds(self, seeds: FloatArray, T: FloatArray, frame: int) -> FloatArray:
+        refined = [self._refine(seed.copy(), T, frame) for seed in seeds]
+        return np.array([q for q in refined if q is not None], dtype=float).reshape(-1, 6)
+
+    def _closed_form(self, T: FloatArray, q6_free: FloatArray) -> tuple[FloatArray, BoolArray]:
+        """The 8 branches for N flange poses (N, 4, 4): joints (N, 8, 6) in [-pi, pi) and validity (N, 8).
+
+        Each column of the (N, 8) arrays is one branch (signs in `_BRANCH_*`). Every step is an
+        elementwise formula on whole arrays: numpy's cost here is per call, not per element, so the
+        steps project all flange axes at once instead of forming 4x4 products. Invalid branches hold
+        finite values to ignore.
+        """
+        d1, d2, a2, a3, d5, d6 = self._lengths
+        C = T[:, :3, :].copy()  # columns: flange x, y, z axes and origin
+        C[:, :, 3] -= d6 * C[:, :, 2]  # origin -> wrist point p5 (axes 5 and 6 meet there)
+
+        # q1: the arm plane (normal z2 = (sin q1, -cos q1, 0)) contains p5: rho sin(q1 - bearing) = d2.
+        rho = np.hypot(C[:, 0, 3], C[:, 1, 3])
+        ratio = d2 / np.maximum(rho, 1e-300)
+        shoulder = np.arcsin(np.minimum(ratio, 1.0))
+        bearing = np.arctan2(C[:, 1, 3], C[:, 0, 3])
+        q1 = (bearing + math.pi / 2)[:, None] + _BRANCH_SHOULDER * (shoulder - math.pi / 2)[:, None]
+        s1, c1 = np.sin(q1)[:, None], np.cos(q1)[:, None]
+
+        # Components of x6, y6, z6, p5 along z2 and along x2' = (-c1, -s1, 0); frame 2' is frame 1 turned by
+        # alpha1 = -pi/2, the plane of the planar sub-chain, with y2' = -z.
+        cx, cy = C[:, 0, :, None], C[:, 1, :, None]
+        x6_z2, y6_z2, z6_z2, _ = (cx * s1 - cy * c1).transpose(1, 0, 2)
+        x6_u, y6_u, z6_u, p5_u = (-(cx * c1 + cy * s1)).transpose(1, 0, 2)
+        x6_h, y6_h, z6_h, p5_h = (C[:, 2, i : i + 1] for i in range(4))  # heights (base z)
+
+        # q5: cos q5 = z6 . z2;  q6: x6 . z2 = -sin q5 cos q6, y6 . z2 = sin q5 sin q6.
+        q5 = _BRANCH_WRIST * np.arccos(np.maximum(np.minimum(z6_z2, 1.0), -1.0))
+        s5, c5 = np.sin(q5), np.cos(q5)
+        sign = np.sign(s5)
+        q6 = np.where(np.abs(s5) < _WRIST_SINGULAR, q6_free[:, None], np.arctan2(sign * y6_z2, -sign * x6_z2))
+        s6, c6 = np.sin(q6), np.cos(q6)
+
+        # Frame 4: origin p4 = p5 - d5 z5 with z5 = s6 x6 + c6 y6; x axis x4 = c5 (c6 x6 - s6 y6) + s5 z6.
+        x = p5_u - d5 * (s6 * x6_u + c6 * y6_u)
+        y = d1 - p5_h + d5 * (s6 * x6_h + c6 * y6_h)
+        psi = np.arctan2(-(c5 * (c6 * x6_h - s6 * y6_h) + s5 * z6_h), c5 * (c6 * x6_u - s6 * y6_u) + s5 * z6_u)
+
+        # Planar 2-link in frame 2': angles phi1 = q2 - pi/2, phi2 = -q3, phi3 = q4 - pi/2.
+        cos_elbow = (x * x + y * y - (a2 * a2 + a3 * a3)) / (2.0 * a2 * a3)
+        phi2 = _BRANCH_ELBOW * np.arccos(np.maximum(np.minimum(cos_elbow, 1.0), -1.0))
+        phi1 = np.arctan2(y, x) - np.arctan2(a3 * np.sin(phi2), a2 + a3 * np.cos(phi2))
+
+        q = np.empty((len(T), 8, 6))
+        q[..., 0] = q1
+        q[..., 1] = phi1 + math.pi / 2
+        q[..., 2] = -phi2
+        q[..., 3] = psi - phi1 - phi2 + math.pi / 2
+        q[..., 4] = q5
+        q[..., 5] = q6
+        valid = (ratio <= 1.0 + _REACH_TOLERANCE)[:, None] & (np.abs(cos_elbow) <= 1.0 + _REACH_TOLERANCE)
+        return _wrap(q), valid
