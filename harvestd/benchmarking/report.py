@@ -1,0 +1,174 @@
+"""The bench's Table 1: per-planner figures over the scenes, as text, CSV and a PNG of distributions.
+
+Figures follow the paper's Table 1 (plan time, cycle time, nodes, success rate) plus the smallest
+clearance to the ground-truth stems. Plan and cycle times and nodes are taken over the scenes a
+planner produced a plan for; the success rate is over all scenes (a refusal or timeout is a failed
+pick). The paper's numbers (real greenhouse, AUBO arm, i7 CPU) stand beside for reference:
+AORRTC stands for its RRT*-connect and PRM* for its Lazy-PRM*; it has no plain RRT-Connect.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PaperFigures:
+    name: str
+    plan_time_s: float
+    cycle_time_s: float
+    nodes: int
+    success_rate: float
+
+
+PAPER_TABLE1: dict[str, PaperFigures] = {
+    "ops": PaperFigures("OPS", 0.85, 12.51, 5, 0.9981),
+    "aorrtc": PaperFigures("RRT*-connect", 1.15, 18.19, 1578, 0.9952),
+    "prmstar": PaperFigures("Lazy-PRM*", 2.39, 26.75, 2412, 0.9875),
+}
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One planner on one scene, after the ground-truth check (one row of runs.csv)."""
+
+    planner: str
+    scene_seed: int
+    planned: bool  # the planner returned a trajectory
+    success: bool  # ... that reaches the pick pose and touches no ground-truth stem
+    reason: str  # why not, empty on success
+    plan_time_s: float
+    cycle_time_s: float  # NaN without a trajectory
+    nodes: int
+    min_clearance_m: float  # over every sample, to the ground-truth stems; NaN without a trajectory
+    pick_error_m: float  # TCP to the true pick point at the cut; NaN without a trajectory
+    approach_tilt_deg: float  # approach axis from horizontal at the cut; NaN without a trajectory
+    collided: bool
+
+
+@dataclass(frozen=True)
+class PlannerSummary:
+    """One row of the table (table.csv)."""
+
+    planner: str
+    scenes: int
+    planned: int
+    successes: int
+    success_rate: float
+    collisions: int
+    plan_time_median_s: float
+    plan_time_p95_s: float
+    cycle_time_mean_s: float
+    cycle_time_median_s: float
+    nodes_mean: float
+    min_clearance_m: float  # smallest over all trajectories
+    min_clearance_median_m: float  # median of each trajectory's smallest
+    paper_plan_time_s: float
+    paper_cycle_time_s: float
+    paper_nodes: float
+    paper_success_rate: float
+
+
+def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[PlannerSummary]:
+    rows = []
+    for planner in planners:
+        mine = [r for r in records if r.planner == planner]
+        planned = [r for r in mine if r.planned]
+        plan_times = np.array([r.plan_time_s for r in planned])
+        cycle_times = np.array([r.cycle_time_s for r in planned])
+        clearances = np.array([r.min_clearance_m for r in planned])
+        paper = PAPER_TABLE1.get(planner)
+        rows.append(
+            PlannerSummary(
+                planner=planner,
+                scenes=len(mine),
+                planned=len(planned),
+                successes=sum(r.success for r in mine),
+                success_rate=sum(r.success for r in mine) / len(mine) if mine else math.nan,
+                collisions=sum(r.collided for r in mine),
+                plan_time_median_s=_stat(np.median, plan_times),
+                plan_time_p95_s=_stat(lambda a: np.percentile(a, 95), plan_times),
+                cycle_time_mean_s=_stat(np.mean, cycle_times),
+                cycle_time_median_s=_stat(np.median, cycle_times),
+                nodes_mean=_stat(np.mean, np.array([r.nodes for r in planned], dtype=float)),
+                min_clearance_m=_stat(np.min, clearances),
+                min_clearance_median_m=_stat(np.median, clearances),
+                paper_plan_time_s=paper.plan_time_s if paper else math.nan,
+                paper_cycle_time_s=paper.cycle_time_s if paper else math.nan,
+                paper_nodes=paper.nodes if paper else math.nan,
+                paper_success_rate=paper.success_rate if paper else math.nan,
+            )
+        )
+    return rows
+
+
+def format_table(rows: Sequence[PlannerSummary]) -> str:
+    """Table 1 side by side, with the paper's figures in brackets."""
+    header = (
+        f"{'planner':<11} {'success':>16} {'coll':>4} {'plan ms p50':>11} {'p95':>7} {'[paper s]':>9} "
+        f"{'cycle s mean':>12} {'p50':>6} {'[paper]':>7} {'nodes':>7} {'[paper]':>7} {'clear mm min':>12} {'p50':>5}"
+    )
+    lines = [header, "-" * len(header)]
+    for r in rows:
+        name = PAPER_TABLE1[r.planner].name if r.planner in PAPER_TABLE1 else "-"
+        success = f"{r.successes}/{r.scenes} {100 * r.success_rate:5.1f}%"
+        lines.append(
+            f"{r.planner:<11} {success:>16} {r.collisions:>4} {_f(1000 * r.plan_time_median_s, 11, 1)} "
+            f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(r.paper_plan_time_s, 9, 2)} "
+            f"{_f(r.cycle_time_mean_s, 12, 2)} {_f(r.cycle_time_median_s, 6, 2)} {_f(r.paper_cycle_time_s, 7, 2)} "
+            f"{_f(r.nodes_mean, 7, 0)} {_f(r.paper_nodes, 7, 0)} "
+            f"{_f(1000 * r.min_clearance_m, 12, 1)} {_f(1000 * r.min_clearance_median_m, 5, 1)}"
+            + (f"   paper: {name} {100 * r.paper_success_rate:.2f}%" if r.planner in PAPER_TABLE1 else "")
+        )
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, rows: Sequence[PlannerSummary] | Sequence[RunRecord]) -> None:
+    if not rows:
+        raise ValueError(f"{path}: nothing to write")
+    with path.open("w", newline="", encoding="utf-8") as stream:
+        writer = csv.DictWriter(stream, fieldnames=[f.name for f in fields(rows[0])])
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(asdict(row))
+
+
+def write_plot(path: Path, records: Sequence[RunRecord], planners: Sequence[str]) -> None:
+    """Box plots of plan time (log scale) and cycle time per planner."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    planned = {p: [r for r in records if r.planner == p and r.planned] for p in planners}
+    labels = [p for p in planners if planned[p]]
+    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
+    if labels:
+        left.boxplot([[1000 * r.plan_time_s for r in planned[p]] for p in labels], tick_labels=labels)
+        right.boxplot([[r.cycle_time_s for r in planned[p]] for p in labels], tick_labels=labels)
+    left.set_yscale("log")
+    left.set_ylabel("plan time (ms)")
+    left.set_title("Plan time")
+    right.set_ylabel("cycle time (s): trajectory + planning")
+    right.set_title("Cycle time")
+    for axis in (left, right):
+        axis.grid(True, axis="y", alpha=0.3)
+    scenes = len({r.scene_seed for r in records})
+    figure.suptitle(f"harvestd bench: {scenes} simulated scenes")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def _stat(function: object, values: np.ndarray) -> float:
+    return float(function(values)) if values.size else math.nan  # type: ignore[operator]
+
+
+def _f(value: float, width: int, digits: int) -> str:
+    return f"{'-':>{width}}" if math.isnan(value) else f"{value:>{width}.{digits}f}"

@@ -1,0 +1,199 @@
+"""One joint-space query through OMPL: the building block of the sampling-based baselines.
+
+The configuration space is `RealVectorStateSpace(6)` bounded by the joint limits. Straight motions
+are checked by a motion validator that samples them densely enough that no point of the robot moves
+more than `step` metres between checked configurations (a bound from the lever arm of each joint),
+and checks all those configurations in one vectorised call: a thin stem cannot slip between two
+checks, and the per-call overhead of Python is paid once per motion, not once per state.
+
+Each planner stops at its first solution (RRT-Connect by nature; AORRTC through an exact-solution
+termination condition; PRM* through an unreachable cost threshold); the asymptotically optimal
+ones (AORRTC, PRM*) then keep improving it for `optimize_s`. The result is shortened by OMPL's
+`PathSimplifier`. OMPL seeds each sampler from one process-wide seed that can be set only before
+anything samples (`seed_process`), which is why every query runs in a fresh worker process.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import ompl.base as ob
+import ompl.geometric as og
+import ompl.util as ou
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+BaselineName = Literal["rrtconnect", "aorrtc", "prmstar"]
+BASELINES: tuple[BaselineName, ...] = ("rrtconnect", "aorrtc", "prmstar")
+
+# (n, 6) configurations -> (n,) True where collision-free.
+ConfigurationCheck = Callable[[FloatArray], BoolArray]
+
+
+def seed_process(seed: int) -> None:
+    """Seed OMPL's sampling once per process, before any planner exists; silence its logging."""
+    ou.setLogLevel(ou.LOG_ERROR)
+    ou.RNG.setSeed(int(seed))
+
+
+@dataclass(frozen=True)
+class MotionResolution:
+    """Interpolates straight joint motions so that no robot point moves more than `step` between samples.
+
+    A point at distance `r` from joint `j`'s axis moves at most `r |dq_j|` when that joint turns by
+    `dq_j`, so `sum_j lever_arm[j] |dq_j|` bounds the motion of every point of the robot.
+    """
+
+    lever_arm: tuple[float, ...]  # per joint: the farthest robot (or held-truss) point from its axis, m
+    step: float  # m
+
+    def interpolate(self, q_a: ArrayLike, q_b: ArrayLike) -> FloatArray:
+        """Configurations from `q_a` to `q_b` inclusive, `(n, 6)` with n >= 2."""
+        a = np.asarray(q_a, dtype=float)
+        b = np.asarray(q_b, dtype=float)
+        sweep = float(np.dot(self.lever_arm, np.abs(b - a)))
+        count = max(1, math.ceil(sweep / self.step))
+        return a + np.linspace(0.0, 1.0, count + 1)[:, None] * (b - a)
+
+    def densify(self, q: FloatArray) -> tuple[FloatArray, NDArray[np.int64]]:
+        """All configurations along the polyline `q` (n, 6), and for each the index of the vertex it ends at."""
+        pieces = [q[:1]]
+        owner = [np.zeros(1, dtype=np.int64)]
+        for k in range(1, len(q)):
+            piece = self.interpolate(q[k - 1], q[k])[1:]
+            pieces.append(piece)
+            owner.append(np.full(len(piece), k, dtype=np.int64))
+        return np.concatenate(pieces), np.concatenate(owner)
+
+
+class _StraightMotionValidator(ob.MotionValidator):
+    """OMPL's motion check, all configurations of a motion in one vectorised call."""
+
+    def __init__(self, si: ob.SpaceInformation, resolution: MotionResolution, is_free: ConfigurationCheck) -> None:
+        super().__init__(si)
+        self._resolution = resolution
+        self._is_free = is_free
+        self.valid_motions = 0
+
+    def checkMotion(self, s1: ob.State, s2: ob.State) -> bool:
+        states = self._resolution.interpolate(_to_array(s1), _to_array(s2))
+        ok = bool(np.all(self._is_free(states[1:])))
+        self.valid_motions += ok
+        return ok
+
+
+@dataclass(frozen=True)
+class LegResult:
+    """One query's outcome: the simplified via points from start to goal, or why there are none."""
+
+    path: FloatArray | None  # (n, 6), path[0] = start, path[-1] = goal
+    nodes: int  # vertices the planner built (AORRTC: motions it accepted into its trees)
+    solve_time_s: float  # OMPL's search and the simplification
+    reason: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.path is not None
+
+
+def plan_leg(
+    planner: BaselineName,
+    q_start: ArrayLike,
+    q_goal: ArrayLike,
+    is_free: ConfigurationCheck,
+    lower: ArrayLike,
+    upper: ArrayLike,
+    resolution: MotionResolution,
+    timeout_s: float,
+    optimize_s: float,
+    simplify_s: float,
+) -> LegResult:
+    """Plan one collision-free joint-space path with OMPL's `planner`."""
+    started = time.perf_counter()
+    start_q = np.asarray(q_start, dtype=float)
+    goal_q = np.asarray(q_goal, dtype=float)
+    for what, q in (("start", start_q), ("goal", goal_q)):
+        if not bool(is_free(q[None, :])[0]):
+            return LegResult(None, 0, time.perf_counter() - started, f"the {what} configuration collides")
+    space = ob.RealVectorStateSpace(6)
+    bounds = ob.RealVectorBounds(6)
+    for j, (lo, hi) in enumerate(zip(np.asarray(lower, float), np.asarray(upper, float), strict=True)):
+        bounds.setLow(j, float(lo))
+        bounds.setHigh(j, float(hi))
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    si.setStateValidityChecker(lambda state: bool(is_free(_to_array(state)[None, :])[0]))
+    validator = _StraightMotionValidator(si, resolution, is_free)
+    si.setMotionValidator(validator)
+    si.setup()
+    start = space.allocState()
+    goal = space.allocState()
+    for j in range(6):
+        start[j] = float(start_q[j])
+        goal[j] = float(goal_q[j])
+    pdef = ob.ProblemDefinition(si)
+    pdef.setStartAndGoalStates(start, goal)
+    objective = ob.PathLengthOptimizationObjective(si)
+    objective.setCostThreshold(ob.Cost(math.inf))  # any solution satisfies it: stop at the first
+    pdef.setOptimizationObjective(objective)
+    search = _make_planner(planner, si)
+    search.setProblemDefinition(pdef)
+    search.setup()
+
+    first = ob.timedPlannerTerminationCondition(timeout_s)
+    if planner == "aorrtc":  # it ignores the threshold and improves until told to stop
+        first = ob.plannerOrTerminationCondition(first, ob.exactSolnPlannerTerminationCondition(pdef))
+    search.solve(first)
+    if not pdef.hasExactSolution():
+        return LegResult(
+            None, _node_count(search, si, validator), time.perf_counter() - started, "no path within the time limit"
+        )
+    if optimize_s > 0.0 and planner != "rrtconnect":
+        objective.setCostThreshold(ob.Cost(0.0))  # never satisfied: improve for the whole budget
+        search.solve(ob.timedPlannerTerminationCondition(optimize_s))
+    nodes = _node_count(search, si, validator)
+    path = pdef.getSolutionPath()
+    og.PathSimplifier(si).simplify(path, simplify_s)
+    via = np.array([_to_array(path.getState(k)) for k in range(path.getStateCount())])
+    via[0], via[-1] = start_q, goal_q  # exactly, not as float round-trips through OMPL
+    return LegResult(_drop_repeats(via), nodes, time.perf_counter() - started)
+
+
+def _make_planner(name: BaselineName, si: ob.SpaceInformation) -> ob.Planner:
+    if name == "rrtconnect":
+        return og.RRTConnect(si)
+    if name == "aorrtc":
+        return og.AORRTC(si)
+    if name == "prmstar":
+        return og.PRMstar(si)
+    raise ValueError(f"unknown baseline planner {name!r}; expected one of {', '.join(BASELINES)}")
+
+
+def _node_count(search: ob.Planner, si: ob.SpaceInformation, validator: _StraightMotionValidator) -> int:
+    """The planner data's vertices; AORRTC exports none, so its accepted motions stand in."""
+    data = ob.PlannerData(si)
+    search.getPlannerData(data)
+    return int(data.numVertices()) or validator.valid_motions
+
+
+def _drop_repeats(via: FloatArray) -> FloatArray:
+    """Without consecutive duplicates; start and goal stay."""
+    kept = [via[0]]
+    for q in via[1:-1]:
+        if np.linalg.norm(q - kept[-1]) > 1e-9:
+            kept.append(q)
+    if len(kept) > 1 and np.linalg.norm(via[-1] - kept[-1]) <= 1e-9:
+        kept.pop()
+    kept.append(via[-1])
+    return np.array(kept)
+
+
+def _to_array(state: ob.State) -> FloatArray:
+    return np.array([state[j] for j in range(6)])
