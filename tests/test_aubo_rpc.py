@@ -30,8 +30,7 @@ from harvestd.drivers.aubo_types import (
     SafetyMode,
     ServoMode,
 )
-from sim_drivers.arcs.robot import SimArmParams
-from sim_drivers.arcs.thread import SimArcsThread
+from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 HOME = np.radians(ArmConfig().home_deg)
 FAST_POWER = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02)

@@ -26,8 +26,7 @@ from harvestd.drivers.aubo_types import (
     SafetyMode,
     ServoMode,
 )
-from sim_drivers.arcs.robot import SimArmParams
-from sim_drivers.arcs.thread import SimArcsThread
+from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 HOME = np.radians(ArmConfig().home_deg)
 SERVO_PERIOD = 0.008

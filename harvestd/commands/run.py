@@ -41,7 +41,7 @@ def _controller(config: Config) -> Iterator[tuple[ArmConfig, str]]:
         return
     from sim_drivers.arcs import SimArcsThread
 
-    sim = SimArcsThread(port=config.sim.port, model=config.arm.model)
+    sim = SimArcsThread(port=config.sim.port, model=config.arm.model, cycle_s=config.sim.cycle_s)
     host, port = sim.start()
     try:
         yield dataclasses.replace(config.arm, host=host, port=port), "simulated"

@@ -150,7 +150,8 @@ class AuboRpcClient:
             if attempt < retries:
                 await asyncio.sleep(delay)
                 delay = min(2 * delay, self._backoff[1])
-        raise AuboConnectionError(f"cannot reach the arm controller after {retries + 1} attempts: {reason}")
+        attempts = f"{retries + 1} attempt{'s' if retries else ''}"
+        raise AuboConnectionError(f"cannot reach the arm controller after {attempts}: {reason}")
 
     async def wait_connected(self, timeout: float) -> None:
         """Until the link is up (after a drop, the reader reconnects by itself)."""
