@@ -281,13 +281,24 @@ def unmatched_reply_error(reply: Reply) -> AuboError:
 
 
 def joint_argument(q: Any, name: str = "q") -> list[float]:
-    """A joint vector as the list the controller takes; a wrong shape or a non-finite value is a ValueError."""
-    array = np.asarray(q, dtype=float)
-    if array.shape != (JOINTS,):
-        raise ValueError(f"{name}: expected {JOINTS} joint values, got shape {array.shape}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{name}: non-finite joint value in {array.tolist()}")
-    return array.tolist()
+    """A joint vector as the list the controller takes; a wrong shape or a non-finite value is a ValueError.
+
+    Plain Python on six floats: this runs 125 times a second in the servo thread, where numpy's per-call
+    overhead would cost more than the check.
+    """
+    if isinstance(q, np.ndarray) and q.shape != (JOINTS,):
+        raise ValueError(f"{name}: expected {JOINTS} joint values, got shape {q.shape}")
+    if isinstance(q, str | bytes):
+        raise ValueError(f"{name}: expected {JOINTS} joint values, got {_describe(q)}")
+    try:
+        values = [float(x) for x in (q.tolist() if isinstance(q, np.ndarray) else q)]
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected {JOINTS} joint values, got {_describe(q)}") from None
+    if len(values) != JOINTS:
+        raise ValueError(f"{name}: expected {JOINTS} joint values, got {len(values)}")
+    if not all(map(math.isfinite, values)):
+        raise ValueError(f"{name}: non-finite joint value in {values}")
+    return values
 
 
 def finite_argument(value: float, name: str) -> float:
@@ -340,10 +351,9 @@ def as_vector(method: str, result: Any, length: int = JOINTS) -> np.ndarray:
     if type(result) is not list or len(result) != length or not all(type(x) in (float, int) for x in result):
         _refused(method, result)
         raise AuboProtocolError(f"{method}: expected a list of {length} numbers, got {_describe(result)}")
-    array = np.array(result, dtype=float)
-    if not np.isfinite(array).all():
+    if not all(map(math.isfinite, result)):
         raise AuboProtocolError(f"{method}: non-finite value in {_describe(result)}")
-    return array
+    return np.array(result, dtype=float)
 
 
 def as_names(method: str, result: Any) -> tuple[str, ...]:

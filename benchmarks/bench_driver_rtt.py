@@ -1,0 +1,148 @@
+"""Round-trip time of the arm drivers to the simulated ARCS controller running as a separate process.
+
+Starts `harvestd sim-arm` on a free loopback port, powers the simulated arm up, then times N sequential
+calls of getJointPositions and servoJoint through the asyncio client (`AuboRpcClient`) and the blocking
+servo-thread client (`AuboSyncClient`), back to back; and the blocking servoJoint once more paced at
+125 Hz, as the servo loop sends it. Prints median, p99 and max in ms, and the client's CPU time per call.
+
+    .venv/bin/python benchmarks/bench_driver_rtt.py [--calls 2000] [--no-paced]
+
+The machine has 2 cores shared with the simulator process (and whatever else runs): figures are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+from harvestd.drivers.aubo_rpc import AuboRpcClient
+from harvestd.drivers.aubo_sync import AuboSyncClient
+from harvestd.drivers.aubo_types import ServoMode
+
+HOME = np.radians([0.0, -15.0, -105.0, 0.0, -90.0, 0.0])
+SERVO_PERIOD = 0.008
+
+
+@dataclass(frozen=True)
+class Figures:
+    label: str
+    rtt_ms: np.ndarray
+    cpu_us_per_call: float
+
+    def row(self) -> str:
+        median, p99 = np.percentile(self.rtt_ms, [50, 99])
+        return (
+            f"{self.label:<34} {len(self.rtt_ms):>6} {median:>9.3f} {p99:>9.3f} {self.rtt_ms.max():>9.3f}"
+            f" {self.cpu_us_per_call:>10.1f}"
+        )
+
+
+def servo_target(i: int) -> list[float]:
+    """A slow sine about HOME: every target is a small step from the last (the controller refuses jumps)."""
+    return (HOME + 0.05 * math.sin(i * 2 * math.pi / 500)).tolist()
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start_simulator(port: int) -> subprocess.Popen[str]:
+    process = subprocess.Popen(
+        [sys.executable, "-m", "harvestd", "sim-arm", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert process.stdout is not None
+    line = process.stdout.readline()
+    if "listening" not in line:
+        process.kill()
+        raise SystemExit(f"sim-arm did not start: {line!r}")
+    return process
+
+
+async def time_async(
+    client: AuboRpcClient, label: str, calls: int, call: Callable[[int], Awaitable[object]]
+) -> Figures:
+    rtt = np.empty(calls)
+    cpu = time.process_time()
+    for i in range(calls):
+        start = time.perf_counter()
+        await call(i)
+        rtt[i] = time.perf_counter() - start
+    return Figures(label, rtt * 1e3, (time.process_time() - cpu) / calls * 1e6)
+
+
+def time_sync(label: str, calls: int, call: Callable[[int], object], period: float | None = None) -> Figures:
+    rtt = np.empty(calls)
+    cpu = time.process_time()
+    begin = time.monotonic()
+    for i in range(calls):
+        if period is not None:
+            time.sleep(max(0.0, begin + i * period - time.monotonic()))
+        start = time.perf_counter()
+        call(i)
+        rtt[i] = time.perf_counter() - start
+    return Figures(label, rtt * 1e3, (time.process_time() - cpu) / calls * 1e6)
+
+
+async def bench_async(port: int, calls: int) -> list[Figures]:
+    async with AuboRpcClient("127.0.0.1", port, call_timeout=1.0) as client:
+        await client.power_up(timeout=10.0)
+        await client.call("Sim.setJointPositions", [HOME.tolist()])
+        await client.set_servo_mode(ServoMode.PLANNED)
+        figures = [
+            await time_async(client, "async getJointPositions", calls, lambda i: client.joint_positions()),
+            await time_async(client, "async servoJoint", calls, lambda i: client.servo_joint(servo_target(i))),
+        ]
+        await client.set_servo_mode(ServoMode.OFF)
+        return figures
+
+
+def bench_sync(port: int, calls: int, paced: bool) -> list[Figures]:
+    with AuboSyncClient("127.0.0.1", port, timeout=1.0) as client:
+        client.set_servo_mode(ServoMode.PLANNED)
+        figures = [
+            time_sync("blocking getJointPositions", calls, lambda i: client.joint_positions()),
+            time_sync("blocking servoJoint", calls, lambda i: client.servo_joint(servo_target(i))),
+        ]
+        if paced:
+            label = "blocking servoJoint paced 125 Hz"
+            figures.append(time_sync(label, calls, lambda i: client.servo_joint(servo_target(i)), SERVO_PERIOD))
+        client.set_servo_mode(ServoMode.OFF)
+        return figures
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=2000)
+    parser.add_argument("--no-paced", action="store_true", help="skip the 125 Hz paced run (calls x 8 ms)")
+    args = parser.parse_args()
+    port = free_port()
+    simulator = start_simulator(port)
+    try:
+        figures = asyncio.run(bench_async(port, args.calls)) + bench_sync(port, args.calls, not args.no_paced)
+    finally:
+        simulator.terminate()
+        simulator.wait(10)
+    print(f"round trip to `harvestd sim-arm` (separate process, 127.0.0.1:{port}), {os.cpu_count()} cores shared")
+    print(f"{'client / call':<34} {'calls':>6} {'median ms':>9} {'p99 ms':>9} {'max ms':>9} {'cpu us/call':>10}")
+    for figure in figures:
+        print(figure.row())
+
+
+if __name__ == "__main__":
+    main()
