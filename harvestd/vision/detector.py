@@ -160,8 +160,8 @@ def parse_output(raw: NDArray[np.float32], num_classes: int) -> tuple[NDArray, N
         raise ValueError(
             f"model output has shape {list(np.shape(raw))}; expected [1, N, {with_objectness}] or [1, {without}, N]"
         )
-    if out.shape[1] not in (with_objectness, without) and out.shape[0] in (with_objectness, without):
-        out = out.T
+    if out.shape[0] < out.shape[1]:
+        out = out.T  # [4 + C, N]: a model has far more candidate boxes than values per box
     if out.shape[1] == with_objectness:
         class_scores = out[:, 4:5] * out[:, 5:]
     elif out.shape[1] == without:

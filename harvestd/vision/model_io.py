@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import warnings
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -87,7 +88,8 @@ def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
     path = Path(path)
     _require_file(path)
     try:
-        return torch.jit.load(str(path), map_location="cpu").eval()
+        with _quiet_torchscript_deprecation():
+            return torch.jit.load(str(path), map_location="cpu").eval()
     except Exception as exc:  # torch.jit.load raises RuntimeError or ValueError, with C++ detail
         raise HarvestdError(
             f"detector weights {path}: not a readable TorchScript model ({error_summary(exc)})"
@@ -110,7 +112,7 @@ def export_torchscript(net: YoloNet, path: str | Path, input_size: int) -> None:
     """Trace the network with its decoding for a fixed input size."""
     module = YoloExport(net.eval(), input_size).eval()
     example = torch.zeros(1, 3, input_size, input_size)
-    with torch.no_grad():
+    with torch.no_grad(), _quiet_torchscript_deprecation():
         traced = torch.jit.trace(module, example)
     traced.save(str(path))
 
@@ -129,6 +131,14 @@ def export_onnx(net: YoloNet, path: str | Path, input_size: int) -> None:
             input_names=["images"],
             output_names=["output0"],
         )
+
+
+@contextlib.contextmanager
+def _quiet_torchscript_deprecation() -> Iterator[None]:
+    """torch 2.13 deprecates TorchScript; it is still how YOLO models are exported, so it stays supported."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*torch\.jit.* is deprecated", category=DeprecationWarning)
+        yield
 
 
 @contextlib.contextmanager
