@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import lapack
 
 from harvestd.control.transforms import homogeneous, orientation_error, rot_x, rot_y, rot_z
 
@@ -69,8 +70,13 @@ _MAX_LENGTH_DEVIATION = 0.01  # m
 _EXACT = 1e-12  # deviations below this keep the closed form exact
 # Reach tolerance on the sine/cosine arguments: a pose outside by ~1e-10 m (rounding) is clamped onto the boundary.
 _REACH_TOLERANCE = 1e-9
-_WRIST_SINGULAR = 1e-12  # |sin q5| below this: q6 is free
+# Seeds for a calibrated table: branches out of the nominal reach by up to this much (the calibrated arm's
+# reach differs by about its parameter deviations), and merging branches held this far (rad) from the merge.
+_SEED_REACH_TOLERANCE = 0.02
+_SEED_SPLIT = 0.02
+_WRIST_SINGULAR = 1e-10  # |sin q5| below this: q6 is free (the pose error of any choice is below ~2e-10)
 _DISTINCT = 1e-6  # rad: solutions closer than this (in every joint) are one
+_EYE6 = np.eye(6)
 # The 8 closed-form branches: shoulder (q1), wrist flip (sign of q5), elbow (sign of q3).
 _BRANCH_SHOULDER = np.array([1.0, 1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])
 _BRANCH_WRIST = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
@@ -312,10 +318,11 @@ class ArmKinematics:
         T = _transform(T_flange)
         reference = None if q_ref is None else _joints(q_ref)
         q6_free = 0.0 if reference is None else float(reference[5])
-        candidates, valid = self._closed_form(T[None], np.array([q6_free]))
-        q = candidates[0][valid[0]]
-        if not self.closed_form_exact:
-            q = _wrap(self._refine_seeds(q, T, self._flange))
+        if self.closed_form_exact:
+            candidates, valid = self._closed_form(T[None], np.array([q6_free]))
+            q = candidates[0][valid[0]]
+        else:
+            q = _wrap(self._refine_seeds(T, q6_free, self._flange))
         q = _distinct_modulo_tau(q)
         if len(self._shift_grid) > 1:
             q = (q[:, None, :] + self._shift_grid).reshape(-1, 6)
@@ -357,23 +364,51 @@ class ArmKinematics:
     def _refine(
         self, q: FloatArray, T: FloatArray, frame: int, iterations: int = 20, tolerance: float = 1e-12
     ) -> FloatArray | None:
-        damping = 1e-12
-        for _ in range(iterations + 1):
-            pin.forwardKinematics(self.model, self._data, q)
-            current = pin.updateFramePlacement(self.model, self._data, frame)
-            error = np.concatenate((T[:3, 3] - current.translation, orientation_error(T[:3, :3], current.rotation)))
-            if np.linalg.norm(error) < tolerance:
+        """Levenberg-Marquardt on the pose error [position; rotation vector] with base-frame Jacobians.
+
+        The damping shrinks after every step that lowers the error (Gauss-Newton, quadratic near the
+        solution) and grows after one that does not (safe steps from a seed near a singularity).
+        """
+        error = self._pose_error(q, T, frame)
+        squared, damping = float(error @ error), 1e-12
+        for _ in range(iterations):
+            if squared < tolerance * tolerance:
                 return q
             J = pin.computeFrameJacobian(self.model, self._data, q, frame, pin.LOCAL_WORLD_ALIGNED)
-            q = q + J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), error)
-        return None
+            _, step, info = lapack.dposv(J.T @ J + damping * _EYE6, J.T @ error)
+            candidate = q + step
+            candidate_error = self._pose_error(candidate, T, frame)
+            candidate_squared = float(candidate_error @ candidate_error)
+            if info == 0 and candidate_squared < squared:
+                q, error, squared, damping = candidate, candidate_error, candidate_squared, max(damping * 0.1, 1e-15)
+            else:
+                damping *= 10.0
+        return q if squared < tolerance * tolerance else None
 
-    def _refine_seeds(self, seeds: FloatArray, T: FloatArray, frame: int) -> FloatArray:
-        refined = [self._refine(seed.copy(), T, frame) for seed in seeds]
+    def _pose_error(self, q: FloatArray, T: FloatArray, frame: int) -> FloatArray:
+        pin.forwardKinematics(self.model, self._data, q)
+        current = pin.updateFramePlacement(self.model, self._data, frame)
+        return np.concatenate((T[:3, 3] - current.translation, orientation_error(T[:3, :3], current.rotation)))
+
+    def _refine_seeds(self, T: FloatArray, q6_free: float, frame: int) -> FloatArray:
+        """Solutions on a calibrated table, refined from the nominal closed form's branches.
+
+        Branches just out of the nominal reach seed too (clamped onto its boundary), and branches that
+        merge on the nominal table (shoulder, elbow or wrist singularity) are held `_SEED_SPLIT` apart,
+        so each converges to its own solution of the calibrated arm, where they may not merge.
+        """
+        seeds, valid = self._closed_form(T[None], np.array([q6_free]), _SEED_REACH_TOLERANCE, _SEED_SPLIT)
+        refined = [self._refine(seed, T, frame) for seed in seeds[0][valid[0]]]
         return np.array([q for q in refined if q is not None], dtype=float).reshape(-1, 6)
 
-    def _closed_form(self, T: FloatArray, q6_free: FloatArray) -> tuple[FloatArray, BoolArray]:
+    def _closed_form(
+        self, T: FloatArray, q6_free: FloatArray, tolerance: float = _REACH_TOLERANCE, split: float = 0.0
+    ) -> tuple[FloatArray, BoolArray]:
         """The 8 branches for N flange poses (N, 4, 4): joints (N, 8, 6) in [-pi, pi) and validity (N, 8).
+
+        `tolerance` is how far out of reach (in the sine or cosine of the shoulder and elbow angles) a
+        branch is clamped onto the boundary instead of rejected; `split` keeps paired branches at least
+        twice that apart (rad) near their merge points (both only for seeds of a calibrated table).
 
         Each column of the (N, 8) arrays is one branch (signs in `_BRANCH_*`). Every step is an
         elementwise formula on whole arrays: numpy's cost here is per call, not per element, so the
@@ -387,7 +422,7 @@ class ArmKinematics:
         # q1: the arm plane (normal z2 = (sin q1, -cos q1, 0)) contains p5: rho sin(q1 - bearing) = d2.
         rho = np.hypot(C[:, 0, 3], C[:, 1, 3])
         ratio = d2 / np.maximum(rho, 1e-300)
-        shoulder = np.arcsin(np.minimum(ratio, 1.0))
+        shoulder = np.arcsin(np.minimum(ratio, math.cos(split)))
         bearing = np.arctan2(C[:, 1, 3], C[:, 0, 3])
         q1 = (bearing + math.pi / 2)[:, None] + _BRANCH_SHOULDER * (shoulder - math.pi / 2)[:, None]
         s1, c1 = np.sin(q1)[:, None], np.cos(q1)[:, None]
@@ -399,11 +434,20 @@ class ArmKinematics:
         x6_u, y6_u, z6_u, p5_u = (-(cx * c1 + cy * s1)).transpose(1, 0, 2)
         x6_h, y6_h, z6_h, p5_h = (C[:, 2, i : i + 1] for i in range(4))  # heights (base z)
 
-        # q5: cos q5 = z6 . z2;  q6: x6 . z2 = -sin q5 cos q6, y6 . z2 = sin q5 sin q6.
-        q5 = _BRANCH_WRIST * np.arccos(np.maximum(np.minimum(z6_z2, 1.0), -1.0))
+        # q5: cos q5 = z6 . z2, |sin q5| = the part of z6 across z2 (atan2 keeps q5 ~ 0 exact, acos would not).
+        # q6: x6 . z2 = -sin q5 cos q6, y6 . z2 = sin q5 sin q6.
+        sin_q5 = np.hypot(z6_u, z6_h)
+        q5 = np.arctan2(sin_q5, z6_z2)
+        if split:
+            q5 = np.clip(q5, split, math.pi - split)
+        q5 = _BRANCH_WRIST * q5
         s5, c5 = np.sin(q5), np.cos(q5)
         sign = np.sign(s5)
-        q6 = np.where(np.abs(s5) < _WRIST_SINGULAR, q6_free[:, None], np.arctan2(sign * y6_z2, -sign * x6_z2))
+        q6 = np.arctan2(sign * y6_z2, -sign * x6_z2)
+        wrist_singular = sin_q5 < _WRIST_SINGULAR
+        if wrist_singular.any():
+            q6_singular = self._free_q6(q6_free, x6_u, x6_h, y6_u, y6_h, p5_u, d1 - p5_h)
+            q6 = np.where(wrist_singular, q6_singular, q6)
         s6, c6 = np.sin(q6), np.cos(q6)
 
         # Frame 4: origin p4 = p5 - d5 z5 with z5 = s6 x6 + c6 y6; x axis x4 = c5 (c6 x6 - s6 y6) + s5 z6.
@@ -413,7 +457,8 @@ class ArmKinematics:
 
         # Planar 2-link in frame 2': angles phi1 = q2 - pi/2, phi2 = -q3, phi3 = q4 - pi/2.
         cos_elbow = (x * x + y * y - (a2 * a2 + a3 * a3)) / (2.0 * a2 * a3)
-        phi2 = _BRANCH_ELBOW * np.arccos(np.maximum(np.minimum(cos_elbow, 1.0), -1.0))
+        limit = math.cos(split)
+        phi2 = _BRANCH_ELBOW * np.arccos(np.maximum(np.minimum(cos_elbow, limit), -limit))
         phi1 = np.arctan2(y, x) - np.arctan2(a3 * np.sin(phi2), a2 + a3 * np.cos(phi2))
 
         q = np.empty((len(T), 8, 6))
@@ -423,5 +468,39 @@ class ArmKinematics:
         q[..., 3] = psi - phi1 - phi2 + math.pi / 2
         q[..., 4] = q5
         q[..., 5] = q6
-        valid = (ratio <= 1.0 + _REACH_TOLERANCE)[:, None] & (np.abs(cos_elbow) <= 1.0 + _REACH_TOLERANCE)
+        valid = (ratio <= 1.0 + tolerance)[:, None] & (np.abs(cos_elbow) <= 1.0 + tolerance)
         return _wrap(q), valid
+
+    def _free_q6(
+        self,
+        q6_ref: FloatArray,
+        x6_u: FloatArray,
+        x6_h: FloatArray,
+        y6_u: FloatArray,
+        y6_h: FloatArray,
+        p5_u: FloatArray,
+        p5_y: FloatArray,
+    ) -> FloatArray:
+        """q6 at a wrist singularity: the reachable value nearest `q6_ref` (N,), as (N, 8).
+
+        With z6 parallel to the joint-2-4 axes, x6 and y6 lie in the arm plane and q6 only turns z5 =
+        s6 x6 + c6 y6 in it, moving the wrist origin p4 = p5 - d5 z5 on a circle of radius d5 around p5.
+        The elbow reaches p4 when |a2 - a3| <= |p4| <= a2 + a3, an arc of that circle; the direction of
+        z5 is clamped into it so the rest of the arm can close the pose (planar coordinates of frame 2').
+        """
+        _, _, a2, a3, d5, _ = self._lengths
+        X = (x6_u, -x6_h)  # x6 and y6 in the plane (orthonormal there at the singularity)
+        Y = (y6_u, -y6_h)
+        r5 = np.maximum(np.hypot(p5_u, p5_y), 1e-300)
+        theta5 = np.arctan2(p5_y, p5_u)
+        # |p5 - d5 z5|^2 = r5^2 + d5^2 - 2 d5 r5 cos(gamma - theta5), gamma the direction of z5.
+        far = (r5 * r5 + d5 * d5 - (a2 + a3) ** 2) / (2.0 * d5 * r5)
+        near = (r5 * r5 + d5 * d5 - (a2 - a3) ** 2) / (2.0 * d5 * r5)
+        least = np.arccos(np.clip(near, -1.0, 1.0))
+        most = np.arccos(np.clip(far, -1.0, 1.0))
+        s6, c6 = np.sin(q6_ref)[:, None], np.cos(q6_ref)[:, None]
+        gamma_ref = np.arctan2(s6 * X[1] + c6 * Y[1], s6 * X[0] + c6 * Y[0])
+        offset = _wrap(gamma_ref - theta5)
+        gamma = theta5 + np.where(offset < 0.0, -1.0, 1.0) * np.clip(np.abs(offset), least, np.maximum(least, most))
+        cos_g, sin_g = np.cos(gamma), np.sin(gamma)
+        return np.arctan2(cos_g * X[0] + sin_g * X[1], cos_g * Y[0] + sin_g * Y[1])
