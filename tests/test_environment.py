@@ -1,0 +1,193 @@
+"""Environment model (section 1.1): filters, DBSCAN under eq. 2, the quartic stem fits of eq. 3."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from stem_scenes import CAMERA, sample_cloud, stem
+
+from harvestd.config import Config
+from harvestd.vision.environment import (
+    NOISE,
+    anisotropic_distance,
+    build_environment_model,
+    crop_box,
+    dbscan_anisotropic,
+    fit_stem,
+    radius_outlier_filter,
+    voxel_filter,
+)
+
+CONFIG = Config().environment
+PICK = np.array([0.03, -0.45, 0.5])
+
+
+def brute_force_dbscan(points: np.ndarray, eps: float, min_samples: int, beta: float):
+    """Textbook DBSCAN on the full eq. 2 distance matrix, written from the definition."""
+    d = points[:, None, :] - points[None, :, :]
+    dist = np.linalg.norm(d, axis=-1) + beta * (np.abs(d[..., 0]) + np.abs(d[..., 1]))
+    neighbours = [np.flatnonzero(row <= eps) for row in dist]
+    core = np.array([len(n) >= min_samples for n in neighbours])
+    labels = np.full(len(points), NOISE)
+    cluster = 0
+    for seed in np.flatnonzero(core):
+        if labels[seed] != NOISE:
+            continue
+        labels[seed] = cluster
+        frontier = [seed]
+        while frontier:
+            p = frontier.pop()
+            for q in neighbours[p]:
+                if labels[q] == NOISE:
+                    labels[q] = cluster
+                    if core[q]:
+                        frontier.append(q)
+        cluster += 1
+    return labels, core, dist
+
+
+def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    pairs = set(zip(a.tolist(), b.tolist(), strict=True))
+    return len(pairs) == len({x for x, _ in pairs}) == len({y for _, y in pairs})
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dbscan_equals_brute_force_eq2(seed):
+    rng = np.random.default_rng(seed)
+    stems = [stem(x, -0.45 + 0.03 * rng.standard_normal(), lean=tuple(rng.normal(0, 0.1, 2))) for x in (-0.1, 0, 0.04)]
+    points = sample_cloud(stems, (0.4, 0.6), per_metre=1200, noise=0.002, outliers=30, seed=seed)
+    eps, min_samples, beta = 0.02, 5, 2.0
+    labels = dbscan_anisotropic(points, eps, min_samples, beta)
+    expected, core, dist = brute_force_dbscan(points, eps, min_samples, beta)
+    assert np.array_equal(labels == NOISE, expected == NOISE)
+    assert same_partition(labels[core], expected[core])
+    for i in np.flatnonzero(~core & (labels != NOISE)):  # a border point joins its nearest core's cluster
+        cores = np.flatnonzero(core & (dist[i] <= eps))
+        assert labels[i] == labels[cores[np.argmin(dist[i, cores])]]
+    assert len(set(labels.tolist()) - {NOISE}) >= 2
+
+
+def test_anisotropic_distance_amplifies_horizontal_separation():
+    p = np.array([0.0, 0.0, 0.0])
+    assert anisotropic_distance(p, [0.0, 0.0, 0.01], 2.0) == pytest.approx(0.01)
+    assert anisotropic_distance(p, [0.01, 0.0, 0.0], 2.0) == pytest.approx(0.03)
+    assert anisotropic_distance(p, [0.003, 0.004, 0.0], 2.0) == pytest.approx(0.005 + 2.0 * 0.007)
+
+
+def test_two_stems_closer_horizontally_than_eps_stay_apart():
+    # 16 mm between the surfaces: Euclidean DBSCAN with eps 30 mm merges them, eq. 2 does not.
+    stems = [stem(0.0, -0.45), stem(0.032, -0.45)]
+    points = sample_cloud(stems, (0.3, 0.7), per_metre=4000, noise=0.001, outliers=0)
+    voxels = voxel_filter(points, CONFIG.voxel_size).centroids
+    labels = dbscan_anisotropic(voxels, CONFIG.dbscan_eps, CONFIG.dbscan_min_samples, CONFIG.beta)
+    assert len(set(labels.tolist()) - {NOISE}) == 2
+    euclidean = dbscan_anisotropic(voxels, CONFIG.dbscan_eps, CONFIG.dbscan_min_samples, 0.0)
+    assert len(set(euclidean.tolist()) - {NOISE}) == 1
+
+
+def test_stems_too_close_to_split_become_one_tube_holding_both():
+    stems = [stem(0.0, -0.45), stem(0.019, -0.45)]  # 3 mm between the surfaces
+    cloud = sample_cloud(stems, (0.25, 0.75), per_metre=5000, noise=0.001, outliers=0)
+    model = build_environment_model(cloud, PICK, CONFIG, CAMERA)
+    assert len(model.stems) == 1
+    tube = model.stems[0]
+    assert tube.radius > CONFIG.stem_radius
+    for truth in stems:  # each true stem lies inside the modelled tube
+        assert np.linalg.norm(tube.centre(0.5)[:2] - truth.centre(0.5)[:2]) + truth.radius <= tube.radius + 0.002
+
+
+def test_crop_voxel_and_radius_filters():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-1, 1, (5000, 3))
+    cropped = crop_box(points, np.zeros(3), (0.5, 0.2, 0.1))
+    assert np.all(np.abs(cropped) <= [0.5, 0.2, 0.1]) and len(cropped) > 0
+    assert len(cropped) == np.count_nonzero(np.all(np.abs(points) <= [0.5, 0.2, 0.1], axis=1))
+
+    grid = voxel_filter(points, 0.25)
+    assert grid.counts.sum() == len(points)
+    for v in range(0, len(grid.centroids), 17):
+        assert np.allclose(grid.centroids[v], points[grid.voxel_of_point == v].mean(axis=0))
+
+    dense = rng.normal(0.0, 0.005, (200, 3))
+    lonely = np.array([[0.5, 0.5, 0.5], [0.53, 0.5, 0.5]])
+    keep = radius_outlier_filter(np.concatenate((dense, lonely)), 0.02, 3)
+    assert keep[:200].mean() > 0.95 and not keep[200:].any()
+    # Weighted: a centroid standing for five raw points has four neighbours by itself.
+    assert radius_outlier_filter(lonely, 0.01, 4, weights=np.array([5, 1])).tolist() == [True, False]
+
+
+def _errors_at(model_stems, true_stems, z):
+    errors = []
+    for truth in true_stems:
+        errors.append(min(np.linalg.norm(s.centre(z)[:2] - truth.centre(z)[:2]) for s in model_stems))
+    return np.array(errors)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fitted_stem_centres_at_the_pick_height_within_5_mm(seed):
+    rng = np.random.default_rng(10 + seed)
+    xs = [float(rng.uniform(-0.2, 0.25)), -0.15, 0.0, 0.12]
+    truths = [
+        stem(x, -0.45 + rng.uniform(-0.04, 0.04), lean=tuple(rng.normal(0, 0.12, 2)), bend=tuple(rng.normal(0, 0.1, 2)))
+        for x in sorted(xs)
+    ]
+    truths = [t for i, t in enumerate(truths) if all(abs(t.coef_x[0] - u.coef_x[0]) > 0.05 for u in truths[:i])]
+    cloud = sample_cloud(truths, (0.15, 0.85), per_metre=6000, noise=0.0015, outliers=60, seed=seed)
+    model = build_environment_model(cloud, PICK, CONFIG, CAMERA)
+    assert len(model.stems) == len(truths), model.diagnostics
+    errors = _errors_at(model.stems, truths, PICK[2])
+    assert np.median(errors) < 0.005
+    assert errors.max() < 0.005
+    for s in model.stems:  # coefficients in absolute z, valid over the fitted range
+        assert s.z_range[0] >= PICK[2] - 0.3 - 1e-9 and s.z_range[1] <= PICK[2] + 0.3 + 1e-9
+        assert s.radius == CONFIG.stem_radius
+
+
+def test_fit_corrects_for_the_visible_half_surface():
+    truth = stem(0.05, -0.5)
+    cloud = sample_cloud([truth], (0.3, 0.7), per_metre=5000, noise=0.0005, outliers=0)
+    fit = fit_stem(
+        cloud, 0.008, CAMERA, min_points=25, min_length=0.06, max_tilt_deg=45, max_residual=0.004, max_radius=0.03
+    ).stem
+    assert fit is not None
+    naive = np.polynomial.polynomial.polyfit(cloud[:, 2], cloud[:, :2], 4)
+    naive_centre = np.polynomial.polynomial.polyval(0.5, naive)
+    assert np.linalg.norm(naive_centre - truth.centre(0.5)[:2]) > 0.004  # the surface is ~5 mm in front of the axis
+    assert np.linalg.norm(fit.centre(0.5)[:2] - truth.centre(0.5)[:2]) < 0.001
+
+
+def test_degenerate_inputs_give_zero_stems_with_a_reason():
+    empty = build_environment_model(np.empty((0, 3)), PICK, CONFIG, CAMERA)
+    assert empty.stems == () and empty.reason == "the cloud has no points"
+    far = build_environment_model(np.full((100, 3), 5.0), PICK, CONFIG, CAMERA)
+    assert far.stems == () and "crop box" in far.reason
+    sparse = build_environment_model(PICK + np.random.default_rng(0).uniform(-0.2, 0.2, (30, 3)), PICK, CONFIG, CAMERA)
+    assert sparse.stems == () and sparse.reason
+    with_nan = np.array([[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0]])
+    assert build_environment_model(with_nan, PICK, CONFIG, CAMERA).stems == ()
+
+
+def test_small_cluster_and_non_stem_clusters_are_rejected():
+    truth = stem(0.0, -0.45)
+    cloud = [sample_cloud([truth], (0.25, 0.75), per_metre=5000, outliers=0)]
+    rng = np.random.default_rng(3)
+    cloud.append(np.array([0.15, -0.42, 0.55]) + rng.normal(0, 0.002, (12, 3)))  # a few points: too small
+    leaf = np.stack((rng.uniform(-0.2, -0.08, 800), rng.uniform(-0.5, -0.4, 800), 0.45 + rng.normal(0, 0.001, 800)), 1)
+    cloud.append(leaf)  # flat and horizontal: a leaf
+    model = build_environment_model(np.concatenate(cloud), PICK, CONFIG, CAMERA)
+    assert len(model.stems) == 1
+    assert np.linalg.norm(model.stems[0].centre(0.5)[:2] - truth.centre(0.5)[:2]) < 0.002
+    rejected = [c for c in model.diagnostics.clusters if not c.accepted]
+    assert rejected and all(c.reason for c in rejected)
+    assert any("tilted" in c.reason or "thick" in c.reason or "tall" in c.reason for c in rejected)
+
+
+def test_one_stem_and_a_cluster_too_small_to_fit():
+    config = dataclasses.replace(CONFIG, min_stem_points=10000)
+    cloud = sample_cloud([stem(0.0, -0.45)], (0.3, 0.7), per_metre=5000, outliers=0)
+    model = build_environment_model(cloud, PICK, config, CAMERA)
+    assert model.stems == ()
+    assert "fewer than 10000" in model.reason
+    assert len(build_environment_model(cloud, PICK, CONFIG, CAMERA).stems) == 1
