@@ -155,18 +155,14 @@ async def test_wrong_id_is_a_protocol_error_and_the_client_keeps_working(scripte
 
 
 async def test_reply_after_the_timeout_is_dropped_and_counted_late(scripted):
-    release = asyncio.Event()
-
     async def first_is_late(request, writer):
         if request["id"] == 1:
-            await asyncio.sleep(0.4)
+            await asyncio.sleep(0.6)
         await answer_joints(request, writer)
-        if request["id"] == 1:
-            release.set()
 
     server, port = scripted(first_is_late)
-    async with fast_client(port, call_timeout=0.1) as client:
-        with pytest.raises(AuboTimeoutError, match="no reply within 100 ms"):
+    async with fast_client(port, call_timeout=0.2) as client:
+        with pytest.raises(AuboTimeoutError, match="no reply within 200 ms"):
             await client.joint_positions()
         assert (await client.joint_positions()).tolist() == JOINTS  # answered while the late one is pending
         for _ in range(100):

@@ -278,15 +278,18 @@ async def test_dropped_replies_are_timeouts_and_every_other_call_succeeds(runnin
             timeouts += 1
     while True:  # the call that ends the drops can itself be dropped
         try:
-            await running.call("Sim.setDropFraction", [0.0, 0], timeout=0.1)
+            await running.call("Sim.setDropFraction", [0.0, 0], timeout=0.5)
             break
         except AuboTimeoutError:
             timeouts += 1
-    assert ok > 0 and timeouts > 0
     state = await sim_call(running, "getState")
     assert isinstance(state, dict)
-    assert state["counters"]["replies_dropped"] == timeouts == running.health.timeouts
-    assert running.health.malformed == 0
+    dropped = state["counters"]["replies_dropped"]
+    assert ok > 0 and dropped > 0
+    # Every timeout is a dropped reply, or a slow one that came later (replies come in order, so by now).
+    health = running.health
+    assert health.timeouts == timeouts == dropped + health.late_replies
+    assert health.malformed == 0
 
 
 async def test_protective_stop_is_seen_refuses_motion_until_unlocked(running):

@@ -32,7 +32,6 @@ from harvestd.drivers.aubo_types import (
     RecentIds,
     Reply,
     RobotMode,
-    RpcError,
     SafetyMode,
     ServoMode,
     as_bool,
@@ -45,11 +44,11 @@ from harvestd.drivers.aubo_types import (
     as_vector,
     encode_request,
     finite_argument,
+    for_call,
     joint_argument,
     os_error_text,
     parse_reply,
     result_of,
-    rpc_error,
     unmatched_reply_error,
 )
 from harvestd.drivers.json_stream import JsonStreamDecoder, JsonStreamOverflow
@@ -62,8 +61,7 @@ QUEUE_FULL_RETRY_DELAY_S = 0.05
 STATE_POLL_S = 0.05
 MOTION_POLL_S = 0.02
 
-# Power-up: what to send in each mode on the way to Running, and which modes just need waiting out.
-_POWER_UP_ACTIONS = {RobotMode.POWER_OFF: "poweron", RobotMode.IDLE: "startup"}
+# Power-up: modes that only need waiting out on the way to Running.
 _POWER_UP_TRANSIENT = {RobotMode.BOOTING, RobotMode.POWER_ON, RobotMode.BRAKE_RELEASING, RobotMode.POWER_OFFING}
 
 
@@ -129,7 +127,10 @@ class AuboRpcClient:
     # --- lifecycle ----------------------------------------------------------------------------------------------
 
     async def connect(self) -> None:
-        """One connection attempt; from then on the client keeps reconnecting until `close()`."""
+        """One connection attempt; from then on the client keeps reconnecting until `close()`.
+
+        A no-op while the client is already connected or reconnecting.
+        """
         if self._link_task is not None:
             return
         reader = await self._open()
@@ -264,7 +265,7 @@ class AuboRpcClient:
         for request_id, (future, method) in pending.items():
             self._abandoned.add(request_id)
             if not future.done():
-                future.set_exception(_for_call(cause, method))
+                future.set_exception(for_call(cause, method))
 
     def _drop(self, reason: str) -> None:
         self._connected.clear()
@@ -452,6 +453,7 @@ class AuboRpcClient:
             raise AuboStateError(f"cannot power up: safety mode is {safety}")
         deadline = time.monotonic() + timeout
         seen: list[RobotMode] = []
+        actions = {RobotMode.POWER_OFF: self.power_on, RobotMode.IDLE: self.startup}
         acted: set[RobotMode] = set()
         while True:
             mode = await self.robot_mode()
@@ -459,10 +461,10 @@ class AuboRpcClient:
                 seen.append(mode)
             if mode is RobotMode.RUNNING:
                 return tuple(seen)
-            if mode in _POWER_UP_ACTIONS:
-                if mode not in acted:
+            if mode in actions:
+                if mode not in acted:  # sent once: the mode may lag the command by a poll or two
                     acted.add(mode)
-                    await self._command(self._method("RobotManage", _POWER_UP_ACTIONS[mode]))
+                    await actions[mode]()
             elif mode not in _POWER_UP_TRANSIENT:
                 raise AuboStateError(f"cannot power up from mode {mode}")
             if time.monotonic() > deadline:
@@ -505,10 +507,3 @@ class AuboRpcClient:
         mode, safety = await self.robot_mode(), await self.safety_mode()
         if mode is not RobotMode.RUNNING or not safety.allows_motion:
             raise AuboStateError(f"{what}: robot mode {mode}, safety mode {safety}")
-
-
-def _for_call(cause: AuboError, method: str) -> AuboError:
-    """A fresh exception per failed call, named after it (one instance must not be raised in many tasks)."""
-    if isinstance(cause, RpcError):
-        return rpc_error(cause.code, cause.message, method)
-    return type(cause)(f"{method}: {cause}")

@@ -35,6 +35,7 @@ from harvestd.drivers.aubo_types import (
     as_vector,
     encode_request,
     finite_argument,
+    for_call,
     joint_argument,
     os_error_text,
     parse_reply,
@@ -180,10 +181,7 @@ class AuboSyncClient:
             return None
         self._malformed += 1
         self._abandoned.add(request_id)
-        error = unmatched_reply_error(reply)
-        if isinstance(error, AuboProtocolError):
-            raise AuboProtocolError(f"{method}: {error}")
-        raise error
+        raise for_call(unmatched_reply_error(reply), method)
 
     def _receive(self, sock: socket.socket, wait: float, request_id: int, method: str) -> None:
         try:

@@ -270,6 +270,13 @@ class RecentIds:
         return self._ids.pop(request_id, False) is None
 
 
+def for_call(cause: AuboError, method: str) -> AuboError:
+    """A fresh exception naming the call it fails (one instance must not be raised in many tasks)."""
+    if isinstance(cause, RpcError):
+        return rpc_error(cause.code, cause.message, method)
+    return type(cause)(f"{method}: {cause}")
+
+
 def unmatched_reply_error(reply: Reply) -> AuboError:
     """What the waiting calls learn when a reply answers none of them (an id never sent, or a null id)."""
     if reply.id is None and reply.error is not None:
