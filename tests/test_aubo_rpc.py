@@ -148,6 +148,18 @@ async def test_kinematics_param_nominal_is_the_dh_table_and_real_is_close_to_it(
     np.testing.assert_allclose(calibrated.d, nominal.d, atol=2e-3)
 
 
+async def test_a_move_that_does_not_arrive_in_time_is_stopped(running):
+    far = HOME + np.array([1.5, 0, 0, 0, 0, 0])
+    with pytest.raises(AuboStateError, match=r"within 0\.2 s"):
+        await running.move_joint_and_wait(far, 2.0, 0.5, timeout=0.2)
+    for _ in range(50):  # braking takes a few cycles; the 3 s move itself would still be under way
+        if await running.is_steady():
+            break
+        await asyncio.sleep(0.01)
+    assert await running.is_steady()
+    assert 0.0 < (await running.joint_positions())[0] - HOME[0] < 0.3
+
+
 async def test_tool_outputs_switch(running):
     assert await running.set_tool_digital_output(1, True) == 0
     assert await running.tool_digital_output(1) is True

@@ -10,6 +10,7 @@ re-sent: a motion command must not run twice) and the reader reconnects with bou
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import logging
 import time
@@ -478,19 +479,25 @@ class AuboRpcClient:
         """moveJoint, then poll until the arm is steady at `q` (within `tolerance` rad); returns seconds taken.
 
         A stop on the way (safety stop, mode change) is an AuboStateError at once, not a wait until timeout.
+        If the wait fails or is cancelled, the arm is told to stop (best effort) before the error goes on.
         """
         target = np.asarray(joint_argument(q))
         start = time.monotonic()
         await self.move_joint(target, a, v)
-        while True:
-            if await self.is_steady():
-                error = float(np.max(np.abs(await self.joint_positions() - target)))
-                if error <= tolerance:
-                    return time.monotonic() - start
-                await self._require_motion_allowed("moveJoint stopped")
-            if time.monotonic() - start > timeout:
-                raise AuboStateError(f"moveJoint did not reach its target within {timeout} s")
-            await asyncio.sleep(MOTION_POLL_S)
+        try:
+            while True:
+                if await self.is_steady():
+                    error = float(np.max(np.abs(await self.joint_positions() - target)))
+                    if error <= tolerance:
+                        return time.monotonic() - start
+                    await self._require_motion_allowed("moveJoint stopped")
+                if time.monotonic() - start > timeout:
+                    raise AuboStateError(f"moveJoint did not reach its target within {timeout} s")
+                await asyncio.sleep(MOTION_POLL_S)
+        except (AuboError, asyncio.CancelledError):
+            with contextlib.suppress(AuboError):
+                await self.stop_move(quick=True, all_tasks=True)
+            raise
 
     async def home(self, q_home: Any, *, speed: float, acceleration: float, timeout: float | None = None) -> float:
         """Leave servo mode and moveJoint to `q_home`; returns seconds taken (AuboStateError if it cannot)."""
