@@ -141,15 +141,14 @@ class AuboSyncClient:
         request_id = self._next_id
         self._next_id += 1
         data = encode_request(request_id, method, params)
+        limit = self.timeout if timeout is None else timeout
         try:
-            sock.settimeout(self.timeout if timeout is None else timeout)
+            sock.settimeout(limit)
             sock.sendall(data)
         except OSError as exc:
             self.close()
             raise AuboConnectionError(f"{method}: {self.address}: {os_error_text(exc)}") from None
-        return result_of(
-            method, self._await_reply(sock, request_id, method, self.timeout if timeout is None else timeout)
-        )
+        return result_of(method, self._await_reply(sock, request_id, method, limit))
 
     def _await_reply(self, sock: socket.socket, request_id: int, method: str, timeout: float) -> Reply:
         deadline = time.monotonic() + timeout
@@ -163,7 +162,7 @@ class AuboSyncClient:
                 self._timeouts += 1
                 self._abandoned.add(request_id)
                 raise AuboTimeoutError(method, timeout)
-            self._receive(sock, remaining, request_id, method)
+            self._receive(sock, remaining, method)
 
     def _take_reply(self, request_id: int, method: str) -> Reply | None:
         """The next inbox item if it answers `request_id`; None for a late reply to an earlier call."""
@@ -183,7 +182,7 @@ class AuboSyncClient:
         self._abandoned.add(request_id)
         raise for_call(unmatched_reply_error(reply), method)
 
-    def _receive(self, sock: socket.socket, wait: float, request_id: int, method: str) -> None:
+    def _receive(self, sock: socket.socket, wait: float, method: str) -> None:
         try:
             sock.settimeout(wait)
             count = sock.recv_into(self._buffer)
