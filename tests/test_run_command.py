@@ -38,3 +38,16 @@ def test_a_robot_name_the_controller_does_not_have_is_one_line_and_exit_2(tmp_pa
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1
     assert "no robot 'rob2' (arm.robot_name); the controller has ['rob1']" in err[0]
+
+
+def test_a_simulator_port_in_use_is_one_line_and_exit_2(tmp_path, capsys):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        config = tmp_path / "config.toml"
+        config.write_text(f"[sim]\nport = {port}\n")
+        assert main(["run", "--sim", "--config", str(config)]) == 2
+    assert (
+        capsys.readouterr().err == f"simulated controller: cannot listen on 127.0.0.1:{port}: Address already in use\n"
+    )

@@ -18,7 +18,7 @@ from collections.abc import Iterator
 
 from harvestd.config import ArmConfig, Config
 from harvestd.drivers.aubo_rpc import AuboRpcClient
-from harvestd.drivers.aubo_types import AuboConnectionError, AuboError
+from harvestd.drivers.aubo_types import AuboConnectionError, AuboError, os_error_text
 from harvestd.errors import ControllerError
 
 POWER_UP_TIMEOUT_S = 30.0
@@ -42,7 +42,11 @@ def _controller(config: Config) -> Iterator[tuple[ArmConfig, str]]:
     from sim_drivers.arcs import SimArcsThread
 
     sim = SimArcsThread(port=config.sim.port, model=config.arm.model, cycle_s=config.sim.cycle_s)
-    host, port = sim.start()
+    try:
+        host, port = sim.start()
+    except OSError as exc:
+        reason = os_error_text(exc)
+        raise ControllerError(f"simulated controller: cannot listen on 127.0.0.1:{config.sim.port}: {reason}") from None
     try:
         yield dataclasses.replace(config.arm, host=host, port=port), "simulated"
     finally:
