@@ -68,7 +68,10 @@ class RawClient:
     async def closed_by_server(self, timeout: float = WAIT_S) -> bool:
         """True once the server has closed this connection (after any replies still in flight)."""
         while True:
-            data = await asyncio.wait_for(self.reader.read(1 << 20), timeout)
+            try:
+                data = await asyncio.wait_for(self.reader.read(1 << 20), timeout)
+            except ConnectionResetError:
+                return True
             if not data:
                 return True
             self.pending += self.decoder.feed(data)

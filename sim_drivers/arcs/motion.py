@@ -88,7 +88,10 @@ def track_step(
     """One cycle of planned-servo tracking toward `target`, sent every `period` seconds."""
     error = target - q
     gap = np.abs(error)
-    correction = np.minimum(gap / max(period, dt), np.sqrt(2.0 * max_acceleration * gap))
+    # The fastest speed from which whole cycles of full deceleration still stop within the gap:
+    # v^2 / 2a + v dt / 2 = gap.
+    braking = max_acceleration * (np.sqrt(0.25 * dt * dt + 2.0 * gap / max_acceleration) - 0.5 * dt)
+    correction = np.minimum(gap / max(period, dt), braking)
     wish = np.clip(target_velocity + np.sign(error) * correction, -max_speed, max_speed)
     step = max_acceleration * dt
     qd_next = qd + np.clip(wish - qd, -step, step)

@@ -41,6 +41,9 @@ FloatArray = NDArray[np.float64]
 ToolOutputCallback = Callable[[int, bool, FloatArray], None]
 
 OK, QUEUE_FULL, NOT_OPERABLE, INVALID_ARGUMENT, NOT_SERVO_MODE = 0, 2, -1, -5, -13
+# A servo target's velocity (from the previous target) feeds forward this many send periods after it
+# arrives, so arrival jitter does not make the arm brake between targets; then the arm settles on it.
+SERVO_FEED_FORWARD_PERIODS = 1.5
 _STEADY_SPEED = 1e-4  # rad/s
 _STEADY_ERROR = 1e-5  # rad
 
@@ -315,11 +318,13 @@ class SimRobot:
         if code != OK:
             self.counters["servo_refused"] += 1
             return code
-        fresh = self._servo_target is not None and self._time <= self._servo_stale_at + period
+        fresh = (
+            self._servo_target is not None and self._time <= self._servo_stale_at + period
+        )  # a stream, not a restart
         self._servo_velocity = (q - self._servo_target) / period if fresh else np.zeros(6)
         self._servo_target = q.copy()
         self._servo_period = period
-        self._servo_stale_at = self._time + period
+        self._servo_stale_at = self._time + SERVO_FEED_FORWARD_PERIODS * period
         self.servo_log.append(self._clock(), q)
         self.counters["servo_accepted"] += 1
         return OK

@@ -4,8 +4,8 @@ Each client has its own connection and stream decoder; all share one `SimRobot`.
 effect in arrival order as they are decoded; each connection's replies leave through its own queue
 in request order (after the injected reply delay, if any). A message over the size bound closes
 its connection (the stream cannot be resynchronised); unparseable messages are answered with
--32700 and the connection goes on. A client that stops reading its replies is disconnected once
-`max_pending_replies` pile up. The motion cycle is a separate task on fixed deadlines that catches
+-32700 and the connection goes on. A client that stops reading its replies is dropped once
+`max_pending_replies` wait for the socket. The motion cycle is a separate task on fixed deadlines that catches
 up after a late wake-up, so simulated time keeps pace with the wall clock whatever clients do;
 `Sim.stall` freezes reading and answering but not the cycle.
 """
@@ -48,7 +48,7 @@ class _Connection:
         self.peer = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
 
     def send(self, data: bytes, not_before: float) -> bool:
-        """Queue a reply; False when the client has stopped reading (too many replies waiting)."""
+        """Queue a reply; False when too many replies wait for the socket (the client stopped reading)."""
         if self._queue.qsize() >= self._max_pending:
             return False
         self._queue.put_nowait((not_before, data))
@@ -208,8 +208,9 @@ class SimArcsServer:
             elif connection.send(self.faults.encode(reply), time.monotonic() + self.faults.delay_s):
                 self._counters["replies"] += 1
             else:
-                log.warning("sim ARCS: closing %s: it does not read its replies", connection.peer)
-                connection.close_after_replies()
+                log.warning("sim ARCS: dropping %s: it does not read its replies", connection.peer)
+                self._counters["clients_not_reading"] += 1
+                connection.abort()
         actions, self._after_reply = self._after_reply, []
         for action in actions:
             action()
