@@ -67,3 +67,9 @@ def test_an_endless_message_overflows_instead_of_buffering_forever():
     with pytest.raises(JsonStreamOverflow):
         for _ in range(100):
             decoder.feed(b"a" * 100)
+
+
+def test_a_message_completing_in_one_read_is_still_bounded():
+    decoder = JsonStreamDecoder(max_message_bytes=1000)
+    with pytest.raises(JsonStreamOverflow):
+        decoder.feed(b'{"x": "' + b"a" * 5000 + b'"}')

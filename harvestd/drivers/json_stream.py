@@ -65,9 +65,9 @@ class JsonStreamDecoder:
             if self._depth == 0 and not self._in_string and not self._skip_to_message(out):
                 break
             end = self._find_end()
+            if (end is None and len(self._buffer) > self._max) or (end is not None and end > self._max):
+                raise JsonStreamOverflow(f"a message exceeds {self._max} bytes")
             if end is None:
-                if len(self._buffer) > self._max:
-                    raise JsonStreamOverflow(f"a message exceeds {self._max} bytes")
                 break
             raw = bytes(self._buffer[:end])
             del self._buffer[:end]
