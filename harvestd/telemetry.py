@@ -24,13 +24,15 @@ import threading
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from harvestd.config import Config, ZenohConfig
 from harvestd.errors import HarvestdError
-from harvestd.servo_loop import LoopStats, SampleRing, ServoSample
+
+if TYPE_CHECKING:  # the servo loop brings numpy, scipy and ruckig, which `harvestd monitor` does not need
+    from harvestd.servo_loop import LoopStats, SampleRing, ServoSample
 
 log = logging.getLogger(__name__)
 

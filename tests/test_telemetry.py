@@ -7,17 +7,17 @@ a second session in this process (or the monitor in a subprocess) connecting to 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import logging
-import os
 import queue
 import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -320,23 +320,38 @@ def test_harvestd_monitor_prints_state_loop_and_picks(endpoint, tmp_path: Path):
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
+        printed: queue.SimpleQueue[str] = queue.SimpleQueue()
+        reader = threading.Thread(target=lambda: [printed.put(line) for line in monitor.stdout], daemon=True)
+        reader.start()
+        lines: list[str] = []
+
+        def publish_until(done: Callable[[], bool], publish: Callable[[int], None]) -> None:
+            for i in range(int(WAIT_S / 0.05)):
+                if done():
+                    return
+                publish(i)
+                with contextlib.suppress(queue.Empty):
+                    lines.append(printed.get(timeout=0.05))
+            raise AssertionError(f"the monitor printed {lines}")
+
         try:
-            assert monitor.stdout is not None
-            assert monitor.stdout.readline().startswith(f"watching harvestd/{ROBOT} via {endpoint}")
-            deadline = time.monotonic() + WAIT_S
-            i = 0
-            while monitor.poll() is None and time.monotonic() < deadline:
-                i += 1
-                telemetry.publish_state(DaemonState("harvesting", phase=f"step-{i}"))
-                telemetry.publish_pick(PickReport(False, None, 0.31, "no feasible sub-space"))
-                time.sleep(0.1)
-            out, err = monitor.communicate(timeout=WAIT_S)
+            publish_until(
+                lambda: any(" pick " in line for line in lines),
+                lambda i: telemetry.publish_pick(PickReport(False, None, 0.31, "no feasible sub-space")),
+            )
+            publish_until(
+                lambda: monitor.poll() is not None,
+                lambda i: telemetry.publish_state(DaemonState("harvesting", phase=f"step-{i}")),
+            )
+            reader.join(WAIT_S)
+            _, err = monitor.communicate(timeout=WAIT_S)
         finally:
             monitor.kill()
+    while not printed.empty():
+        lines.append(printed.get())
     assert monitor.returncode == 0, err
-    lines = out.splitlines()
+    assert lines[0].startswith(f"watching harvestd/{ROBOT} via {endpoint}")
     states = [line for line in lines if " state " in line]
     assert len(states) == 3
     assert any("mode=harvesting phase=step-" in line and "fault=-" in line for line in states)
