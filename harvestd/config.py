@@ -198,6 +198,7 @@ class ZenohConfig:
 class RecordConfig:
     path: str = ""
     chunk_size: int = _opt(262144, 1024, 1 << 30)
+    max_chunk_age_s: float = _opt(2.0, 0.05, 3600.0)
     image_every: int = _opt(1, 1, 10000)
 
 
