@@ -2,7 +2,9 @@
 
 `rob1.*` are the controller methods of SPEC section 2. `Sim.*` are the simulator's own fault
 injection and inspection calls; their effects on replies and connections start after their own
-reply has been queued (so `Sim.setReplyCorruption` never corrupts its own answer).
+reply has been queued (so `Sim.setReplyCorruption` never corrupts its own answer, `Sim.stall` answers
+at once and then freezes, `Sim.closeConnections` answers and then closes). Their own reply still
+passes through the faults already in force.
 """
 
 from __future__ import annotations

@@ -19,7 +19,13 @@ Motion (see `motion.py`): `move_joint` queues a synchronized trapezoidal move (b
 modelled; queued moves run one after another). Servo mode 1 is planned servo: each `servo_joint`
 replaces the target, which the joints track within their speed and acceleration limits. Servo mode
 and planned moves exclude each other (-1). A joint jump over `servo_max_jump_deg` from the last
-accepted target (from the current position for the first target) is refused with -5.
+accepted target (from the current position for the first target) is refused with -5. There is no
+servo watchdog (SPEC): when a stream stops, the arm settles on its last target within its
+acceleration limit (a stream that ends at speed overshoots by about v^2 / 2a). `stop_joint(acc)`
+brakes every joint at `acc` and drops queued moves; `stop_move(quick, all_tasks)` brakes at the
+hard-stop rate (quick) or the acceleration limit, and keeps queued moves unless `all_tasks`.
+`steady` (isSteady): no move active or queued, not braking, joints at rest on the servo target.
+Tool outputs need a powered arm (-1 otherwise).
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ from sim_drivers.arcs.motion import TrapezoidMove, brake_step, track_step
 from sim_drivers.arcs.servo_log import ServoLog
 
 FloatArray = NDArray[np.float64]
+# Called on every accepted setToolDigitalOutput with (index, value, q): the simulated greenhouse decides from
+# the arm's position whether a cut really happened.
 ToolOutputCallback = Callable[[int, bool, FloatArray], None]
 
 OK, QUEUE_FULL, NOT_OPERABLE, INVALID_ARGUMENT, NOT_SERVO_MODE = 0, 2, -1, -5, -13

@@ -23,7 +23,11 @@ START_TIMEOUT_S = 10.0
 
 
 class SimArcsThread:
-    """`SimArcsServer(*args, **kwargs)` running in a daemon thread; `start()` returns `(host, port)`."""
+    """`SimArcsServer(*args, **kwargs)` running in a daemon thread; `start()` returns `(host, port)`.
+
+    `on_tool_output` is called in the simulator's thread; `state()` and `servo_log()` read the model on
+    that thread's loop, so they are safe to call from any other.
+    """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         self._server = SimArcsServer(*args, **kwargs)
