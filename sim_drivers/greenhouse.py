@@ -65,6 +65,7 @@ RIPENESS_RIPE = 0.7  # trusses at or above this are ripe (harvest targets)
 _Z_REF = 0.25  # the stems' reference height, in the pick band
 _ROW_X = (-1.1, 1.1)
 _TRUSS_ATTEMPTS = 40
+_MAX_LEAN = 0.45  # dx/dz: no stem leans more than ~24 degrees
 _CANDIDATES = 512  # candidate pick points drawn at once per truss
 _NEAR_STEM_ODDS = (0.25, 0.35, 0.25, 0.15)  # target count of stems within NEAR_STEM: 1, 2, 3, 4
 _SCENE_ATTEMPTS = 50
@@ -328,6 +329,7 @@ def _stems(rng: np.random.Generator) -> tuple[tuple[StemCurve, ...], float, floa
             lean = leans[k - 2] + (rng.uniform(0.15, 0.40), rng.normal(0.0, 0.03))
         else:
             lean = np.array([row_lean + rng.normal(0.0, 0.05), rng.normal(0.0, 0.03)])
+        lean[0] = np.clip(lean[0], -_MAX_LEAN, _MAX_LEAN)
         leans.append(lean)
         y0 = row_y + (stagger if k % 2 else -stagger) + rng.uniform(-0.025, 0.025)
         x = x0 + lean[0] * s + rng.normal(0.0, 0.04) * bow_shape

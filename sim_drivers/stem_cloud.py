@@ -61,12 +61,16 @@ def sample_stem_cloud(
     noisy = surface + (range_noise * ranges**2 * rng.standard_normal(len(surface)))[:, None] * rays
     noisy += rng.normal(0.0, LATERAL_NOISE, noisy.shape)
 
-    flying_count = min(int(flying_fraction * len(noisy)), int(np.count_nonzero(edge > 0.9)))
-    silhouette = rng.choice(np.flatnonzero(edge > 0.9), flying_count, replace=False) if flying_count else []
+    inside = np.all((noisy >= lo) & (noisy <= hi), axis=1)
+    noisy, edge, rays = noisy[inside], edge[inside], rays[inside]
+
+    silhouette = np.flatnonzero(edge > 0.9)
+    flying_count = min(int(flying_fraction * len(noisy)), len(silhouette))
+    silhouette = rng.choice(silhouette, flying_count, replace=False)
     flying = noisy[silhouette] + rng.uniform(0.01, 0.4, (flying_count, 1)) * rays[silhouette]
+    flying = flying[np.all((flying >= lo) & (flying <= hi), axis=1)]
     outliers = rng.uniform(lo, hi, (int(outlier_fraction * len(noisy)), 3))
     cloud = np.concatenate((noisy, flying, outliers))
-    cloud = cloud[np.all((cloud >= lo) & (cloud <= hi), axis=1)]
     return cloud[rng.permutation(len(cloud))]
 
 
