@@ -292,8 +292,9 @@ class ArmKinematics:
             return np.zeros((3, 6))
         pin.computeJointJacobians(self.model, self._data, _joints(q))
         J = pin.getJointJacobian(self.model, self._data, int(frame), pin.LOCAL_WORLD_ALIGNED)
-        r = self._data.oMi[int(frame)].rotation @ r_local
-        return J[:3] + np.cross(J[3:].T, r).T  # v_point = v_origin + omega x r
+        rx, ry, rz = self._data.oMi[int(frame)].rotation @ r_local
+        skew = np.array([[0.0, -rz, ry], [rz, 0.0, -rx], [-ry, rx, 0.0]])
+        return J[:3] - skew @ J[3:]  # v_point = v_origin + omega x r = J_v qd - [r]x J_w qd
 
     def manipulability(self, q: ArrayLike) -> float:
         """sqrt(det(J J^T)) of the TCP Jacobian (eq. 5); for the square 6x6 Jacobian that is |det J|."""
