@@ -50,7 +50,7 @@ class ArmConfig:
     joint_max_jerk: tuple[float, ...] = _opt((80.0,) * 6, POSITIVE, 10000.0, length=6)
     joint_lower_limit_deg: tuple[float, ...] = _opt((-175.0,) * 6, -360.0, 360.0, length=6)
     joint_upper_limit_deg: tuple[float, ...] = _opt((175.0,) * 6, -360.0, 360.0, length=6)
-    home_deg: tuple[float, ...] = _opt((0.0, -15.0, -105.0, 0.0, -90.0, 0.0), -360.0, 360.0, length=6)
+    home_deg: tuple[float, ...] = _opt((60.0, 25.0, 105.0, -100.0, 60.0, 0.0), -360.0, 360.0, length=6)
     home_speed: float = _opt(1.0, POSITIVE, 10.0)
     home_acceleration: float = _opt(2.0, POSITIVE, 100.0)
     servo_lookahead_s: float = _opt(0.05, 0.03, 0.2)
