@@ -73,12 +73,15 @@ def pose_error(A, B):
     return float(np.linalg.norm(A[:3, 3] - B[:3, 3])), float(np.linalg.norm(orientation_error(A[:3, :3], B[:3, :3])))
 
 
-def is_near_singular(kin: ArmKinematics, q: np.ndarray, margin: float = 1e-3) -> bool:
-    """Wrist (sin q5), elbow (sin q3) or shoulder (wrist point's distance to the plane of axes 1, 2)."""
+def singularity_margins(kin: ArmKinematics, q: np.ndarray) -> tuple[float, float, float]:
+    """|sin q5| (wrist), |sin q3| (elbow), and the wrist point's distance (m) to the plane of axes 1 and 2."""
     p5 = kin.frame_poses(q)[5][:3, 3]
     z2 = np.array([math.sin(q[0]), -math.cos(q[0]), 0.0])
-    shoulder = abs(np.cross(z2, p5)[2])  # component of p5 across the arm-plane normal, horizontally
-    return abs(math.sin(q[4])) < margin or abs(math.sin(q[2])) < margin or shoulder < margin
+    return abs(math.sin(q[4])), abs(math.sin(q[2])), abs(np.cross(z2, p5)[2])
+
+
+def is_near_singular(kin: ArmKinematics, q: np.ndarray, margin: float = 1e-3) -> bool:
+    return min(singularity_margins(kin, q)) < margin
 
 
 # Forward kinematics
@@ -116,6 +119,21 @@ def test_from_config_takes_model_limits_and_tool():
     q = np.radians(config.arm.home_deg)
     T, F = kin.fk(q), kin.fk_flange(q)
     np.testing.assert_allclose(T[:3, 3], F[:3, 3] + config.tool.length * F[:3, 2], atol=1e-12)
+
+
+def test_default_home_is_a_harvesting_posture():
+    """Tool horizontal along -y with y down, TCP retracted at mid height, forearm above it, no singularity near."""
+    kin = ArmKinematics.from_config(Config())
+    q = np.radians(Config().arm.home_deg)
+    T = kin.fk(q)
+    np.testing.assert_allclose(T[:3, 2], [0, -1, 0], atol=1e-9)
+    np.testing.assert_allclose(T[:3, 1], [0, 0, -1], atol=1e-9)
+    assert -0.35 < T[1, 3] < -0.25 and 0.25 < T[2, 3] < 0.45
+    frames = kin.frame_poses(q)
+    assert frames[3][2, 3] > T[2, 3] + 0.03 and frames[4][2, 3] > T[2, 3] + 0.03
+    wrist, elbow, shoulder = singularity_margins(kin, q)
+    assert wrist > 0.8 and elbow > 0.8 and shoulder > 0.1
+    np.testing.assert_allclose(kin.ik(T, q)[0], q, atol=1e-9)
 
 
 def test_within_limits():

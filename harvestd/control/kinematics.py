@@ -15,15 +15,19 @@ normal gives two `q5`; `q6` follows from the flange x, y axes; and a planar 2-li
 elbows for `q2, q3`, `q4` closing the orientation. The up to 8 branches are computed together as
 numpy arrays; every representation `q +- 2 pi` within the limits is a separate solution.
 
-Singular poses return one valid representative of the continuum instead of NaN: the shoulder
-singularity (`p5` at distance `d2` from the J1 axis: the two `q1` merge), the stretched or folded
-elbow (`q3 = 0` or `pi`: the two elbows merge) and the wrist singularity (`sin q5 = 0`: joint 6 is
-parallel to joints 2-4 and only `q6 - (q2 - q3 + q4)` or its sum is defined; `q6` is then taken from
-`q_ref`, or 0, and the others close the pose).
+Singular poses give valid solutions, never NaN: at the shoulder singularity (`p5` in the plane of
+axes 1 and 2, at distance `d2` from the J1 axis) the two `q1` merge, at the stretched or folded elbow
+(`q3 = 0` or `pi`) the two elbows merge, and merged branches are returned once. At the wrist
+singularity (`sin q5 = 0`, joint 6 parallel to joints 2-4) there is a continuum: `q6` only swings the
+wrist origin around `p5`, and the others follow. One representative is returned, with `q6` as near
+`q_ref[5]` (or 0) as the elbow's reach allows. `q5` comes from atan2, not acos, so it stays exact
+next to that singularity; every solution's FK matches the pose to about 1e-15.
 
 With calibrated parameters (`getKinematicsParam(real=true)`) the exact assumptions break by
 fractions of a millimetre: the closed form on the nearest exact table seeds a damped Newton
-refinement on the calibrated model, so `ik` stays exact (to 1e-12) on either kind of table.
+(Levenberg-Marquardt) refinement on the calibrated model, so `ik` stays exact (to 1e-12) on either
+kind of table. There the solutions within about a degree of a singularity, where the nominal and
+calibrated branches differ most, may be missed.
 
 An `ArmKinematics` holds one Pinocchio `Data` buffer: use one instance per thread.
 """
@@ -100,7 +104,11 @@ def _angle_deviation(angle: float, nominal: float) -> float:
 
 @dataclass(frozen=True)
 class DHParams:
-    """Modified (Craig) DH table; entry `i` is joint `i + 1`: `alpha(i)`, `a(i)` (of the previous link), `d(i+1)`."""
+    """Modified (Craig) DH table, one entry per joint in the SPEC table's row order (index 0 = joint 1).
+
+    `alpha[k]` and `a[k]` are that row's `alpha(i-1)` and `a(i-1)`; `beta[k]` tilts the joint's axis about
+    the intermediate y axis (the calibration of parallel axes), applied after `a[k]`.
+    """
 
     alpha: tuple[float, ...]
     a: tuple[float, ...]
@@ -235,7 +243,6 @@ class ArmKinematics:
         tool = pin.SE3(np.eye(3), np.array([0.0, 0.0, self.tool_length]))
         self._tcp = self.model.addFrame(pin.Frame("tcp", 6, tool, pin.FrameType.OP_FRAME))
         self._data = self.model.createData()
-        self._tool = tool.homogeneous
         self._tool_inverse = tool.inverse().homogeneous
 
         # Multiples of 2 pi that can bring an angle of [-pi, pi) within each joint's limits.
@@ -301,6 +308,7 @@ class ArmKinematics:
         return abs(float(np.linalg.det(self.jacobian(q))))
 
     def within_limits(self, q: ArrayLike) -> bool:
+        """Every joint within [lower, upper] (inclusive)."""
         q = _joints(q)
         return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
 
