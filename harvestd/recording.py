@@ -1,0 +1,302 @@
+"""MCAP recording that Foxglove opens, written by a thread of its own so no control path waits on disk.
+
+Topics (JSON encoding, JSON schemas from `harvestd.foxglove`):
+
+| topic | schema | what |
+|---|---|---|
+| `/joint_states` | `harvestd.JointState` | every servo tick (a `SampleSink` of the servo loop) |
+| `/tf` | `foxglove.FrameTransforms` | base -> flange -> tcp, base -> camera |
+| `/stems/cloud` | `foxglove.PointCloud` | the filtered stem cloud |
+| `/scene` | `foxglove.SceneUpdate` | fitted stems, pick point, truss, gripper |
+| `/camera/color` | `foxglove.CompressedImage` | colour frames, JPEG (every `record.image_every`-th) |
+| `/events` | `foxglove.Log` | harvest events, and the recorder's own notices |
+
+Producers only append to bounded deques: joint states (the bulk) to a ring that drops its oldest
+samples when the writer falls behind, everything else to a queue that drops its oldest entry when
+full; drops are counted and written as a warning on `/events`. JPEG encoding and JSON happen on the
+writer thread. Chunks are closed at `record.chunk_size` bytes or `record.max_chunk_age_s`, whichever
+comes first, and every closed chunk is flushed to the OS at once, so a killed daemon leaves a file
+readable up to its last complete chunk; a clean close writes the summary (index, statistics).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import cv2
+import numpy as np
+from mcap.writer import CompressionType, Writer
+from numpy.typing import ArrayLike, NDArray
+
+from harvestd import foxglove
+from harvestd.config import RecordConfig, ToolConfig
+from harvestd.errors import HarvestdError
+from harvestd.servo_loop import ServoSample
+from harvestd.vision.stems import StemCurve
+
+log = logging.getLogger(__name__)
+
+TOPICS = {
+    "/joint_states": "harvestd.JointState",
+    "/tf": "foxglove.FrameTransforms",
+    "/stems/cloud": "foxglove.PointCloud",
+    "/scene": "foxglove.SceneUpdate",
+    "/camera/color": "foxglove.CompressedImage",
+    "/events": "foxglove.Log",
+}
+SAMPLE_CAPACITY = 4096  # ~33 s of servo ticks
+MESSAGE_CAPACITY = 256  # other messages waiting for the writer (images are the large ones)
+WRITER_POLL_S = 0.02
+JPEG_QUALITY = 85
+
+
+class RecordingError(HarvestdError):
+    """The recording file cannot be created."""
+
+
+@dataclass(frozen=True, slots=True)
+class _Entry:
+    topic: str
+    ns: int
+    build: Callable[[], dict[str, Any]]  # called on the writer thread
+
+
+def _compression() -> CompressionType:
+    """zstd, else lz4, else none: whatever this installation can write."""
+    for kind, module in ((CompressionType.ZSTD, "zstandard"), (CompressionType.LZ4, "lz4.frame")):
+        try:
+            __import__(module)
+        except ImportError:
+            continue
+        return kind
+    return CompressionType.NONE
+
+
+class Recorder:
+    def __init__(
+        self,
+        path: str | Path,
+        settings: RecordConfig,
+        tool: ToolConfig | None = None,
+        *,
+        sample_capacity: int = SAMPLE_CAPACITY,
+        message_capacity: int = MESSAGE_CAPACITY,
+    ) -> None:
+        self.path = Path(path)
+        self._settings = settings
+        self._tool = tool or ToolConfig()
+        self._samples: deque[ServoSample] = deque(maxlen=sample_capacity)
+        self._messages: deque[_Entry] = deque(maxlen=message_capacity)
+        self._dropped: Counter[str] = Counter()
+        self._reported: Counter[str] = Counter()
+        self._images_seen = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._file: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._epoch_ns = time.time_ns() - time.monotonic_ns()  # monotonic -> wall clock, fixed for the file
+        self.written: Counter[str] = Counter()
+        self.error: str | None = None  # set when writing failed; recording has then stopped
+
+    # --- lifecycle -----------------------------------------------------------------------------------------
+
+    def open(self) -> Recorder:
+        try:
+            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot write the recording: {exc.strerror or exc}") from None
+        writer = Writer(self._file, chunk_size=self._settings.chunk_size, compression=_compression())
+        writer.start(profile="", library="harvestd")
+        schema_ids = {
+            name: writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
+            for name, schema in foxglove.SCHEMAS.items()
+        }
+        self._channels = {
+            topic: writer.register_channel(topic, "json", schema_ids[name]) for topic, name in TOPICS.items()
+        }
+        self._writer = writer
+        self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Write what is queued, then the summary, and close the file."""
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join()
+        self._thread = None
+        if self._writer is not None and self.error is None:
+            try:
+                self._writer.finish()
+            except OSError as exc:
+                self.error = f"{self.path}: {exc.strerror or exc}"
+        if self._file is not None:
+            self._file.close()
+
+    def __enter__(self) -> Recorder:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        return dict(self._dropped)
+
+    # --- producers (any thread; never block) ---------------------------------------------------------------
+
+    def offer(self, sample: ServoSample) -> None:
+        """A servo tick for `/joint_states` (the servo loop's sink interface)."""
+        if len(self._samples) == self._samples.maxlen:
+            self._dropped["/joint_states"] += 1
+        self._samples.append(sample)
+
+    def transforms(self, t: float, transforms: Sequence[tuple[str, str, ArrayLike]]) -> None:
+        """`(parent, child, parent_from_child)` 4x4 transforms at monotonic time `t`."""
+        frozen = [(parent, child, np.array(T, dtype=float)) for parent, child, T in transforms]
+        ns = self._ns(t)
+        self._put("/tf", ns, lambda: foxglove.frame_transforms(ns, frozen))
+
+    def point_cloud(self, t: float, points: ArrayLike, frame_id: str = "base") -> None:
+        xyz = np.array(points, dtype=np.float32).reshape(-1, 3)
+        ns = self._ns(t)
+        self._put("/stems/cloud", ns, lambda: foxglove.point_cloud(ns, frame_id, xyz))
+
+    def environment(self, t: float, stems: Sequence[StemCurve], pick_point: ArrayLike | None = None) -> None:
+        """The fitted stems and the pick point, replacing the scene (the gripper comes back locked to the flange)."""
+        fitted = list(stems)
+        point = None if pick_point is None else np.array(pick_point, dtype=float)
+        ns = self._ns(t)
+        tool = self._tool
+
+        def build() -> dict[str, Any]:
+            entities = [foxglove.stem_entity(ns, f"stem{i}", stem) for i, stem in enumerate(fitted)]
+            if point is not None:
+                entities.append(foxglove.pick_point_entity(ns, point))
+            entities.append(foxglove.gripper_entity(ns, tool.length, tool.radius))
+            return foxglove.scene_update(entities, [foxglove.delete_all(ns)])
+
+        self._put("/scene", ns, build)
+
+    def truss(self, t: float, tcp: ArrayLike | None) -> None:
+        """The held truss under the TCP at `tcp` (base frame), or gone with None."""
+        ns = self._ns(t)
+        if tcp is None:
+            self._put("/scene", ns, lambda: foxglove.scene_update([], [foxglove.delete_entity(ns, "truss")]))
+            return
+        centre = np.array(tcp, dtype=float)
+        tool = self._tool
+        self._put(
+            "/scene",
+            ns,
+            lambda: foxglove.scene_update(
+                [foxglove.truss_entity(ns, centre, tool.truss_radius, tool.truss_top, tool.truss_bottom)]
+            ),
+        )
+
+    def image(self, t: float, rgb: NDArray[np.uint8], frame_id: str = "camera_color") -> None:
+        """A colour frame (H x W x 3, RGB); every `record.image_every`-th is kept and JPEG-encoded."""
+        self._images_seen += 1
+        if (self._images_seen - 1) % self._settings.image_every:
+            return
+        frame = np.array(rgb, dtype=np.uint8)
+        ns = self._ns(t)
+        self._put("/camera/color", ns, lambda: foxglove.compressed_image(ns, frame_id, _jpeg(frame)))
+
+    def event(self, t: float, message: str, level: int = foxglove.INFO) -> None:
+        ns = self._ns(t)
+        self._put("/events", ns, lambda: foxglove.log(ns, level, message))
+
+    def _put(self, topic: str, ns: int, build: Callable[[], dict[str, Any]]) -> None:
+        if len(self._messages) == self._messages.maxlen:
+            self._dropped[self._messages[0].topic] += 1
+        self._messages.append(_Entry(topic, ns, build))
+
+    def _ns(self, t: float) -> int:
+        return self._epoch_ns + round(t * 1e9)
+
+    # --- the writer thread ---------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        writer = self._writer
+        assert writer is not None
+        last_flush = time.monotonic()
+        while not self._stop.wait(WRITER_POLL_S):
+            if not self._write_pending():
+                return
+            if time.monotonic() - last_flush >= self._settings.max_chunk_age_s:
+                last_flush = time.monotonic()
+                if not self._guard(writer.flush):
+                    return
+        self._write_pending()
+
+    def _write_pending(self) -> bool:
+        """Everything queued, oldest first; False when writing failed (recording has then stopped)."""
+        entries: list[tuple[str, int, Callable[[], dict[str, Any]]]] = []
+        with contextlib.suppress(IndexError):
+            while True:
+                sample = self._samples.popleft()
+                ns = self._ns(sample.t)
+                entries.append(("/joint_states", ns, _joint_state(ns, sample)))
+        with contextlib.suppress(IndexError):
+            while True:
+                entry = self._messages.popleft()
+                entries.append((entry.topic, entry.ns, entry.build))
+        notice = self._drop_notice()
+        if notice is not None:
+            entries.append(notice)
+        entries.sort(key=lambda e: e[1])
+        return self._guard(lambda: self._write(entries))
+
+    def _write(self, entries: list[tuple[str, int, Callable[[], dict[str, Any]]]]) -> None:
+        writer = self._writer
+        assert writer is not None
+        for topic, ns, build in entries:
+            data = json.dumps(build(), separators=(",", ":"), allow_nan=False).encode()
+            writer.add_message(self._channels[topic], log_time=ns, data=data, publish_time=ns)
+            self.written[topic] += 1
+        assert self._file is not None
+        self._file.flush()  # only complete chunks are outside the writer's memory: they reach the OS now
+
+    def _drop_notice(self) -> tuple[str, int, Callable[[], dict[str, Any]]] | None:
+        fresh = self._dropped - self._reported
+        if not fresh:
+            return None
+        self._reported = Counter(self._dropped)
+        parts = ", ".join(f"{count} on {topic}" for topic, count in sorted(fresh.items()))
+        totals = ", ".join(f"{count} on {topic}" for topic, count in sorted(self._dropped.items()))
+        text = f"recording fell behind: dropped {parts} (in all: {totals})"
+        ns = time.time_ns()
+        return "/events", ns, lambda: foxglove.log(ns, foxglove.WARNING, text, name="recorder")
+
+    def _guard(self, action: Callable[[], None]) -> bool:
+        """Run a write; on a disk error remember it, say so once, and return False."""
+        try:
+            action()
+        except OSError as exc:
+            self.error = f"{self.path}: {exc.strerror or exc}"
+            log.error("recording stopped: %s", self.error)
+            return False
+        return True
+
+
+def _joint_state(ns: int, sample: ServoSample) -> Callable[[], dict[str, Any]]:
+    return lambda: foxglove.joint_state(ns, sample.q, sample.qd, sample.q_cmd)
+
+
+def _jpeg(rgb: NDArray[np.uint8]) -> bytes:
+    ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise ValueError("OpenCV could not encode the colour frame as JPEG")
+    return encoded.tobytes()
