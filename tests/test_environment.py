@@ -15,7 +15,8 @@ from harvestd.vision.environment import (
     build_environment_model,
     crop_box,
     dbscan_anisotropic,
-    fit_stem,
+    StemLimits,
+    fit_cluster,
     radius_outlier_filter,
     voxel_filter,
 )
@@ -87,15 +88,28 @@ def test_two_stems_closer_horizontally_than_eps_stay_apart():
     assert len(set(euclidean.tolist()) - {NOISE}) == 1
 
 
-def test_stems_too_close_to_split_become_one_tube_holding_both():
-    stems = [stem(0.0, -0.45), stem(0.019, -0.45)]  # 3 mm between the surfaces
+def test_crossing_stems_in_one_cluster_are_split():
+    stems = [stem(0.0, -0.45), stem(0.0, -0.452, lean=(0.3, 0.0), radius=0.005)]  # they cross at z = 0.5
     cloud = sample_cloud(stems, (0.25, 0.75), per_metre=5000, noise=0.001, outliers=0)
     model = build_environment_model(cloud, PICK, CONFIG, CAMERA)
-    assert len(model.stems) == 1
-    tube = model.stems[0]
-    assert tube.radius > CONFIG.stem_radius
-    for truth in stems:  # each true stem lies inside the modelled tube
-        assert np.linalg.norm(tube.centre(0.5)[:2] - truth.centre(0.5)[:2]) + truth.radius <= tube.radius + 0.002
+    assert [c.stems for c in model.diagnostics.clusters] == [2]
+    for z in (0.3, 0.5, 0.7):
+        assert _errors_at(model.stems, stems, z).max() < 0.003
+    assert np.allclose(sorted(s.radius for s in model.stems), [0.005, 0.008], atol=0.0015)
+
+
+def test_stems_too_close_to_split_become_one_tube_holding_both():
+    stems = [stem(0.0, -0.45), stem(0.017, -0.45, radius=0.006)]  # 3 mm between the surfaces
+    cloud = sample_cloud(stems, (0.25, 0.75), per_metre=5000, noise=0.001, outliers=0)
+    model = build_environment_model(cloud, PICK, CONFIG, CAMERA)
+    assert len(model.stems) in (1, 2)
+    for truth in stems:  # each true stem lies inside a modelled tube
+        for z in (0.3, 0.5, 0.7):
+            inside = [
+                np.linalg.norm(t.centre(z)[:2] - truth.centre(z)[:2]) + truth.radius <= t.radius + 0.003
+                for t in model.stems
+            ]
+            assert any(inside)
 
 
 def test_crop_voxel_and_radius_filters():
@@ -142,16 +156,15 @@ def test_fitted_stem_centres_at_the_pick_height_within_5_mm(seed):
     assert errors.max() < 0.005
     for s in model.stems:  # coefficients in absolute z, valid over the fitted range
         assert s.z_range[0] >= PICK[2] - 0.3 - 1e-9 and s.z_range[1] <= PICK[2] + 0.3 + 1e-9
-        assert s.radius == CONFIG.stem_radius
+        assert abs(s.radius - 0.008) < 0.002
 
 
 def test_fit_corrects_for_the_visible_half_surface():
     truth = stem(0.05, -0.5)
     cloud = sample_cloud([truth], (0.3, 0.7), per_metre=5000, noise=0.0005, outliers=0)
-    fit = fit_stem(
-        cloud, 0.008, CAMERA, min_points=25, min_length=0.06, max_tilt_deg=45, max_residual=0.004, max_radius=0.03
-    ).stem
-    assert fit is not None
+    fit = fit_cluster(cloud, CAMERA, StemLimits.from_config(CONFIG))
+    assert len(fit.stems) == 1
+    fit = fit.stems[0]
     naive = np.polynomial.polynomial.polyfit(cloud[:, 2], cloud[:, :2], 4)
     naive_centre = np.polynomial.polynomial.polyval(0.5, naive)
     assert np.linalg.norm(naive_centre - truth.centre(0.5)[:2]) > 0.004  # the surface is ~5 mm in front of the axis

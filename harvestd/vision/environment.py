@@ -45,9 +45,18 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 NOISE = -1  # DBSCAN label of points in no cluster
-_FIT_ITERATIONS = 12
+_FIT_ITERATIONS = 10
+_FIT_TOLERANCE = 1e-5  # m: a Gauss-Newton step this small has converged
 _HUBER = 0.002  # m: residuals beyond this are down-weighted in the axis fit (noise, stray points)
-_MAX_FIT_POINTS = 400  # an evenly strided subset of a cluster this large pins its ten coefficients
+_MAX_FIT_POINTS = 300  # an evenly strided subset of a cluster this large pins its eleven parameters
+_RADIUS_RANGE = (0.25, 1.5)  # a thin tube's fitted radius stays within these multiples of the nominal
+_INLIER = 0.004  # m: a point this near a tube's surface belongs to that stem
+_CLAIM = 0.004  # m: points this much further out are still taken by a stem split off a cluster
+_MAX_SPLIT_POINTS = 1500  # the subset of a cluster that the split works on
+_MAX_SPLIT_STEMS = 6
+_RANSAC_HYPOTHESES = 64  # with two equal stems in a cluster, P(no pure sample) = 0.75^64 ~ 1e-8
+_RANSAC_BAND = 0.012  # m: horizontal distance from a hypothesised line that counts as support
+_STRAY_FRACTION = 0.05  # a split may leave this share of the points unexplained
 _SHORT_STEM = 0.12  # m: clusters shorter than this get a quadratic, not a quartic (too little to pin x^4)
 
 
@@ -155,9 +164,13 @@ class ClusterReport:
     label: int
     points: int  # raw points behind the cluster's voxels
     z_span: float
-    accepted: bool
+    stems: int  # stems fitted to it: 0 (rejected), 1, or more where stems touch
     reason: str | None  # why it is not a stem, None when accepted
     fit_residual: float | None  # RMS of (horizontal distance to the axis - radius), m
+
+    @property
+    def accepted(self) -> bool:
+        return self.stems > 0
 
 
 @dataclass(frozen=True)
@@ -183,90 +196,200 @@ class EnvironmentModel:
 
 
 @dataclass(frozen=True)
-class StemFit:
-    stem: StemCurve | None
+class StemLimits:
+    """What makes a cluster a stem (the `environment` configuration)."""
+
+    nominal_radius: float
+    min_points: int
+    min_length: float
+    max_tilt_deg: float
+    max_residual: float
+    max_radius: float
+
+    @classmethod
+    def from_config(cls, config: EnvironmentConfig) -> StemLimits:
+        return cls(
+            nominal_radius=config.stem_radius,
+            min_points=config.min_stem_points,
+            min_length=config.min_stem_length,
+            max_tilt_deg=config.max_stem_tilt_deg,
+            max_residual=config.max_fit_residual,
+            max_radius=config.max_stem_radius,
+        )
+
+
+@dataclass(frozen=True)
+class ClusterFit:
+    """The stems found in one cluster (usually one), or why there are none."""
+
+    stems: tuple[StemCurve, ...]
     reason: str | None
-    residual: float | None
+    residual: float | None  # RMS distance of the points from the surface of their tube, m
 
 
-def fit_stem(
-    points: FloatArray,
-    radius: float,
-    viewpoint: FloatArray,
-    *,
-    min_points: int,
-    min_length: float,
-    max_tilt_deg: float,
-    max_residual: float,
-    max_radius: float,
-) -> StemFit:
-    """Eq. 3 for one cluster: the stem axis x(z), y(z) whose tube of `radius` passes through the points.
+def fit_cluster(points: FloatArray, viewpoint: ArrayLike, limits: StemLimits) -> ClusterFit:
+    """Eq. 3 for one DBSCAN cluster: one stem; several where stems cross or converge; else the tube around it all.
 
-    A cluster the thin tube does not fit within `max_residual` (RMS) gets the thicker tube that holds
-    all its points, up to `max_radius`: an obstacle is never dropped for being two stems in one.
+    Stems that touch (crossing, converging) fall in one cluster, which one thin tube does not fit:
+    such a cluster is split by sequential RANSAC of near-vertical lines, each refined into a quartic
+    tube. What still does not split becomes the thicker tube that holds all its points, up to
+    `max_radius`: an obstacle is never dropped for being two stems in one.
     """
+    eye = np.asarray(viewpoint, dtype=float)[:2]
+    shape = _shape_rejection(points, limits)
+    if shape is not None:
+        return ClusterFit((), shape, None)
+    single = _fit_tube(points, eye, limits)
+    if single.stem is not None and single.residual <= limits.max_residual:
+        return ClusterFit((single.stem,), None, single.residual)
+    split = _split_into_tubes(points, eye, limits)
+    if split:
+        residual = max(fit.residual for fit in split)
+        return ClusterFit(tuple(fit.stem for fit in split), None, residual)
+    return _enclosing_tube(points, limits, single.residual)
+
+
+@dataclass(frozen=True)
+class _TubeFit:
+    stem: StemCurve | None
+    residual: float  # RMS of (horizontal distance to the axis - radius)
+    inliers: NDArray[np.bool_] | None  # points within _INLIER of the tube surface
+
+
+def _shape_rejection(points: FloatArray, limits: StemLimits) -> str | None:
     n = len(points)
-    if n < min_points:
-        return StemFit(None, f"{n} points, fewer than {min_points}", None)
-    z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
-    if z1 - z0 < min_length:
-        return StemFit(None, f"{(z1 - z0) * 1000:.0f} mm tall, shorter than {min_length * 1000:.0f} mm", None)
+    if n < limits.min_points:
+        return f"{n} points, fewer than {limits.min_points}"
+    span = float(np.ptp(points[:, 2]))
+    if span < limits.min_length:
+        return f"{span * 1000:.0f} mm tall, shorter than {limits.min_length * 1000:.0f} mm"
     sample = points[:: max(1, -(-n // _MAX_FIT_POINTS))]
     axis = np.linalg.svd(sample - sample.mean(axis=0), full_matrices=False)[2][0]
     tilt = math.degrees(math.acos(min(1.0, abs(float(axis[2])))))
-    if tilt > max_tilt_deg:
-        return StemFit(None, f"tilted {tilt:.0f} deg from vertical, more than {max_tilt_deg:.0f}", None)
+    if tilt > limits.max_tilt_deg:
+        return f"tilted {tilt:.0f} deg from vertical, more than {limits.max_tilt_deg:.0f}"
+    return None
 
+
+def _fit_tube(points: FloatArray, eye_xy: FloatArray, limits: StemLimits, start: FloatArray | None = None) -> _TubeFit:
+    """The quartic tube (axis and radius) whose surface passes through `points`.
+
+    Fitted on an evenly strided subset in centred, scaled z; `start` (k, 2) optionally seeds the axis.
+    """
+    n = len(points)
+    if n < limits.min_points:
+        return _TubeFit(None, math.inf, None)
+    z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
+    if z1 - z0 < limits.min_length:
+        return _TubeFit(None, math.inf, None)
+    sample = points[:: max(1, -(-n // _MAX_FIT_POINTS))]
     mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
     degree = 4 if z1 - z0 >= _SHORT_STEM else 2
     basis = np.vander((sample[:, 2] - mid) / half, degree + 1, increasing=True)
-    coef, residual = _axis_fit(sample[:, :2], basis, radius, np.asarray(viewpoint, dtype=float)[:2])
-    tube = radius
-    if not math.isfinite(residual) or residual > max_residual:
-        # Not one thin stem (two stems too close to split, a stem with a side shoot): the tube around the
-        # points' mean curve that holds them all, when it is still stem-like.
-        coef = np.linalg.lstsq(basis, sample[:, :2], rcond=None)[0]
-        offset = sample[:, :2] - basis @ coef
-        tube = float(np.sqrt(np.einsum("ij,ij->i", offset, offset)).max()) + radius
-        if tube > max_radius:
-            return StemFit(None, f"{2000 * tube:.0f} mm thick, more than {2000 * max_radius:.0f} mm", residual)
+    coef, radius = _tube_gauss_newton(sample[:, :2], basis, limits, eye_xy, start)
     stem = StemCurve(
         coef_x=_absolute_z(coef[:, 0], mid, half),
         coef_y=_absolute_z(coef[:, 1], mid, half),
         z_range=(z0, z1),
-        radius=tube,
+        radius=radius,
     )
-    return StemFit(stem, None, residual)
+    surface = _surface_distance(stem, points)
+    residual = float(np.sqrt(np.mean(surface[:: max(1, -(-n // _MAX_FIT_POINTS))] ** 2)))
+    return _TubeFit(stem, residual, np.abs(surface) <= _INLIER)
 
 
-def _axis_fit(xy: FloatArray, basis: FloatArray, radius: float, eye_xy: FloatArray) -> tuple[FloatArray, float]:
-    """Coefficients (k, 2) in scaled z of the axis at horizontal distance `radius` from every point, and the RMS.
+def _surface_distance(stem: StemCurve, points: FloatArray) -> FloatArray:
+    """Horizontal distance of each point from the tube's axis at its height, minus the radius."""
+    axis = stem.centre(points[:, 2])
+    return np.hypot(points[:, 0] - axis[:, 0], points[:, 1] - axis[:, 1]) - stem.radius
 
-    Iteratively reweighted Gauss-Newton on r_i = ||p_i,xy - c(z_i)|| - radius with Huber weights,
-    started on the camera's far side of the points (the near side is what the camera saw).
+
+def _tube_gauss_newton(
+    xy: FloatArray, basis: FloatArray, limits: StemLimits, eye_xy: FloatArray, start: FloatArray | None
+) -> tuple[FloatArray, float]:
+    """Axis coefficients (k, 2) in scaled z and the radius of the tube through the points.
+
+    Iteratively reweighted Gauss-Newton on r_i = ||p_i,xy - c(z_i)|| - R with Huber weights, over the
+    2k coefficients and R (stems differ in thickness; the camera sees the near half of each). The
+    start is the points' own curve moved the nominal radius away from the camera.
     """
     k = basis.shape[1]
-    coef = np.linalg.lstsq(basis, xy, rcond=None)[0]  # the surface the camera saw
-    surface = basis @ coef
+    radius = limits.nominal_radius
+    if start is None:
+        surface = basis @ np.linalg.lstsq(basis, xy, rcond=None)[0]
+    else:
+        surface = basis @ start
     away = surface - eye_xy
     away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
     coef = np.linalg.lstsq(basis, surface + radius * away, rcond=None)[0]
-    regulariser = 1e-9 * np.eye(2 * k)
+    regulariser = 1e-9 * np.eye(2 * k + 1)
     for _ in range(_FIT_ITERATIONS):
         offset = xy - basis @ coef
         rho = np.maximum(np.sqrt(np.einsum("ij,ij->i", offset, offset)), 1e-9)
         residual = rho - radius
         weight = np.minimum(1.0, _HUBER / np.maximum(np.abs(residual), 1e-12))
         unit = offset / rho[:, None]
-        jac = np.concatenate((unit[:, :1] * basis, unit[:, 1:] * basis), axis=1)  # -d residual / d coef
-        jw = jac * weight[:, None]
+        jac = np.concatenate((unit[:, :1] * basis, unit[:, 1:] * basis, np.ones((len(xy), 1))), axis=1)
+        jw = jac * weight[:, None]  # jac = -d residual / d (coef, R)
         step = np.linalg.solve(jw.T @ jac + regulariser, jw.T @ residual)
-        coef = coef + step.reshape(2, k).T
-        if np.max(np.abs(step)) < 1e-6:
+        coef = coef + step[:-1].reshape(2, k).T
+        radius = float(np.clip(radius + step[-1], _RADIUS_RANGE[0] * limits.nominal_radius, _RADIUS_RANGE[1] * limits.nominal_radius))
+        if np.max(np.abs(step)) < _FIT_TOLERANCE:
             break
-    offset = xy - basis @ coef
-    residual = np.sqrt(np.einsum("ij,ij->i", offset, offset)) - radius
-    return coef, float(np.sqrt(np.mean(residual * residual)))
+    return coef, radius
+
+
+def _split_into_tubes(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> list[_TubeFit]:
+    """Sequential RANSAC: the near-vertical line through most points, refined into a tube, its points removed, again.
+
+    Returns the tubes when together they explain all but a stray remainder of the points, else [].
+    """
+    rng = np.random.default_rng(0)  # deterministic: the same cloud gives the same model
+    remaining = points[:: max(1, -(-len(points) // _MAX_SPLIT_POINTS))]
+    fits: list[_TubeFit] = []
+    for _ in range(_MAX_SPLIT_STEMS):
+        if len(remaining) < limits.min_points:
+            break
+        z = remaining[:, 2]
+        lo, hi = np.quantile(z, (1 / 3, 2 / 3))
+        low, high = np.flatnonzero(z <= lo), np.flatnonzero(z >= hi)
+        if not len(low) or not len(high):
+            break
+        i = low[rng.integers(len(low), size=_RANSAC_HYPOTHESES)]
+        j = high[rng.integers(len(high), size=_RANSAC_HYPOTHESES)]
+        slope = (remaining[j, :2] - remaining[i, :2]) / np.maximum(z[j] - z[i], 1e-6)[:, None]  # (H, 2)
+        line = remaining[i, None, :2] + (z[None, :] - z[i, None])[..., None] * slope[:, None, :]  # (H, n, 2)
+        near = np.linalg.norm(remaining[None, :, :2] - line, axis=2) <= _RANSAC_BAND
+        best = int(np.argmax(near.sum(axis=1)))
+        members = remaining[near[best]]
+        if len(members) < limits.min_points:
+            break
+        fit = _fit_tube(members, eye_xy, limits)
+        for _ in range(2):  # re-collect the points the quartic tube explains (the line misses bows), refit
+            if fit.stem is None:
+                break
+            members = remaining[np.abs(_surface_distance(fit.stem, remaining)) <= _INLIER]
+            fit = _fit_tube(members, eye_xy, limits)
+        if fit.stem is None or fit.residual > limits.max_residual:
+            break
+        fits.append(fit)
+        remaining = remaining[np.abs(_surface_distance(fit.stem, remaining)) > _INLIER + _CLAIM]
+    return fits if len(remaining) < max(limits.min_points, _STRAY_FRACTION * len(points)) else []
+
+
+def _enclosing_tube(points: FloatArray, limits: StemLimits, thin_residual: float) -> ClusterFit:
+    """The tube around the points' own quartic curve that holds them all, or a rejection when too thick."""
+    z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
+    mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
+    degree = 4 if z1 - z0 >= _SHORT_STEM else 2
+    basis = np.vander((points[:, 2] - mid) / half, degree + 1, increasing=True)
+    coef = np.linalg.lstsq(basis, points[:, :2], rcond=None)[0]
+    offset = points[:, :2] - basis @ coef
+    radius = float(np.sqrt(np.einsum("ij,ij->i", offset, offset)).max()) + limits.nominal_radius
+    if radius > limits.max_radius:
+        return ClusterFit((), f"{2000 * radius:.0f} mm thick, more than {2000 * limits.max_radius:.0f} mm", None)
+    stem = StemCurve(_absolute_z(coef[:, 0], mid, half), _absolute_z(coef[:, 1], mid, half), (z0, z1), radius)
+    return ClusterFit((stem,), None, thin_residual)
 
 
 def _absolute_z(coef_scaled: FloatArray, mid: float, half: float) -> tuple[float, float, float, float, float]:
@@ -300,24 +423,15 @@ def build_environment_model(
     order = np.argsort(point_label, kind="stable")
     clusters = int(labels.max(initial=NOISE)) + 1
     bounds = np.searchsorted(point_label[order], np.arange(clusters + 1))
+    limits = StemLimits.from_config(config)
     stems: list[StemCurve] = []
     reports: list[ClusterReport] = []
     for label in range(clusters):
         members = cropped[order[bounds[label] : bounds[label + 1]]]
-        fit = fit_stem(
-            members,
-            config.stem_radius,
-            eye,
-            min_points=config.min_stem_points,
-            min_length=config.min_stem_length,
-            max_tilt_deg=config.max_stem_tilt_deg,
-            max_residual=config.max_fit_residual,
-            max_radius=config.max_stem_radius,
-        )
+        fit = fit_cluster(members, eye, limits)
         span = float(np.ptp(members[:, 2])) if len(members) else 0.0
-        reports.append(ClusterReport(label, len(members), span, fit.stem is not None, fit.reason, fit.residual))
-        if fit.stem is not None:
-            stems.append(fit.stem)
+        reports.append(ClusterReport(label, len(members), span, len(fit.stems), fit.reason, fit.residual))
+        stems.extend(fit.stems)
 
     diagnostics = EnvironmentDiagnostics(
         raw_points=len(points),

@@ -1,0 +1,261 @@
+"""Collision geometry: stems as tubes around their curves, the robot as capsules, exact distances.
+
+One implementation serves the OPS planner, the task-priority controller, the OMPL baselines and the
+benchmark's checks, so every part agrees on what "touching a stem" means.
+
+Stems. A `StemCurve` is a smooth, near-vertical space curve that goes on along its end tangents
+beyond its fitted z range (the stems hang from the wire to the ground). `StemObstacles` samples each
+curved part every 5 mm (every 4th sample is a coarse vertex) and keeps the two straight end chords
+(20 m along the end tangents: exact, since the curve is straight there). A query takes the coarse
+vertex nearest the segment, then the exact closest points between the segment and the 5 mm chords
+within one coarse step either side of it, and the two end chords. Where the distance along the
+curve is convex in z (exactly so for a straight stem) the minimiser lies in that window; a chord of
+length h departs from a curve of curvature k by k h^2 / 8, so the result is the curve's exact
+distance to within ~3 um for stems bending with radii >= 1 m (tested against dense sampling).
+
+Signed distance of a capsule (segment a-b, radius rc) to a stem (radius rs):
+`distance(segment, stem axis) - rc - rs`, negative when they overlap.
+
+Robot. `RobotCapsules` places the capsules of SPEC section 2 from the DH frames of
+`ArmKinematics.frame_poses(q)`: the gripper (`tool.radius`, flange to TCP), the wrist and forearm
+(`tool.link_radius`, between the origins of DH frames 3-4, 4-5, 5-6) and, while held, the truss: a
+vertical capsule (`tool.truss_radius`) from `truss_top` to `truss_bottom` below the TCP.
+
+Everything is vectorised over leading axes: many capsules, many configurations, all stems at once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from harvestd.config import ToolConfig
+from harvestd.vision.stems import StemCurve
+
+if TYPE_CHECKING:
+    from harvestd.control.kinematics import ArmKinematics
+
+FloatArray = NDArray[np.float64]
+
+_EXTENSION = 20.0  # m: the straight end chords, longer than any workspace
+_TINY = 1e-18
+
+
+def closest_points_segments(
+    p1: FloatArray, q1: FloatArray, p2: FloatArray, q2: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Closest points of segments p1-q1 and p2-q2 and their distance, broadcasting over leading axes.
+
+    Either segment may be a point. Returns (distance (...), point on the first (..., 3), point on the second).
+    The classic clamped solution (Ericson, Real-Time Collision Detection, 5.1.9), branch-free.
+    """
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    b = np.einsum("...i,...i->...", d1, d2)
+    c = np.einsum("...i,...i->...", d1, r)
+    f = np.einsum("...i,...i->...", d2, r)
+    a_ok, e_ok = a > _TINY, e > _TINY
+    safe_a, safe_e = np.where(a_ok, a, 1.0), np.where(e_ok, e, 1.0)
+    denom = a * e - b * b
+    parallel = denom <= 1e-12 * np.maximum(a * e, _TINY)
+    s = np.where(parallel, 0.0, np.clip((b * f - c * e) / np.where(parallel, 1.0, denom), 0.0, 1.0))
+    s = np.where(a_ok, s, 0.0)
+    t = np.where(e_ok, (b * s + f) / safe_e, 0.0)
+    s = np.where(t < 0.0, np.clip(-c / safe_a, 0.0, 1.0), np.where(t > 1.0, np.clip((b - c) / safe_a, 0.0, 1.0), s))
+    s = np.where(a_ok, s, 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    on1 = p1 + s[..., None] * d1
+    on2 = p2 + t[..., None] * d2
+    diff = on1 - on2
+    return np.sqrt(np.einsum("...i,...i->...", diff, diff)), on1, on2
+
+
+@dataclass(frozen=True)
+class SegmentStemDistances:
+    """Per query segment and stem: axis distance, closest points and the stem's z there."""
+
+    distance: FloatArray  # (..., K) segment to stem axis, >= 0
+    segment_point: FloatArray  # (..., K, 3)
+    stem_point: FloatArray  # (..., K, 3) on the axis
+
+
+@dataclass(frozen=True)
+class NearestStemPoint:
+    """The axis point of the nearest stem to a query point (the paper's p_ob) and that stem's tangent there."""
+
+    stem: int
+    point: FloatArray  # (3,)
+    tangent: FloatArray  # (3,) unit, pointing up
+    axis_distance: float  # query point to the axis
+    clearance: float  # axis_distance - stem radius
+
+
+class StemObstacles:
+    """Stem tubes prepared for distance queries. Immutable after construction.
+
+    Per stem: the curved part (its fitted z range) as vertices every `fine_step` (every
+    `FINE_PER_COARSE`-th of them is a coarse vertex), and the two straight end chords along the end
+    tangents. A query takes the nearest coarse vertex, then the exact closest points on the fine chords
+    within one coarse step either side of it (for a distance convex in z, as for a straight stem, the
+    minimiser lies there) and on the two end chords.
+    """
+
+    FINE_PER_COARSE = 4
+
+    def __init__(self, stems: Sequence[StemCurve], fine_step: float = 0.005) -> None:
+        self.stems: tuple[StemCurve, ...] = tuple(stems)
+        self.fine_step = fine_step
+        self.radii = np.array([s.radius for s in self.stems], dtype=float)
+        f = self.FINE_PER_COARSE
+        coarse_counts = [max(2, int(np.ceil((s.z_range[1] - s.z_range[0]) / (f * fine_step))) + 1) for s in self.stems]
+        longest = max(coarse_counts, default=2)
+        self._fine = np.zeros((len(self.stems), f * (longest - 1) + 1, 3))
+        self._ends = np.zeros((len(self.stems), 2, 2, 3))  # stem, (below, above), (start, end)
+        for i, (stem, n) in enumerate(zip(self.stems, coarse_counts, strict=True)):
+            z0, z1 = stem.z_range
+            z = np.linspace(z0, z1, f * (n - 1) + 1)
+            # Pad with the top vertex: repeated vertices make zero-length chords that never win over a neighbour.
+            z = np.concatenate((z, np.full(self._fine.shape[1] - len(z), z1)))
+            self._fine[i] = stem.centre(z)
+            self._ends[i] = stem.centre(np.array([[z0 - _EXTENSION, z0], [z1, z1 + _EXTENSION]]).reshape(-1)).reshape(
+                2, 2, 3
+            )
+        self._coarse = self._fine[:, ::f]  # (K, C, 3)
+        self._window = np.arange(-f, f)  # fine chords [j-f, j+f) around fine vertex j
+
+    def __len__(self) -> int:
+        return len(self.stems)
+
+    def segment_distances(self, a: ArrayLike, b: ArrayLike) -> SegmentStemDistances:
+        """Distances from segments a-b (..., 3) to every stem axis (a == b: a point)."""
+        a = np.asarray(a, dtype=float)
+        b = np.asarray(b, dtype=float)
+        shape = np.broadcast_shapes(a.shape, b.shape)[:-1]
+        k = len(self.stems)
+        if k == 0:
+            empty = np.zeros((*shape, 0, 3))
+            return SegmentStemDistances(np.full((*shape, 0), np.inf), empty, empty)
+        a = np.broadcast_to(a, (*shape, 3))[..., None, None, :]  # (..., 1, 1, 3)
+        b = np.broadcast_to(b, (*shape, 3))[..., None, None, :]
+
+        # Coarse: the nearest coarse vertex of each stem's curved part.
+        d = b - a
+        dd = np.maximum(np.einsum("...i,...i->...", d, d), _TINY)
+        rel = self._coarse - a  # (..., K, C, 3)
+        t = np.clip(np.einsum("...i,...i->...", rel, d) / dd, 0.0, 1.0)
+        gap = rel - t[..., None] * d
+        nearest = np.argmin(np.einsum("...i,...i->...", gap, gap), axis=-1)  # (..., K)
+
+        # Fine: exact closest points on the chords around it, and on the two straight end chords.
+        f = self.FINE_PER_COARSE
+        last = self._fine.shape[1] - 1
+        first = np.clip(nearest[..., None] * f + self._window, 0, last - 1)  # (..., K, 2f)
+        stem_index = np.arange(k)[:, None]
+        p2 = self._fine[stem_index, first]  # (..., K, 2f, 3)
+        q2 = self._fine[stem_index, first + 1]
+        p2 = np.concatenate((p2, np.broadcast_to(self._ends[:, :, 0], (*p2.shape[:-2], 2, 3))), axis=-2)
+        q2 = np.concatenate((q2, np.broadcast_to(self._ends[:, :, 1], (*q2.shape[:-2], 2, 3))), axis=-2)
+        dist, on_segment, on_stem = closest_points_segments(a, b, p2, q2)  # (..., K, 2f+2)
+        best = np.argmin(dist, axis=-1)[..., None]
+        return SegmentStemDistances(
+            distance=np.take_along_axis(dist, best, axis=-1)[..., 0],
+            segment_point=np.take_along_axis(on_segment, best[..., None], axis=-2)[..., 0, :],
+            stem_point=np.take_along_axis(on_stem, best[..., None], axis=-2)[..., 0, :],
+        )
+
+    def capsule_clearance(self, a: ArrayLike, b: ArrayLike, radius: ArrayLike) -> FloatArray:
+        """Signed distance (...) of capsules a-b with `radius` (broadcast to (...)) to the nearest stem tube.
+
+        +inf when there are no stems.
+        """
+        d = self.segment_distances(a, b).distance  # (..., K)
+        if d.shape[-1] == 0:
+            return np.full(d.shape[:-1], np.inf)
+        return np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
+
+    def nearest_stem_point(self, point: ArrayLike) -> NearestStemPoint | None:
+        """The nearest stem's axis point to `point` (3,), None when there are no stems."""
+        p = np.asarray(point, dtype=float)
+        if len(self.stems) == 0:
+            return None
+        result = self.segment_distances(p, p)
+        clearance = result.distance - self.radii
+        i = int(np.argmin(clearance))
+        on_axis = result.stem_point[i]
+        return NearestStemPoint(
+            stem=i,
+            point=on_axis,
+            tangent=self.stems[i].tangent(on_axis[2]),
+            axis_distance=float(result.distance[i]),
+            clearance=float(clearance[i]),
+        )
+
+
+@dataclass(frozen=True)
+class RobotCapsules:
+    """The robot's collision capsules (SPEC section 2), placed from DH frame poses."""
+
+    tool_length: float
+    gripper_radius: float
+    link_radius: float
+    truss_radius: float
+    truss_top: float
+    truss_bottom: float
+
+    NAMES = ("gripper", "wrist 5-6", "wrist 4-5", "forearm 3-4", "truss")
+
+    @classmethod
+    def from_tool_config(cls, tool: ToolConfig) -> RobotCapsules:
+        return cls(tool.length, tool.radius, tool.link_radius, tool.truss_radius, tool.truss_top, tool.truss_bottom)
+
+    def radii(self, holding_truss: bool) -> FloatArray:
+        r = [self.gripper_radius, self.link_radius, self.link_radius, self.link_radius]
+        return np.array([*r, self.truss_radius] if holding_truss else r)
+
+    def segments(self, frames: ArrayLike, holding_truss: bool) -> tuple[FloatArray, FloatArray]:
+        """Capsule end points (..., M, 3) from DH frame poses (..., 7, 4, 4); M = 5 with the truss, else 4."""
+        T = np.asarray(frames, dtype=float)
+        origin = T[..., :, :3, 3]  # (..., 7, 3)
+        flange = origin[..., 6, :]
+        tcp = flange + self.tool_length * T[..., 6, :3, 2]
+        starts = [flange, origin[..., 5, :], origin[..., 4, :], origin[..., 3, :]]
+        ends = [tcp, flange, origin[..., 5, :], origin[..., 4, :]]
+        if holding_truss:
+            down = np.array([0.0, 0.0, 1.0])
+            starts.append(tcp - self.truss_top * down)
+            ends.append(tcp - self.truss_bottom * down)
+        return np.stack(starts, axis=-2), np.stack(ends, axis=-2)
+
+    def clearances(self, frames: ArrayLike, obstacles: StemObstacles, holding_truss: bool) -> FloatArray:
+        """Signed distance (..., M) of every capsule to the nearest stem."""
+        a, b = self.segments(frames, holding_truss)
+        return obstacles.capsule_clearance(a, b, self.radii(holding_truss))
+
+
+def frame_poses_batch(kinematics: ArmKinematics, q: ArrayLike) -> FloatArray:
+    """DH frame poses (n, 7, 4, 4) for joint vectors (n, 6)."""
+    qs = np.asarray(q, dtype=float).reshape(-1, 6)
+    return np.stack([kinematics.frame_poses(qi) for qi in qs]) if len(qs) else np.zeros((0, 7, 4, 4))
+
+
+def clearance(
+    kinematics: ArmKinematics,
+    q: ArrayLike,
+    obstacles: StemObstacles,
+    capsules: RobotCapsules,
+    holding_truss: bool | ArrayLike,
+) -> FloatArray:
+    """Smallest signed distance (n,) of the robot (and the truss where held) to the stems, per configuration.
+
+    `holding_truss` is one flag for all configurations or one per configuration.
+    """
+    frames = frame_poses_batch(kinematics, q)
+    held = np.broadcast_to(np.asarray(holding_truss, dtype=bool), (len(frames),))
+    per_capsule = capsules.clearances(frames, obstacles, holding_truss=True)  # (n, 5)
+    per_capsule[~held, -1] = np.inf
+    return per_capsule.min(axis=-1) if len(frames) else np.zeros(0)
