@@ -11,11 +11,11 @@ from stem_scenes import CAMERA, sample_cloud, stem
 from harvestd.config import Config
 from harvestd.vision.environment import (
     NOISE,
+    StemLimits,
     anisotropic_distance,
     build_environment_model,
     crop_box,
     dbscan_anisotropic,
-    StemLimits,
     fit_cluster,
     radius_outlier_filter,
     voxel_filter,

@@ -15,13 +15,16 @@ Pipeline (each stage a small function, reusable and tested alone):
    never above eq. 2, so no neighbour is missed), pairs whose exact eq. 2 distance exceeds eps are
    dropped, and DBSCAN runs on the sparse neighbour graph (core points, their connected components,
    border points joined to their nearest core).
-5. `fit_stem`: per cluster, the quartic curves of eq. 3. The camera sees a stem's near half-surface,
-   so a least-squares fit through the points runs ~0.7 r in front of the axis; the fit instead finds
-   the axis whose horizontal distance to every point is the stem radius (robust Gauss-Newton on the
-   ten coefficients, started from the surface fit moved r away from the camera). It is fitted on the
-   raw points behind the cluster's voxels, in centred and scaled z for conditioning, and returned in
-   absolute z. Clusters that are not stem-like (too few points, too short, too tilted, or a poor
-   fit, e.g. a leaf or a truss) are rejected with the reason.
+5. `fit_cluster`: per cluster, the quartic curves of eq. 3. The camera sees a stem's near
+   half-surface, so a least-squares fit through the points runs ~0.7 r in front of the axis; the fit
+   instead finds the tube (quartic axis and radius; stems are 4-8 mm thick) whose surface passes
+   through the points: robust Gauss-Newton, started from the points' curve moved the nominal radius
+   away from the camera. It runs on the raw points behind the cluster's voxels (an evenly strided
+   subset), in centred and scaled z for conditioning; coefficients are returned in absolute z.
+   Stems that cross or converge fall in one cluster, which one thin tube does not fit: it is split
+   by sequential RANSAC of near-vertical lines, each refined into a tube; what still does not split
+   becomes the thicker tube holding all its points. Clusters that are not stem-like (too few points,
+   too short, too tilted or too thick, e.g. a leaf or a truss) are rejected with the reason.
 
 `build_environment_model` runs the pipeline and never raises on degenerate input: an empty or
 unusable cloud gives a model with zero stems and a `reason`.
@@ -271,10 +274,10 @@ def _shape_rejection(points: FloatArray, limits: StemLimits) -> str | None:
     return None
 
 
-def _fit_tube(points: FloatArray, eye_xy: FloatArray, limits: StemLimits, start: FloatArray | None = None) -> _TubeFit:
+def _fit_tube(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> _TubeFit:
     """The quartic tube (axis and radius) whose surface passes through `points`.
 
-    Fitted on an evenly strided subset in centred, scaled z; `start` (k, 2) optionally seeds the axis.
+    Fitted on an evenly strided subset in centred, scaled z.
     """
     n = len(points)
     if n < limits.min_points:
@@ -286,7 +289,7 @@ def _fit_tube(points: FloatArray, eye_xy: FloatArray, limits: StemLimits, start:
     mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
     degree = 4 if z1 - z0 >= _SHORT_STEM else 2
     basis = np.vander((sample[:, 2] - mid) / half, degree + 1, increasing=True)
-    coef, radius = _tube_gauss_newton(sample[:, :2], basis, limits, eye_xy, start)
+    coef, radius = _tube_gauss_newton(sample[:, :2], basis, limits, eye_xy)
     stem = StemCurve(
         coef_x=_absolute_z(coef[:, 0], mid, half),
         coef_y=_absolute_z(coef[:, 1], mid, half),
@@ -305,7 +308,7 @@ def _surface_distance(stem: StemCurve, points: FloatArray) -> FloatArray:
 
 
 def _tube_gauss_newton(
-    xy: FloatArray, basis: FloatArray, limits: StemLimits, eye_xy: FloatArray, start: FloatArray | None
+    xy: FloatArray, basis: FloatArray, limits: StemLimits, eye_xy: FloatArray
 ) -> tuple[FloatArray, float]:
     """Axis coefficients (k, 2) in scaled z and the radius of the tube through the points.
 
@@ -315,10 +318,8 @@ def _tube_gauss_newton(
     """
     k = basis.shape[1]
     radius = limits.nominal_radius
-    if start is None:
-        surface = basis @ np.linalg.lstsq(basis, xy, rcond=None)[0]
-    else:
-        surface = basis @ start
+    lo, hi = _RADIUS_RANGE[0] * radius, _RADIUS_RANGE[1] * radius
+    surface = basis @ np.linalg.lstsq(basis, xy, rcond=None)[0]
     away = surface - eye_xy
     away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
     coef = np.linalg.lstsq(basis, surface + radius * away, rcond=None)[0]
@@ -333,7 +334,7 @@ def _tube_gauss_newton(
         jw = jac * weight[:, None]  # jac = -d residual / d (coef, R)
         step = np.linalg.solve(jw.T @ jac + regulariser, jw.T @ residual)
         coef = coef + step[:-1].reshape(2, k).T
-        radius = float(np.clip(radius + step[-1], _RADIUS_RANGE[0] * limits.nominal_radius, _RADIUS_RANGE[1] * limits.nominal_radius))
+        radius = float(np.clip(radius + step[-1], lo, hi))
         if np.max(np.abs(step)) < _FIT_TOLERANCE:
             break
     return coef, radius
