@@ -84,6 +84,10 @@ def main() -> None:
     report("point_jacobian(q, 6, offset)", per_call_us(lambda q: kin.point_jacobian(q, 6, (0, 0, 0.18)), qs))
     report("frame_poses(q)", per_call_us(kin.frame_poses, qs))
 
+    start = time.perf_counter()
+    kin.frame_poses_batch(qs)
+    print(f"{'frame_poses_batch(all q), per q':44s} {(time.perf_counter() - start) / len(qs) * 1e6:8.1f} us")
+
     batch = np.stack(poses[:1000])
     start = time.perf_counter()
     kin.reachable(batch)

@@ -109,6 +109,16 @@ def test_frames_match_plain_dh_product(model):
         np.testing.assert_allclose(kin.fk(q), plain[6] @ tool, atol=1e-12)
 
 
+def test_frame_poses_batch_equals_frame_poses():
+    kin = arm(dh=DHParams.from_controller(calibrated_reply()))
+    qs = np.random.default_rng(12).uniform(-LIMIT, LIMIT, (4, 5, 6))
+    batch = kin.frame_poses_batch(qs)
+    assert batch.shape == (4, 5, 7, 4, 4)
+    for index in np.ndindex(4, 5):
+        np.testing.assert_allclose(batch[index], kin.frame_poses(qs[index]), atol=1e-12)
+    assert kin.frame_poses_batch(np.zeros((0, 6))).shape == (0, 7, 4, 4)
+
+
 def test_from_config_takes_model_limits_and_tool():
     config = Config()
     kin = ArmKinematics.from_config(config)

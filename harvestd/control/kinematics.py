@@ -234,9 +234,11 @@ class ArmKinematics:
 
         self.model = pin.Model()
         self.model.name = "aubo"
+        placements = [_link_placement(dh, i) for i in range(6)]
+        self._placements = [placement.homogeneous for placement in placements]
         parent = 0
-        for i in range(6):
-            parent = self.model.addJoint(parent, pin.JointModelRZ(), _link_placement(dh, i), f"joint{i + 1}")
+        for i, placement in enumerate(placements):
+            parent = self.model.addJoint(parent, pin.JointModelRZ(), placement, f"joint{i + 1}")
         self.model.lowerPositionLimit = self.lower.copy()
         self.model.upperPositionLimit = self.upper.copy()
         self._flange = self.model.addFrame(pin.Frame("flange", 6, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
@@ -280,6 +282,26 @@ class ArmKinematics:
         """DH frames 0 (base) to 6 (flange) as a (7, 4, 4) array."""
         pin.forwardKinematics(self.model, self._data, _joints(q))
         return np.stack([placement.homogeneous for placement in self._data.oMi])
+
+    def frame_poses_batch(self, q: ArrayLike) -> FloatArray:
+        """DH frames 0-6 for many joint vectors (..., 6) at once: (..., 7, 4, 4), same values as `frame_poses`.
+
+        A numpy product of the links' fixed placements and joint rotations, for collision checks over
+        thousands of configurations, where one Pinocchio call per configuration would dominate.
+        """
+        qs = np.asarray(q, dtype=float)
+        if qs.shape[-1:] != (6,):
+            raise ValueError(f"joint vectors must be a (..., 6) array, got shape {qs.shape}")
+        flat = qs.reshape(-1, 6)
+        frames = np.empty((len(flat), 7, 4, 4))
+        frames[:, 0] = np.eye(4)
+        for i in range(6):
+            M = frames[:, i] @ self._placements[i]
+            c, s = np.cos(flat[:, i, None]), np.sin(flat[:, i, None])
+            frames[:, i + 1] = M
+            frames[:, i + 1, :, 0] = c * M[:, :, 0] + s * M[:, :, 1]  # M @ RotZ(q): only columns x, y turn
+            frames[:, i + 1, :, 1] = c * M[:, :, 1] - s * M[:, :, 0]
+        return frames.reshape(*qs.shape[:-1], 7, 4, 4)
 
     def jacobian(self, q: ArrayLike, point: Literal["tcp", "flange"] = "tcp") -> FloatArray:
         """(6, 6) Jacobian of the TCP or flange origin: rows [linear; angular], base-frame axes."""
