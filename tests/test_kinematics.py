@@ -12,6 +12,7 @@ from harvestd.control.kinematics import ArmKinematics, DHParams
 from harvestd.control.transforms import (
     approach_axis,
     approach_pose,
+    invert,
     matrix_to_pose,
     orientation_error,
     pose_to_matrix,
@@ -497,3 +498,10 @@ def test_approach_pose_has_horizontal_tool_z_and_tool_y_down(theta):
     np.testing.assert_allclose(R[:, 2], approach_axis(theta))
     np.testing.assert_allclose(R[:, 1], [0, 0, -1])
     np.testing.assert_allclose(approach_axis(0.0), [0, -1, 0], atol=1e-15)
+
+
+def test_invert_and_orientation_error():
+    T = pose_to_matrix([0.1, -0.2, 0.3, 0.4, -0.5, 0.6])
+    np.testing.assert_allclose(invert(T) @ T, np.eye(4), atol=1e-12)
+    turn = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix()
+    np.testing.assert_allclose(orientation_error(turn @ T[:3, :3], T[:3, :3]), [0.0, 0.0, 0.3], atol=1e-12)
