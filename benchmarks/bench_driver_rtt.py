@@ -27,11 +27,12 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+from harvestd.config import Config
 from harvestd.drivers.aubo_rpc import AuboRpcClient
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.drivers.aubo_types import ServoMode
 
-HOME = np.radians([0.0, -15.0, -105.0, 0.0, -90.0, 0.0])
+HOME = np.radians(Config().arm.home_deg)
 SERVO_PERIOD = 0.008
 
 

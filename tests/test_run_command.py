@@ -5,6 +5,7 @@ from __future__ import annotations
 import socket
 
 from harvestd.cli import main
+from harvestd.config import Config
 
 
 def test_run_sim_powers_up_and_homes(tmp_path, capsys):
@@ -15,7 +16,7 @@ def test_run_sim_powers_up_and_homes(tmp_path, capsys):
     assert lines[0].startswith("controller 127.0.0.1:") and lines[0].endswith("(simulated)")
     assert lines[1] == "connected, robot rob1, safety Normal"
     assert lines[2].startswith("powered up: PowerOff -> ") and " -> Running in " in lines[2]
-    assert lines[3].startswith("homed to [0.0, -15.0, -105.0, 0.0, -90.0, 0.0] deg in ")
+    assert lines[3].startswith(f"homed to {list(Config().arm.home_deg)} deg in ")
 
 
 def test_unreachable_controller_is_one_line_and_exit_2(tmp_path, capsys):
