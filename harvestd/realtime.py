@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from threadpoolctl import threadpool_limits
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_NAME = 15
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,13 @@ def make_current_thread_realtime(priority: int) -> RealtimeStatus:
     except OSError as exc:
         return RealtimeStatus("SCHED_OTHER", 0, f"SCHED_FIFO refused: {exc.strerror or exc}")
     return RealtimeStatus("SCHED_FIFO", priority)
+
+
+def name_current_thread(name: str) -> None:
+    """The kernel's name of the calling thread (15 bytes at most), so `ps -L` and `top -H` show it."""
+    libc_name = ctypes.util.find_library("c")
+    if libc_name is not None and sys.platform == "linux":
+        ctypes.CDLL(libc_name).prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
 
 
 def configure_interpreter(switch_interval_s: float) -> None:

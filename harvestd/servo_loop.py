@@ -58,7 +58,7 @@ from harvestd.drivers.aubo_types import (
     SafetyMode,
     ServoMode,
 )
-from harvestd.realtime import RealtimeStatus, configure_interpreter, make_current_thread_realtime
+from harvestd.realtime import RealtimeStatus, configure_interpreter, make_current_thread_realtime, name_current_thread
 
 FloatArray = NDArray[np.float64]
 
@@ -525,6 +525,7 @@ class ServoLoop:
     # --- the servo thread ----------------------------------------------------------------------------------
 
     def _run(self) -> None:
+        name_current_thread("harvestd-servo")
         self._realtime = make_current_thread_realtime(self.settings.realtime_priority)
         try:
             self._client.timeout = self.settings.reply_timeout_s
@@ -532,6 +533,7 @@ class ServoLoop:
         except AuboError as exc:
             self._started.set_exception(exc)
             return
+        self._heartbeat = time.monotonic()
         self._started.set_result(self._realtime)
         try:
             self._tick_until_shutdown()
