@@ -10,8 +10,9 @@ import pytest
 from harvestd.config import Config
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
-from harvestd.control.ompl_legs import BASELINES, MotionResolution, plan_leg, seed_process
-from harvestd.control.time_parameterization import LIMIT_MARGIN, Dwell, Move, time_parameterize
+from harvestd.control.ompl_legs import BASELINES, plan_leg, seed_process
+from harvestd.control.swept_check import SweptCheck, lever_arms
+from harvestd.control.time_parameterization import LIMIT_MARGIN, Dwell, Move, limit_violation, time_parameterize
 
 CONFIG = Config()
 LIMITS = JointLimits.from_arm_config(CONFIG.arm)
@@ -25,66 +26,93 @@ def _seeded() -> None:
     seed_process(7)
 
 
-def wall_in_joint_space(q: np.ndarray) -> np.ndarray:
-    """Free unless joint 1 is near zero while joint 2 is below 1.5 rad: the straight line from -1 to +1 is blocked."""
-    return ~((np.abs(q[:, 0]) < 0.3) & (q[:, 1] < 1.5))
+LEVERS = (1.2, 1.0, 0.8, 0.5, 0.4, 0.3)
 
 
-RESOLUTION = MotionResolution((1.2, 1.0, 0.8, 0.5, 0.4, 0.3), 0.005)
+def wall_clearance(q: np.ndarray) -> np.ndarray:
+    """A joint-space wall: |q1| < 0.3 with q2 < 1.5 collides, so the straight line from -1 to +1 is blocked.
+
+    Signed and 1-Lipschitz in the sweep metric, like a real clearance.
+    """
+    return np.maximum(LEVERS[0] * (np.abs(q[:, 0]) - 0.3), LEVERS[1] * (q[:, 1] - 1.5))
 
 
-def assert_within_limits(q: np.ndarray) -> None:
-    velocity = np.diff(q, axis=0) / DT
-    acceleration = np.diff(q, 2, axis=0) / DT**2
-    jerk = np.diff(q, 3, axis=0) / DT**3
-    tolerance = 1.0 + 1e-6
-    assert np.all(np.abs(velocity) <= np.asarray(LIMITS.max_velocity) * tolerance)
-    assert np.all(np.abs(acceleration) <= np.asarray(LIMITS.max_acceleration) * tolerance)
-    assert np.all(np.abs(jerk) <= np.asarray(LIMITS.max_jerk) * tolerance)
-    assert np.all(q >= LOWER) and np.all(q <= UPPER)
+WALL = SweptCheck(wall_clearance, LEVERS, margin=0.0, step=0.005)
 
 
-def test_motion_resolution_bounds_every_robot_point() -> None:
+def dense_free(check: SweptCheck, path: np.ndarray, spacing: float = 0.001) -> bool:
+    """Every configuration along the polyline, at `spacing` of sweep."""
+    for a, b in itertools.pairwise(path):
+        count = max(1, int(np.ceil(float(check.sweep(a, b)) / spacing)))
+        states = a + np.linspace(0.0, 1.0, count + 1)[:, None] * (b - a)
+        if not np.all(check.is_free(states)):
+            return False
+    return True
+
+
+def test_lever_arms_bound_how_far_the_tcp_moves() -> None:
     kinematics = ArmKinematics.from_config(CONFIG)
-    reach = 0.119 + 0.266 + 0.2565 + 0.1025 + 0.094 + 0.24
-    resolution = MotionResolution((reach,) * 6, 0.01)
+    levers = lever_arms(kinematics.dh.a, kinematics.dh.d, CONFIG.tool.length)
+    assert np.all(np.diff(levers) < 0) and levers[-1] == pytest.approx(CONFIG.tool.length)
     rng = np.random.default_rng(3)
-    for _ in range(5):
+    for _ in range(200):
+        q = rng.uniform(-3.0, 3.0, 6)
+        dq = rng.normal(0.0, 1e-4, 6)
+        frames_a, frames_b = kinematics.frame_poses(q), kinematics.frame_poses(q + dq)
+        tcp_a, tcp_b = kinematics.fk(q)[:3, 3], kinematics.fk(q + dq)[:3, 3]
+        moved = np.append(
+            np.linalg.norm(frames_b[3:, :3, 3] - frames_a[3:, :3, 3], axis=1), np.linalg.norm(tcp_b - tcp_a)
+        )
+        assert moved.max() <= np.dot(levers, np.abs(dq)) * (1 + 1e-6)
+
+
+def test_swept_check_agrees_with_a_dense_check_and_catches_a_thin_obstacle() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(60):
         a, b = rng.uniform(-2.0, 2.0, (2, 6))
-        states = resolution.interpolate(a, b)
-        assert np.allclose(states[0], a) and np.allclose(states[-1], b)
-        tips = np.array([kinematics.fk(q)[:3, 3] for q in states])
-        assert np.max(np.linalg.norm(np.diff(tips, axis=0), axis=1)) <= 0.01
-    dense, owner = resolution.densify(np.stack([a, b, a]))
-    assert owner[0] == 0 and set(owner[1:]) == {1, 2} and np.allclose(dense[-1], a)
+        if not np.all(WALL.is_free(np.stack([a, b]))):
+            continue
+        assert WALL.motion_is_free(a, b) == dense_free(WALL, np.stack([a, b]))
+
+    # A 2 mm slab across the motion, far thinner than the first coarse spacing: still found.
+    def slab(q: np.ndarray) -> np.ndarray:
+        return np.abs(LEVERS[2] * (q[:, 2] - 0.33)) - 0.001
+
+    thin = SweptCheck(slab, LEVERS, margin=0.0, step=0.0005)
+    a, b = np.zeros(6), np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    assert thin.is_free(np.stack([a, b])).all()
+    assert not thin.motion_is_free(a, b)
+    samples = a + np.linspace(0.0, 1.0, 11)[:, None] * (b - a)  # 10 cm steps: none lands in the slab
+    assert thin.is_free(samples).all()
+    assert not thin.polyline_is_free(samples).all()
 
 
 @pytest.mark.parametrize("planner", BASELINES)
 def test_each_planner_goes_around_a_joint_space_wall(planner: str) -> None:
     start, goal = -np.ones(6), np.ones(6)
-    assert not wall_in_joint_space(RESOLUTION.interpolate(start, goal)).all()  # the straight line is blocked
-    leg = plan_leg(planner, start, goal, wall_in_joint_space, LOWER, UPPER, RESOLUTION, 5.0, 0.05, 0.1)
+    assert not WALL.motion_is_free(start, goal)
+    leg = plan_leg(planner, start, goal, WALL, LOWER, UPPER, 5.0, 0.05, 0.1)
     assert leg.ok, leg.reason
     assert leg.path is not None
     assert np.array_equal(leg.path[0], start) and np.array_equal(leg.path[-1], goal)
-    dense, _ = RESOLUTION.densify(leg.path)
-    assert wall_in_joint_space(dense).all()
+    assert dense_free(WALL, leg.path)
     assert leg.nodes >= 2
     assert leg.solve_time_s > 0.0
 
 
 def test_a_colliding_goal_is_reported_not_planned() -> None:
-    leg = plan_leg("rrtconnect", -np.ones(6), np.zeros(6), wall_in_joint_space, LOWER, UPPER, RESOLUTION, 1.0, 0.0, 0.1)
+    leg = plan_leg("rrtconnect", -np.ones(6), np.zeros(6), WALL, LOWER, UPPER, 1.0, 0.0, 0.1)
     assert not leg.ok
     assert leg.reason == "the goal configuration collides"
 
 
 def test_an_enclosed_goal_times_out() -> None:
-    def boxed_in(q: np.ndarray) -> np.ndarray:
+    def shell(q: np.ndarray) -> np.ndarray:
         distance = np.linalg.norm(q - 1.0, axis=1)
-        return (distance < 0.2) | (distance > 0.4)
+        return np.maximum(0.2 - distance, distance - 0.4)
 
-    leg = plan_leg("rrtconnect", -np.ones(6), np.ones(6), boxed_in, LOWER, UPPER, RESOLUTION, 0.2, 0.0, 0.1)
+    boxed_in = SweptCheck(shell, (1.0,) * 6, margin=0.0, step=0.005)
+    leg = plan_leg("rrtconnect", -np.ones(6), np.ones(6), boxed_in, LOWER, UPPER, 0.2, 0.0, 0.1)
     assert not leg.ok
     assert leg.reason == "no path within the time limit"
 
@@ -106,7 +134,7 @@ def always_free(q: np.ndarray, phase: str) -> np.ndarray:
 
 def test_blended_trajectory_respects_the_limits_and_passes_the_servo_limiter_unchanged() -> None:
     trajectory = time_parameterize(program(), LIMITS, DT, 0.2, always_free)
-    assert_within_limits(trajectory.q)
+    assert limit_violation(trajectory.q, DT, LIMITS) is None
     assert np.allclose(trajectory.q[0], POLYLINE[0]) and np.allclose(trajectory.q[-1], POLYLINE[0])
     assert np.allclose(trajectory.qd[-1], 0.0)
     limiter = JointLimiter(LIMITS, DT, trajectory.q[0])
@@ -120,6 +148,15 @@ def test_blended_trajectory_respects_the_limits_and_passes_the_servo_limiter_unc
     assert np.allclose(trajectory.q[cut], POLYLINE[-1])
     assert phases.index("retract") == cut[-1] + 1
     assert 0.9 * LIMIT_MARGIN * min(LIMITS.max_velocity) < np.abs(trajectory.qd).max()  # at full speed
+
+
+def test_the_limit_check_can_fail() -> None:
+    trajectory = time_parameterize(program(), LIMITS, DT, 0.2, always_free)
+    too_fast = trajectory.q[::2]  # the same path in half the time
+    assert "speed" in (limit_violation(too_fast, DT, LIMITS) or "")
+    jolt = trajectory.q.copy()
+    jolt[100:, 0] += 0.002
+    assert limit_violation(jolt, DT, LIMITS) is not None
 
 
 def test_blending_is_faster_than_stopping_at_every_via_point() -> None:

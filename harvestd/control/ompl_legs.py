@@ -1,10 +1,8 @@
 """One joint-space query through OMPL: the building block of the sampling-based baselines.
 
-The configuration space is `RealVectorStateSpace(6)` bounded by the joint limits. Straight motions
-are checked by a motion validator that samples them densely enough that no point of the robot moves
-more than `step` metres between checked configurations (a bound from the lever arm of each joint),
-and checks all those configurations in one vectorised call: a thin stem cannot slip between two
-checks, and the per-call overhead of Python is paid once per motion, not once per state.
+The configuration space is `RealVectorStateSpace(6)` bounded by the joint limits. Configurations
+and straight motions are checked by a `SweptCheck` (certified from clearances, vectorised, so that
+no stem slips between two checked configurations) installed as OMPL's motion validator.
 
 Each planner stops at its first solution (RRT-Connect by nature; AORRTC through an exact-solution
 termination condition; PRM* through an unreachable cost threshold); the asymptotically optimal
@@ -17,7 +15,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,64 +24,30 @@ import ompl.geometric as og
 import ompl.util as ou
 from numpy.typing import ArrayLike, NDArray
 
+from harvestd.control.swept_check import SweptCheck
+
 FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 BaselineName = Literal["rrtconnect", "aorrtc", "prmstar"]
 BASELINES: tuple[BaselineName, ...] = ("rrtconnect", "aorrtc", "prmstar")
 
-# (n, 6) configurations -> (n,) True where collision-free.
-ConfigurationCheck = Callable[[FloatArray], BoolArray]
-
 
 def seed_process(seed: int) -> None:
     """Seed OMPL's sampling once per process, before any planner exists; silence its logging."""
-    ou.setLogLevel(ou.LOG_ERROR)
+    ou.setLogLevel(ou.LOG_NONE)  # failures come back as reasons; AORRTC logs a false error on straight paths
     ou.RNG.setSeed(int(seed))
 
 
-@dataclass(frozen=True)
-class MotionResolution:
-    """Interpolates straight joint motions so that no robot point moves more than `step` between samples.
+class _SweptMotionValidator(ob.MotionValidator):
+    """OMPL's motion check through `SweptCheck`: certified, vectorised, once per motion."""
 
-    A point at distance `r` from joint `j`'s axis moves at most `r |dq_j|` when that joint turns by
-    `dq_j`, so `sum_j lever_arm[j] |dq_j|` bounds the motion of every point of the robot.
-    """
-
-    lever_arm: tuple[float, ...]  # per joint: the farthest robot (or held-truss) point from its axis, m
-    step: float  # m
-
-    def interpolate(self, q_a: ArrayLike, q_b: ArrayLike) -> FloatArray:
-        """Configurations from `q_a` to `q_b` inclusive, `(n, 6)` with n >= 2."""
-        a = np.asarray(q_a, dtype=float)
-        b = np.asarray(q_b, dtype=float)
-        sweep = float(np.dot(self.lever_arm, np.abs(b - a)))
-        count = max(1, math.ceil(sweep / self.step))
-        return a + np.linspace(0.0, 1.0, count + 1)[:, None] * (b - a)
-
-    def densify(self, q: FloatArray) -> tuple[FloatArray, NDArray[np.int64]]:
-        """All configurations along the polyline `q` (n, 6), and for each the index of the vertex it ends at."""
-        pieces = [q[:1]]
-        owner = [np.zeros(1, dtype=np.int64)]
-        for k in range(1, len(q)):
-            piece = self.interpolate(q[k - 1], q[k])[1:]
-            pieces.append(piece)
-            owner.append(np.full(len(piece), k, dtype=np.int64))
-        return np.concatenate(pieces), np.concatenate(owner)
-
-
-class _StraightMotionValidator(ob.MotionValidator):
-    """OMPL's motion check, all configurations of a motion in one vectorised call."""
-
-    def __init__(self, si: ob.SpaceInformation, resolution: MotionResolution, is_free: ConfigurationCheck) -> None:
+    def __init__(self, si: ob.SpaceInformation, check: SweptCheck) -> None:
         super().__init__(si)
-        self._resolution = resolution
-        self._is_free = is_free
+        self._check = check
         self.valid_motions = 0
 
     def checkMotion(self, s1: ob.State, s2: ob.State) -> bool:
-        states = self._resolution.interpolate(_to_array(s1), _to_array(s2))
-        ok = bool(np.all(self._is_free(states[1:])))
+        ok = self._check.motion_is_free(_to_array(s1), _to_array(s2))
         self.valid_motions += ok
         return ok
 
@@ -107,10 +70,9 @@ def plan_leg(
     planner: BaselineName,
     q_start: ArrayLike,
     q_goal: ArrayLike,
-    is_free: ConfigurationCheck,
+    check: SweptCheck,
     lower: ArrayLike,
     upper: ArrayLike,
-    resolution: MotionResolution,
     timeout_s: float,
     optimize_s: float,
     simplify_s: float,
@@ -120,7 +82,7 @@ def plan_leg(
     start_q = np.asarray(q_start, dtype=float)
     goal_q = np.asarray(q_goal, dtype=float)
     for what, q in (("start", start_q), ("goal", goal_q)):
-        if not bool(is_free(q[None, :])[0]):
+        if not bool(check.is_free(q)[0]):
             return LegResult(None, 0, time.perf_counter() - started, f"the {what} configuration collides")
     space = ob.RealVectorStateSpace(6)
     bounds = ob.RealVectorBounds(6)
@@ -129,8 +91,8 @@ def plan_leg(
         bounds.setHigh(j, float(hi))
     space.setBounds(bounds)
     si = ob.SpaceInformation(space)
-    si.setStateValidityChecker(lambda state: bool(is_free(_to_array(state)[None, :])[0]))
-    validator = _StraightMotionValidator(si, resolution, is_free)
+    si.setStateValidityChecker(lambda state: bool(check.is_free(_to_array(state))[0]))
+    validator = _SweptMotionValidator(si, check)
     si.setMotionValidator(validator)
     si.setup()
     start = space.allocState()
@@ -160,10 +122,25 @@ def plan_leg(
         search.solve(ob.timedPlannerTerminationCondition(optimize_s))
     nodes = _node_count(search, si, validator)
     path = pdef.getSolutionPath()
-    og.PathSimplifier(si).simplify(path, simplify_s)
+    _shorten(si, path, simplify_s)
     via = np.array([_to_array(path.getState(k)) for k in range(path.getStateCount())])
     via[0], via[-1] = start_q, goal_q  # exactly, not as float round-trips through OMPL
     return LegResult(_drop_repeats(via), nodes, time.perf_counter() - started)
+
+
+def _shorten(si: ob.SpaceInformation, path: og.PathGeometric, budget_s: float) -> None:
+    """Shortcut the path within the budget: OMPL's vertex reduction and partial shortcuts, no B-spline
+    smoothing (its many extra states would each become a via point; the timing blends corners instead)."""
+    simplifier = og.PathSimplifier(si)
+    deadline = time.perf_counter() + budget_s
+    simplifier.reduceVertices(path)
+    simplifier.collapseCloseVertices(path)
+    while time.perf_counter() < deadline:
+        length = path.length()
+        simplifier.partialShortcutPath(path)
+        simplifier.reduceVertices(path)
+        if path.length() > length - 1e-6:
+            break
 
 
 def _make_planner(name: BaselineName, si: ob.SpaceInformation) -> ob.Planner:
@@ -176,7 +153,7 @@ def _make_planner(name: BaselineName, si: ob.SpaceInformation) -> ob.Planner:
     raise ValueError(f"unknown baseline planner {name!r}; expected one of {', '.join(BASELINES)}")
 
 
-def _node_count(search: ob.Planner, si: ob.SpaceInformation, validator: _StraightMotionValidator) -> int:
+def _node_count(search: ob.Planner, si: ob.SpaceInformation, validator: _SweptMotionValidator) -> int:
     """The planner data's vertices; AORRTC exports none, so its accepted motions stand in."""
     data = ob.PlannerData(si)
     search.getPlannerData(data)

@@ -183,3 +183,24 @@ def _track(
             target += 1
             inp.target_position = [float(x) for x in waypoints[target]]
     return np.array(qs), np.array(qds), np.array(qdds), np.array(segment)
+
+
+def limit_violation(q: FloatArray, dt: float, limits: JointLimits, tolerance: float = 1e-6) -> str | None:
+    """What a sampled trajectory (T, 6) breaks of `limits`, None when nothing.
+
+    Finite differences of samples are averages of the true derivatives over one to three periods, so
+    a trajectory within its limits passes; any stream (OPS's rollout or a baseline's) can be checked.
+    """
+    q = np.asarray(q, dtype=float)
+    if np.any(q < np.asarray(limits.lower) - tolerance) or np.any(q > np.asarray(limits.upper) + tolerance):
+        return "a joint leaves its position range"
+    scale = 1.0 + tolerance
+    for order, (name, bound) in enumerate(
+        (("speed", limits.max_velocity), ("acceleration", limits.max_acceleration), ("jerk", limits.max_jerk)), 1
+    ):
+        if len(q) > order:
+            derivative = np.diff(q, order, axis=0) / dt**order
+            worst = np.max(np.abs(derivative) / np.asarray(bound))
+            if worst > scale:
+                return f"{name} reaches {worst:.3f} of its limit"
+    return None
