@@ -82,8 +82,8 @@ class CameraConfig:
     frame_timeout_s: float = _opt(1.0, POSITIVE, 60.0)
     max_frame_age_s: float = _opt(0.25, POSITIVE, 60.0)
     reset_after_failures: int = _opt(3, 1, 1000)
-    base_from_camera_xyz: tuple[float, ...] = _opt((0.30, 0.05, 0.40), -10.0, 10.0, length=3)
-    base_from_camera_quat_xyzw: tuple[float, ...] = _opt((0.1707, 0.723, -0.6515, -0.1538), -1.0, 1.0, length=4)
+    base_from_camera_xyz: tuple[float, ...] = _opt((0.30, 0.15, 0.35), -10.0, 10.0, length=3)
+    base_from_camera_quat_xyzw: tuple[float, ...] = _opt((0.1511, 0.7364, -0.646, -0.1326), -1.0, 1.0, length=4)
 
 
 @dataclass(frozen=True)
@@ -129,6 +129,8 @@ class PlannerConfig:
     entry_distance: float = _opt(0.12, 0.0, 1.0)
     exit_distance: float = _opt(0.18, 0.0, 1.0)
     max_lift: float = _opt(0.15, 0.0, 1.0)
+    lift_step: float = _opt(0.05, 0.0, 1.0)
+    arm_clearance: float = _opt(0.005, 0.0, 1.0)
     place_point: tuple[float, ...] = _opt((0.35, 0.15, 0.25), -10.0, 10.0, length=3)
     timeout_s: float = _opt(5.0, POSITIVE, 600.0)
     baseline_timeout_s: float = _opt(2.0, POSITIVE, 600.0)

@@ -1,0 +1,195 @@
+"""Pixels and aligned depth to base-frame points: the pick point `P_d` and the obstacle cloud around it.
+
+Projection follows librealsense (`rs2_project_point_to_pixel`, `rs2_deproject_pixel_to_point`): pixel
+(0, 0) is the centre of the top-left pixel, the optical frame has x right, y down, z forward, and the
+distortion models and coefficient order (k1, k2, p1, p2, k3) are theirs. The functions here are
+vectorised numpy versions of those two, checked against pyrealsense2 in the tests.
+
+The pick point's depth is the median over a small window of the valid depths **of the nearest
+surface** in it: the peduncle is a few pixels wide, and background pixels in the window (a stem or
+the next row behind it) must not drag the median.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+from harvestd.config import CameraConfig, EnvironmentConfig, ToolConfig
+from harvestd.drivers.camera import CameraIntrinsics, RgbdFrame
+
+FloatArray = NDArray[np.float64]
+
+_UNDISTORT_ITERATIONS = 10  # as librealsense
+SURFACE_GAP = 0.015  # m: depths further apart than this (plus noise) in the window are different surfaces
+SURFACE_GAP_PER_M2 = 0.01  # the gap grows with range squared, like the stereo noise
+MIN_SURFACE_PIXELS = 3
+
+
+def base_from_camera(camera: CameraConfig) -> FloatArray:
+    """The 4x4 pose of the camera's optical frame in the arm's base frame (the hand-eye calibration)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(camera.base_from_camera_quat_xyzw).as_matrix()
+    T[:3, 3] = camera.base_from_camera_xyz
+    return T
+
+
+def project_points(intrinsics: CameraIntrinsics, points: ArrayLike) -> FloatArray:
+    """(n, 2) pixels of (n, 3) points in the optical frame (`rs2_project_point_to_pixel`)."""
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    k1, k2, p1, p2, k3 = intrinsics.coeffs
+    if intrinsics.model in ("modified_brown_conrady", "inverse_brown_conrady"):
+        r2 = x * x + y * y
+        f = 1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+        x, y = x * f, y * f
+        x, y = x + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x), y + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y)
+    elif intrinsics.model == "brown_conrady":
+        r2 = x * x + y * y
+        f = 1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+        x, y = x * f + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x), y * f + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y)
+    return np.column_stack((x * intrinsics.fx + intrinsics.ppx, y * intrinsics.fy + intrinsics.ppy))
+
+
+def undistort(intrinsics: CameraIntrinsics, pixels: ArrayLike) -> FloatArray:
+    """(n, 2) normalised image coordinates (x/z, y/z) of (n, 2) pixels: the rays of `deproject_pixels`."""
+    uv = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    x0 = (uv[:, 0] - intrinsics.ppx) / intrinsics.fx
+    y0 = (uv[:, 1] - intrinsics.ppy) / intrinsics.fy
+    k1, k2, p1, p2, k3 = intrinsics.coeffs
+    x, y = x0.copy(), y0.copy()
+    if intrinsics.model == "modified_brown_conrady":
+        raise ValueError("cannot deproject from a forward-distorted (modified Brown-Conrady) image")
+    if intrinsics.model in ("inverse_brown_conrady", "brown_conrady"):
+        inverse = intrinsics.model == "inverse_brown_conrady"
+        for _ in range(_UNDISTORT_ITERATIONS):
+            r2 = x * x + y * y
+            icdist = 1.0 / (1.0 + ((k3 * r2 + k2) * r2 + k1) * r2)
+            xq, yq = (x / icdist, y / icdist) if inverse else (x, y)
+            dx = 2.0 * p1 * xq * yq + p2 * (r2 + 2.0 * xq * xq)
+            dy = 2.0 * p2 * xq * yq + p1 * (r2 + 2.0 * yq * yq)
+            x, y = (x0 - dx) * icdist, (y0 - dy) * icdist
+    return np.column_stack((x, y))
+
+
+def deproject_pixels(intrinsics: CameraIntrinsics, pixels: ArrayLike, depth: ArrayLike) -> FloatArray:
+    """(n, 3) optical-frame points of (n, 2) pixels at depths (n,) in metres (`rs2_deproject_pixel_to_point`)."""
+    xy = undistort(intrinsics, pixels)
+    z = np.asarray(depth, dtype=float).reshape(-1)
+    return np.column_stack((xy * z[:, None], z))
+
+
+@functools.lru_cache(maxsize=8)
+def pixel_rays(intrinsics: CameraIntrinsics) -> FloatArray:
+    """(H, W, 2) normalised coordinates of every pixel centre (read-only, cached per intrinsics)."""
+    v, u = np.mgrid[0 : intrinsics.height, 0 : intrinsics.width]
+    rays = undistort(intrinsics, np.column_stack((u.ravel(), v.ravel()))).reshape(
+        intrinsics.height, intrinsics.width, 2
+    )
+    rays.flags.writeable = False
+    return rays
+
+
+@dataclass(frozen=True, eq=False)
+class PickPointResult:
+    """The pick point of one pixel, or why there is none (`point` is None then)."""
+
+    pixel: tuple[float, float]
+    point: FloatArray | None  # base frame
+    point_camera: FloatArray | None  # optical frame
+    depth: float | None  # metres, the foreground median
+    surface_pixels: int  # window pixels on the foreground surface
+    valid_pixels: int  # window pixels with any depth
+    reason: str | None
+
+    @property
+    def ok(self) -> bool:
+        return self.point is not None
+
+
+def foreground_depth(depths: ArrayLike, min_pixels: int = MIN_SURFACE_PIXELS) -> tuple[float, int] | None:
+    """Median depth of the nearest surface among `depths` (metres, > 0), and how many pixels it has.
+
+    Sorted depths split into surfaces where consecutive values jump by more than the noise allows;
+    the nearest surface with at least `min_pixels` pixels wins (a lone nearer pixel is noise), else
+    the largest. None when there is no depth at all.
+    """
+    d = np.sort(np.asarray(depths, dtype=float).ravel())
+    d = d[d > 0]
+    if not len(d):
+        return None
+    gap = SURFACE_GAP + SURFACE_GAP_PER_M2 * d[:-1] ** 2
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(d) > gap) + 1, [len(d)]))
+    sizes = np.diff(starts)
+    big = np.flatnonzero(sizes >= min(min_pixels, len(d)))
+    k = int(big[0]) if len(big) else int(np.argmax(sizes))
+    surface = d[starts[k] : starts[k + 1]]
+    return float(np.median(surface)), len(surface)
+
+
+def pick_point(
+    frame: RgbdFrame, pixel: tuple[float, float], camera: CameraConfig, environment: EnvironmentConfig
+) -> PickPointResult:
+    """The base-frame point under `pixel` (sub-pixel, colour image) with the window's foreground depth."""
+    u, v = float(pixel[0]), float(pixel[1])
+    intr = frame.intrinsics
+    if not (math.isfinite(u) and math.isfinite(v)) or not (
+        -0.5 <= u < intr.width - 0.5 and -0.5 <= v < intr.height - 0.5
+    ):
+        return PickPointResult((u, v), None, None, None, 0, 0, f"pixel ({u:.1f}, {v:.1f}) is outside the image")
+    half = environment.depth_window_px // 2
+    col, row = round(u), round(v)
+    window = frame.depth[max(row - half, 0) : row + half + 1, max(col - half, 0) : col + half + 1]
+    valid = window[window > 0].astype(float) * frame.depth_scale
+    found = foreground_depth(valid)
+    if found is None:
+        size = environment.depth_window_px
+        return PickPointResult(
+            (u, v), None, None, None, 0, 0, f"no valid depth in the {size}x{size} window at ({u:.1f}, {v:.1f})"
+        )
+    depth, surface = found
+    point_camera = deproject_pixels(intr, [(u, v)], [depth])[0]
+    T = base_from_camera(camera)
+    point = T[:3, :3] @ point_camera + T[:3, 3]
+    return PickPointResult((u, v), point, point_camera, depth, surface, int(valid.size), None)
+
+
+def obstacle_cloud(
+    frame: RgbdFrame,
+    pick_point: ArrayLike,
+    camera: CameraConfig,
+    environment: EnvironmentConfig,
+    exclude_truss: ToolConfig | None = None,
+) -> FloatArray:
+    """(n, 3) base-frame points of every `cloud_stride_px`-th depth pixel inside the crop box around `P_d`.
+
+    With `exclude_truss`, points inside the held-truss envelope under the pick point (the tool's
+    `truss_radius` around the vertical through `P_d`, from just above it to `truss_bottom` below) are
+    dropped: they are the target truss's fruits, not obstacles, and no stem can pass through there
+    without the truss touching it.
+    """
+    stride = environment.cloud_stride_px
+    rays = pixel_rays(frame.intrinsics)[::stride, ::stride].reshape(-1, 2)
+    depth = frame.depth[::stride, ::stride].reshape(-1)
+    valid = depth > 0
+    z = depth[valid].astype(float) * frame.depth_scale
+    points_camera = np.column_stack((rays[valid] * z[:, None], z))
+    T = base_from_camera(camera)
+    points = points_camera @ T[:3, :3].T + T[:3, 3]
+    centre = np.asarray(pick_point, dtype=float).reshape(3)
+    half = np.asarray(environment.crop_half_extent, dtype=float)
+    keep = np.all(np.abs(points - centre) <= half, axis=1)
+    if exclude_truss is not None:
+        offset = points - centre
+        inside = (
+            (np.hypot(offset[:, 0], offset[:, 1]) < exclude_truss.truss_radius)
+            & (offset[:, 2] < 0.01)
+            & (offset[:, 2] > -exclude_truss.truss_bottom)
+        )
+        keep &= ~inside
+    return points[keep]
