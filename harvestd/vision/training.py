@@ -14,9 +14,12 @@ a box centre, and its pixel becomes a 3-D point.
 
 from __future__ import annotations
 
+import functools
 import math
+import multiprocessing
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -26,11 +29,40 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
+from harvestd.config import Config
+from harvestd.drivers.camera import RgbdFrame
+from harvestd.errors import HarvestdError
 from harvestd.vision.boxes import PAD_VALUE, Letterbox
 from harvestd.vision.yolo import STRIDE, YoloNet, decode_boxes
+from sim_drivers.d415 import SimulatedD415, TrussLabel
+from sim_drivers.greenhouse import generate_greenhouse
 
 IntArray = NDArray[np.int64]
 FloatArray = NDArray[np.float64]
+
+PICK_BOX_M = 0.025  # side of the pick-point box at the peduncle's range
+MIN_TRUSS_PIXELS = 40  # a truss showing fewer pixels is too little to learn from (nor to be asked of the net)
+
+
+@dataclass(frozen=True)
+class TrainingClasses:
+    """Indices of the three classes that simulated labels produce, in `detector.class_names`."""
+
+    ripe: int
+    unripe: int
+    pick_point: int
+
+    @classmethod
+    def from_config(cls, config: Config) -> TrainingClasses:
+        detector = config.detector
+        names = detector.class_names
+        others = [n for n in names if n not in (detector.ripe_class, detector.pick_point_class)]
+        if len(names) != 3 or len(others) != 1:
+            raise HarvestdError(
+                "detector.class_names: training on simulated frames needs exactly three classes: "
+                f"detector.ripe_class, one class for unripe trusses and detector.pick_point_class, got {list(names)}"
+            )
+        return cls(names.index(detector.ripe_class), names.index(others[0]), names.index(detector.pick_point_class))
 
 
 @dataclass(frozen=True)
@@ -67,6 +99,9 @@ class TrainingSettings:
     warmup_steps: int = 100
     ema_decay: float = 0.998
     seed: int = 0
+    canvas: tuple[int, int] = (256, 192)
+    """Training crop (w, h), multiples of the stride: the network is fully convolutional, and crops of the
+    letterboxed frame cost half of the full input per step for the same detail."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +113,85 @@ class GridTargets:
     col: torch.Tensor
     boxes: torch.Tensor
     classes: torch.Tensor
+
+
+def pick_box_side_px(depth_m: float, focal_px: float) -> float:
+    """The pick-point box: `PICK_BOX_M` across at the peduncle's range, so its size tells the network nothing
+    the image does not, and NMS keeps neighbouring trusses' pick points apart."""
+    return PICK_BOX_M * focal_px / max(depth_m, 0.05)
+
+
+def labelled_frame(frame: RgbdFrame, labels: Sequence[TrussLabel], class_names: TrainingClasses) -> LabelledImage:
+    """Boxes of one simulated frame: every truss with enough visible pixels (its class by ripeness), and a
+    pick-point box centred on the pick pixel wherever the peduncle itself shows there."""
+    boxes: list[tuple[float, ...]] = []
+    classes: list[int] = []
+    for label in labels:
+        if label.box is None or label.visible_pixels < MIN_TRUSS_PIXELS:
+            continue
+        boxes.append(label.box)
+        classes.append(class_names.ripe if label.ripe else class_names.unripe)
+        if label.pick_visible:
+            u, v = label.pick_pixel
+            half = pick_box_side_px(label.pick_point_camera[2], frame.intrinsics.fx) / 2.0
+            boxes.append((u - half, v - half, u + half, v + half))
+            classes.append(class_names.pick_point)
+    return LabelledImage(frame.color, np.array(boxes, dtype=float).reshape(-1, 4), np.array(classes, dtype=np.int64))
+
+
+def greenhouse_samples(seed: int, config: Config, class_names: TrainingClasses) -> list[LabelledImage]:
+    """Two letterboxed training frames of greenhouse `seed`: as generated, and with some trusses already
+    picked (what the camera sees mid-harvest, with pick points that were hidden now in view)."""
+    greenhouse = generate_greenhouse(seed, config.scene.trusses, config)
+    camera = SimulatedD415(greenhouse, config.camera, seed)
+    camera.connect()
+    rng = np.random.default_rng(seed)
+    samples = [_capture_sample(camera, class_names, config)]
+    present = [i for i, _ in greenhouse.present()]
+    for index in rng.choice(present, size=int(rng.integers(1, len(present))), replace=False):
+        camera.remove_truss(int(index))
+    samples.append(_capture_sample(camera, class_names, config))
+    camera.disconnect()
+    return samples
+
+
+def _capture_sample(camera: SimulatedD415, class_names: TrainingClasses, config: Config) -> LabelledImage:
+    frame = camera.read(timeout=1.0)
+    return letterbox_sample(labelled_frame(frame, camera.truth(), class_names), config.detector.input_size)
+
+
+def render_training_set(
+    first_seed: int, frames: int, config: Config, workers: int = 1, log: Callable[[str], None] | None = None
+) -> list[LabelledImage]:
+    """`frames` letterboxed frames from greenhouses `first_seed`, `first_seed + 1`, ..., two per greenhouse."""
+    class_names = TrainingClasses.from_config(config)
+    seeds = range(first_seed, first_seed + (frames + 1) // 2)
+    render = functools.partial(greenhouse_samples, config=config, class_names=class_names)
+    samples: list[LabelledImage] = []
+    started = time.monotonic()
+    if workers <= 1:
+        batches: Iterable[list[LabelledImage]] = map(render, seeds)
+        samples = _collect(batches, frames, started, log)
+    else:
+        context = multiprocessing.get_context("spawn")  # torch's threads do not survive a fork
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_quiet_worker) as pool:
+            samples = _collect(pool.map(render, seeds, chunksize=4), frames, started, log)
+    return samples[:frames]
+
+
+def _collect(
+    batches: Iterable[list[LabelledImage]], frames: int, started: float, log: Callable[[str], None] | None
+) -> list[LabelledImage]:
+    samples: list[LabelledImage] = []
+    for batch in batches:
+        samples += batch
+        if log and len(samples) % 100 < len(batch):
+            log(f"rendered {min(len(samples), frames)}/{frames} frames ({time.monotonic() - started:.0f} s)")
+    return samples
+
+
+def _quiet_worker() -> None:
+    torch.set_num_threads(1)
 
 
 def letterbox_sample(sample: LabelledImage, input_size: int) -> LabelledImage:
@@ -92,24 +206,19 @@ def letterbox_sample(sample: LabelledImage, input_size: int) -> LabelledImage:
     return LabelledImage(np.ascontiguousarray(resized), boxes, sample.classes)
 
 
-def training_canvas(sample_size: tuple[int, int], input_size: int) -> tuple[int, int]:
-    """Canvas (w, h) for training: the letterboxed image's extent rounded up to the network stride, plus a band
-    of padding, so a batch costs less than the full square without the network never seeing the pad."""
-    letterbox = Letterbox.fit(sample_size[0], sample_size[1], input_size)
-    w, h = letterbox.resized_size
-    return min(input_size, _round_up(w + 32, 32)), min(input_size, _round_up(h + 32, 32))
-
-
 def augment(
     sample: LabelledImage, canvas: tuple[int, int], rng: np.random.Generator, aug: Augmentation
 ) -> LabelledImage:
-    """A random affine (scale about the centre, shift, mirror) into `canvas`, colour jitter and noise."""
+    """A random affine (scale, shift, mirror) into `canvas`, colour jitter and noise."""
     height, width = sample.image.shape[:2]
     s = rng.uniform(*aug.scale)
     flip = aug.flip and rng.random() < 0.5
     sx = -s if flip else s
-    tx = canvas[0] / 2.0 + rng.uniform(-aug.shift_px, aug.shift_px) - sx * (width - 1) / 2.0
-    ty = canvas[1] / 2.0 + rng.uniform(-aug.shift_px, aug.shift_px) - s * (height - 1) / 2.0
+    # Shift so that any part of an image larger than the canvas (a crop) comes into view, plus some jitter.
+    span_x = abs(s * width - canvas[0]) / 2.0 + aug.shift_px
+    span_y = abs(s * height - canvas[1]) / 2.0 + aug.shift_px
+    tx = canvas[0] / 2.0 + rng.uniform(-span_x, span_x) - sx * (width - 1) / 2.0
+    ty = canvas[1] / 2.0 + rng.uniform(-span_y, span_y) - s * (height - 1) / 2.0
     matrix = np.array([[sx, 0.0, tx], [0.0, s, ty]])
     image = cv2.warpAffine(
         sample.image,
@@ -235,7 +344,6 @@ def to_batch(samples: Sequence[LabelledImage]) -> torch.Tensor:
 def train_network(
     samples: Sequence[LabelledImage],
     num_classes: int,
-    input_size: int,
     settings: TrainingSettings,
     augmentation: Augmentation | None = None,
     log: Callable[[str], None] | None = None,
@@ -246,7 +354,7 @@ def train_network(
     augmentation = augmentation or Augmentation()
     torch.manual_seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
-    canvas = _canvas_for(samples, input_size)
+    canvas = settings.canvas
     grid = (canvas[1] // STRIDE, canvas[0] // STRIDE)
     net = YoloNet(num_classes).to(memory_format=torch.channels_last).train()
     ema = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(settings.ema_decay), use_buffers=True)
@@ -277,12 +385,6 @@ def train_network(
     trained = ema.module
     assert isinstance(trained, YoloNet)
     return trained.to(memory_format=torch.contiguous_format).eval()
-
-
-def _canvas_for(samples: Sequence[LabelledImage], input_size: int) -> tuple[int, int]:
-    widths = {s.image.shape[1] for s in samples}
-    heights = {s.image.shape[0] for s in samples}
-    return training_canvas((max(widths), max(heights)), input_size)
 
 
 def _lr_factor(step: int, total: int, warmup: int) -> float:
