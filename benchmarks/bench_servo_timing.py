@@ -1,0 +1,267 @@
+"""How punctually servo targets reach the controller: an asyncio task vs the dedicated servo thread.
+
+Starts `harvestd sim-arm` (a separate process) on a free loopback port, powers the simulated arm up,
+and streams the same slow in-limit trajectory (through the same `JointLimiter`, one servoJoint and
+one getJointPositions per tick, absolute deadlines that skip whole late periods) for `--seconds`:
+
+- `asyncio`: a task on the daemon's asyncio client (`AuboRpcClient`), `asyncio.sleep` to each deadline;
+- `thread SCHED_OTHER` / `thread SCHED_FIFO`: `harvestd.servo_loop.ServoLoop` on its own blocking
+  connection, at realtime priority 0 and at `servo.realtime_priority`;
+
+each idle and with a thread beside it running pure-Python work (as planning or telemetry would). The
+switch interval is `servo.switch_interval_s` in every run (the daemon sets it process-wide).
+
+Figures come from the controller's servo log (`Sim.getServoLog`: each accepted target with its arrival
+time on the shared monotonic clock): lateness of each arrival against the ideal 8 ms grid through the
+earliest arrivals (median, p99, max), the spacing of arrivals, and the deadlines missed, i.e. ticks
+later than one period (by the loop's design such a tick takes the next slot and its own is skipped).
+
+    .venv/bin/python benchmarks/bench_servo_timing.py [--seconds 20] [--variants asyncio,other,fifo]
+
+The machine has 2 cores shared with the simulator process and whatever else runs: figures are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+from harvestd.config import Config
+from harvestd.control.limiter import JointLimiter, JointLimits
+from harvestd.drivers.aubo_rpc import AuboRpcClient
+from harvestd.drivers.aubo_sync import AuboSyncClient
+from harvestd.drivers.aubo_types import ServoMode
+from harvestd.servo_loop import ServoLoop, ServoSettings, StreamTrajectory
+
+CONFIG = Config()
+SETTINGS = ServoSettings.from_config(CONFIG)
+PERIOD = SETTINGS.period_s
+LIMITS = JointLimits.from_arm_config(CONFIG.arm)
+SIMULATOR_PRIORITY = 70
+
+
+@dataclass(frozen=True)
+class Figures:
+    label: str
+    targets: int
+    lateness_ms: np.ndarray
+    spacing_ms: np.ndarray
+    missed: int
+
+    def row(self) -> str:
+        late50, late99 = np.percentile(self.lateness_ms, [50, 99])
+        gap50, gap99 = np.percentile(self.spacing_ms, [50, 99])
+        return (
+            f"{self.label:<40} {self.targets:>6} {late50:>7.2f} {late99:>7.2f} {self.lateness_ms.max():>7.2f}"
+            f" {gap50:>7.2f} {gap99:>7.2f} {self.spacing_ms.max():>7.2f} {self.missed:>7}"
+        )
+
+
+def grid_figures(label: str, arrivals: np.ndarray, period: float) -> Figures:
+    """Lateness against the grid whose phase is that of the earliest arrivals (the end of the widest gap
+    between arrival phases modulo the period), and the slots of that grid no target arrived in."""
+    t = arrivals - arrivals[0]
+    phases = np.sort(np.mod(t, period))
+    gaps = np.diff(np.append(phases, phases[0] + period))
+    phase = phases[(int(np.argmax(gaps)) + 1) % len(phases)]
+    shifted = t - phase
+    slot = np.floor(shifted / period)
+    lateness = shifted - slot * period
+    missed = int(slot[-1] - slot[0] + 1 - len(np.unique(slot)))
+    return Figures(label, len(arrivals), lateness * 1e3, np.diff(arrivals) * 1e3, missed)
+
+
+def sine_stream(q0: np.ndarray, seconds: float) -> StreamTrajectory:
+    """A slow swing of every joint about `q0`, at rest at both ends (whole periods of a raised cosine)."""
+    swing = 4.0
+    n = round(math.ceil(seconds / swing) * swing / PERIOD) + 1
+    t = np.arange(n)[:, None] * PERIOD
+    q = q0 + 0.2 * (1.0 - np.cos(2.0 * math.pi * t / swing)) / 2.0
+    return StreamTrajectory.from_samples(q, ["bench"] * n, PERIOD)
+
+
+def cpu_times() -> np.ndarray:
+    """The machine's cumulative CPU time by kind (`/proc/stat`: user nice system idle iowait irq softirq steal)."""
+    with open("/proc/stat") as stat:
+        return np.array(stat.readline().split()[1:9], dtype=float)
+
+
+def steal_share(before: np.ndarray, after: np.ndarray) -> float:
+    """The share of CPU time the VM host took away (steal): its stalls are no fault of the loop."""
+    spent = after - before
+    return float(spent[7] / spent.sum()) if spent.sum() else 0.0
+
+
+def python_load(stop: threading.Event) -> None:
+    """Pure-Python work holding the GIL as much as the interpreter lets it."""
+    x = 0
+    while not stop.is_set():
+        for i in range(10_000):
+            x += i * i
+
+
+def with_load(loaded: bool, run: Callable[[], None]) -> None:
+    stop = threading.Event()
+    worker = threading.Thread(target=python_load, args=(stop,), daemon=True)
+    if loaded:
+        worker.start()
+    try:
+        run()
+    finally:
+        stop.set()
+        if loaded:
+            worker.join()
+
+
+# --- the two ways of streaming -------------------------------------------------------------------------------
+
+
+async def stream_asyncio(port: int, trajectory: StreamTrajectory) -> None:
+    async with AuboRpcClient("127.0.0.1", port, call_timeout=1.0) as client:
+        q0 = await client.joint_positions()
+        limiter = JointLimiter(LIMITS, PERIOD, q0)
+        await client.set_servo_mode(ServoMode.PLANNED)
+        origin, k = time.monotonic(), 0
+        for i in range(len(trajectory)):
+            k += 1
+            deadline = origin + k * PERIOD
+            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+            k += max(0, int((time.monotonic() - deadline) // PERIOD))
+            q = limiter.step_track(trajectory.q[i], trajectory.qd[i], trajectory.qdd[i])
+            await client.servo_joint(q, t=PERIOD, lookahead_time=SETTINGS.lookahead_s, gain=SETTINGS.gain)
+            await client.joint_positions()
+        await client.set_servo_mode(ServoMode.OFF)
+
+
+def stream_thread(port: int, trajectory: StreamTrajectory, priority: int) -> str:
+    """Stream through `ServoLoop`; returns its scheduling and its own view (wake lateness, reply times)."""
+    settings = dataclasses.replace(SETTINGS, realtime_priority=priority)
+    loop = ServoLoop(AuboSyncClient("127.0.0.1", port), LIMITS, settings)
+    status = loop.start()
+    wake_max = reply_max = 0.0
+    try:
+        loop.arm().result(5.0)
+        motion = loop.execute(trajectory)
+        while not motion.done():
+            time.sleep(0.5)  # the loop's statistics cover the last second
+            stats = loop.statistics()
+            wake_max, reply_max = max(wake_max, stats.lateness_max_ms), max(reply_max, stats.reply_max_ms)
+        motion.result()
+        loop.disarm().result(5.0)
+        stats = loop.statistics()
+    finally:
+        loop.stop()
+    own = f"wake late max {wake_max:.2f} ms, reply max {reply_max:.2f} ms, deadlines missed {stats.missed}"
+    return f"{status.describe()}|{own}"
+
+
+# --- the controller ------------------------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def start_simulator(port: int) -> tuple[subprocess.Popen[str], str]:
+    """`harvestd sim-arm`, at SCHED_FIFO below the servo thread when permitted: a real controller is a
+    real-time system, and the figures should time the sender, not the simulator's own scheduling."""
+    command = [sys.executable, "-m", "harvestd", "sim-arm", "--port", str(port)]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
+    assert process.stdout is not None
+    line = process.stdout.readline()
+    if "listening" not in line:
+        process.kill()
+        raise SystemExit(f"sim-arm did not start: {line!r}")
+    try:
+        os.sched_setscheduler(process.pid, os.SCHED_FIFO, os.sched_param(SIMULATOR_PRIORITY))
+    except OSError as exc:
+        return process, f"SCHED_OTHER ({exc.strerror})"
+    return process, f"SCHED_FIFO {SIMULATOR_PRIORITY}"
+
+
+def servo_log(control: AuboSyncClient, start: int) -> np.ndarray:
+    """Every target accepted since log index `start`: rows [t_arrival, q1..q6]."""
+    rows, index = [], start
+    while True:
+        page = control.call("Sim.getServoLog", [index])
+        rows.extend(page["entries"])
+        if page["next"] == index or not page["entries"]:
+            return np.array(rows)
+        index = page["next"]
+
+
+def power_up(control: AuboSyncClient) -> None:
+    for method, mode in (("poweron", "Idle"), ("startup", "Running")):
+        control.call(f"rob1.RobotManage.{method}")
+        deadline = time.monotonic() + 10.0
+        while control.call("rob1.RobotState.getRobotModeType") != mode:
+            if time.monotonic() > deadline:
+                raise SystemExit(f"the simulated arm did not reach {mode}")
+            time.sleep(0.02)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0, help="streaming time of each run")
+    parser.add_argument("--variants", default="asyncio,other,fifo", help="comma-separated: asyncio, other, fifo")
+    args = parser.parse_args()
+    sys.setswitchinterval(SETTINGS.switch_interval_s)
+    port = free_port()
+    simulator, simulator_scheduling = start_simulator(port)
+    figures: list[Figures] = []
+    try:
+        with AuboSyncClient("127.0.0.1", port, timeout=2.0) as control:
+            power_up(control)
+            q0 = np.asarray(control.joint_positions())
+            trajectory = sine_stream(q0, args.seconds)
+            runs: dict[str, Callable[[], str]] = {
+                "asyncio": lambda: (asyncio.run(stream_asyncio(port, trajectory)), "asyncio task|")[1],
+                "other": lambda: "thread SCHED_OTHER|" + stream_thread(port, trajectory, 0).split("|")[1],
+                "fifo": lambda: "thread " + stream_thread(port, trajectory, SETTINGS.realtime_priority),
+            }
+            for variant in args.variants.split(","):
+                for loaded in (False, True):
+                    start = control.call("Sim.getState")["servo_log_next"]
+                    labels: list[str] = []
+                    before = cpu_times()
+                    with_load(loaded, lambda: labels.append(runs[variant]()))  # noqa: B023 - called at once
+                    steal = steal_share(before, cpu_times())
+                    log = servo_log(control, start)
+                    name, own = labels[0].split("|")
+                    figures.append(grid_figures(f"{name}, {'python load' if loaded else 'idle'}", log[:, 0], PERIOD))
+                    notes = [f"VM steal {steal:.0%}"] + ([own] if own else [])
+                    print(figures[-1].row(), f"  [{'; '.join(notes)}]", flush=True)
+    finally:
+        simulator.terminate()
+        simulator.wait(10)
+    print()
+    print(
+        f"servo targets at `harvestd sim-arm` (separate process, {simulator_scheduling}), {args.seconds:g} s a run "
+        f"at {1 / PERIOD:g} Hz, switch interval {SETTINGS.switch_interval_s * 1e3:g} ms, {os.cpu_count()} cores shared"
+    )
+    print(
+        f"{'variant':<40} {'ticks':>6} {'late50':>7} {'late99':>7} {'lateMax':>7} {'gap50':>7} {'gap99':>7}"
+        f" {'gapMax':>7} {'>period':>7}   (ms)"
+    )
+    for figure in figures:
+        print(figure.row())
+
+
+if __name__ == "__main__":
+    main()
