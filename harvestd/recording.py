@@ -12,11 +12,12 @@ Topics (JSON encoding, JSON schemas from `harvestd.foxglove`):
 | `/events` | `foxglove.Log` | harvest events, and the recorder's own notices |
 
 Producers only append to bounded deques: joint states (the bulk) to a ring that drops its oldest
-samples when the writer falls behind, everything else to a queue that drops its oldest entry when
-full; drops are counted and written as a warning on `/events`. JPEG encoding and JSON happen on the
-writer thread. Chunks are closed at `record.chunk_size` bytes or `record.max_chunk_age_s`, whichever
-comes first, and every closed chunk is flushed to the OS at once, so a killed daemon leaves a file
-readable up to its last complete chunk; a clean close writes the summary (index, statistics).
+samples when the writer falls behind, colour frames to a short one of their own, everything else to
+a queue that drops its oldest entry when full; drops are counted and written as a warning on
+`/events`. JPEG encoding and JSON happen on the writer thread. Chunks are closed at
+`record.chunk_size` bytes or `record.max_chunk_age_s`, whichever comes first, and every closed chunk
+is flushed to the OS at once, so a killed daemon leaves a file readable up to its last complete
+chunk; a clean close writes the summary (index, statistics).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -40,8 +41,10 @@ from numpy.typing import ArrayLike, NDArray
 from harvestd import foxglove
 from harvestd.config import RecordConfig, ToolConfig
 from harvestd.errors import HarvestdError
-from harvestd.servo_loop import ServoSample
 from harvestd.vision.stems import StemCurve
+
+if TYPE_CHECKING:
+    from harvestd.servo_loop import ServoSample
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +57,8 @@ TOPICS = {
     "/events": "foxglove.Log",
 }
 SAMPLE_CAPACITY = 4096  # ~33 s of servo ticks
-MESSAGE_CAPACITY = 256  # other messages waiting for the writer (images are the large ones)
+MESSAGE_CAPACITY = 256  # other messages waiting for the writer
+IMAGE_CAPACITY = 8  # colour frames waiting for JPEG encoding (~1 MB each, raw)
 WRITER_POLL_S = 0.02
 JPEG_QUALITY = 85
 
@@ -96,6 +100,7 @@ class Recorder:
         self._tool = tool or ToolConfig()
         self._samples: deque[ServoSample] = deque(maxlen=sample_capacity)
         self._messages: deque[_Entry] = deque(maxlen=message_capacity)
+        self._images: deque[_Entry] = deque(maxlen=IMAGE_CAPACITY)
         self._dropped: Counter[str] = Counter()
         self._reported: Counter[str] = Counter()
         self._images_seen = 0
@@ -219,9 +224,10 @@ class Recorder:
         self._put("/events", ns, lambda: foxglove.log(ns, level, message))
 
     def _put(self, topic: str, ns: int, build: Callable[[], dict[str, Any]]) -> None:
-        if len(self._messages) == self._messages.maxlen:
-            self._dropped[self._messages[0].topic] += 1
-        self._messages.append(_Entry(topic, ns, build))
+        pending = self._images if topic == "/camera/color" else self._messages
+        if len(pending) == pending.maxlen:
+            self._dropped[pending[0].topic] += 1
+        pending.append(_Entry(topic, ns, build))
 
     def _ns(self, t: float) -> int:
         return self._epoch_ns + round(t * 1e9)
@@ -249,10 +255,11 @@ class Recorder:
                 sample = self._samples.popleft()
                 ns = self._ns(sample.t)
                 entries.append(("/joint_states", ns, _joint_state(ns, sample)))
-        with contextlib.suppress(IndexError):
-            while True:
-                entry = self._messages.popleft()
-                entries.append((entry.topic, entry.ns, entry.build))
+        for pending in (self._messages, self._images):
+            with contextlib.suppress(IndexError):
+                while True:
+                    entry = pending.popleft()
+                    entries.append((entry.topic, entry.ns, entry.build))
         notice = self._drop_notice()
         if notice is not None:
             entries.append(notice)

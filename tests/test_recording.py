@@ -185,11 +185,15 @@ def test_every_image_every_th_frame_is_kept(tmp_path):
 
 def test_a_full_queue_drops_the_oldest_joint_states_and_says_so(tmp_path):
     path = tmp_path / "drops.mcap"
+    frame = np.zeros((480, 640, 3), dtype=np.uint8)
     with Recorder(path, SETTINGS, sample_capacity=10) as recorder:
         for i in range(2000):  # far faster than a servo loop: the writer polls every 20 ms
             recorder.offer(sample(i))
+        for i in range(30):
+            recorder.image(60.0 + i, frame)
         recorder.event(100.0, "after the burst")
     dropped = recorder.dropped["/joint_states"]
+    assert recorder.written["/camera/color"] + recorder.dropped.get("/camera/color", 0) == 30
 
     _, messages = read_all(path)
 
@@ -199,9 +203,13 @@ def test_a_full_queue_drops_the_oldest_joint_states_and_says_so(tmp_path):
     assert states[-1][1]["position"] == pytest.approx(sample(1999).q.tolist())  # the newest survive
     notices = [m["message"] for _, m in messages["/events"] if m["level"] == foxglove.WARNING]
     assert notices and all(n.startswith("recording fell behind: dropped ") for n in notices)
-    reported = sum(int(n.split("dropped ", 1)[1].split(" on ", 1)[0]) for n in notices)
+    reported = 0
+    for notice in notices:  # "recording fell behind: dropped 12 on /camera/color, 1960 on /joint_states (in all: ...)"
+        for part in notice.split("dropped ", 1)[1].split(" (in all", 1)[0].split(", "):
+            count, topic = part.split(" on ")
+            reported += int(count) if topic == "/joint_states" else 0
     assert reported == dropped
-    assert f"(in all: {dropped} on /joint_states)" in notices[-1]
+    assert f"{dropped} on /joint_states)" in notices[-1]
 
 
 def test_an_unwritable_path_is_a_clear_error(tmp_path):
