@@ -1,9 +1,15 @@
-"""`harvestd run` (interim, until the daemon lands): bring the arm up, homed and idle, and say what happened.
+"""`harvestd run [--config FILE] [--sim] [--bunches N] [--record FILE.mcap] [--seed S]`: the daemon.
 
-With `--sim` (or `arm.driver = "sim"`) the simulated ARCS controller runs in-process on loopback; otherwise
-the controller at `arm.host:arm.port` is reached with bounded retries. Either way: connect, check the robot
-name, power up to Running, home to `arm.home_deg` with moveJoint, one line per step. A controller that is
-unreachable or refuses start-up is a `ControllerError`: one line on stderr, exit 2.
+Without `--sim` it runs as a systemd service until SIGTERM: homed and idle, harvesting on `cmd/start`
+(at once with `harvest.autostart`). With `--sim` (the same as `arm.driver = "sim"` and `camera.driver =
+"sim"`) the simulated ARCS controller runs in this process on loopback, the simulated D415 in the
+daemon's worker looks at the greenhouse of `scene.seed` (`--seed`), and a `SimWorld` decides from the
+controller's tool outputs what each cut really did; the daemon harvests every ripe truss it can (or
+`--bunches N`), prints one line per truss and a summary, and exits 0.
+
+The simulator thread is started at SCHED_FIFO `SIMULATOR_PRIORITY`, below the servo thread, when the
+process may: a real controller answers from a real-time core, and an in-process simulator scheduled
+like any other thread would make its own latency look like the daemon's.
 """
 
 from __future__ import annotations
@@ -12,68 +18,101 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
-import math
-import time
+import logging
+import sys
+import threading
 from collections.abc import Iterator
+from concurrent.futures import Future
 
-from harvestd.config import ArmConfig, Config
-from harvestd.drivers.aubo_rpc import AuboRpcClient
-from harvestd.drivers.aubo_types import AuboConnectionError, AuboError, os_error_text
+from harvestd.config import Config
+from harvestd.daemon import Daemon
+from harvestd.drivers.aubo_types import os_error_text
 from harvestd.errors import ControllerError
+from harvestd.realtime import make_current_thread_realtime
+from harvestd.worker import SimScene
+from sim_drivers.arcs import SimArcsThread
+from sim_drivers.world import SimWorld
 
-POWER_UP_TIMEOUT_S = 30.0
+SIMULATOR_PRIORITY = 70  # below servo.realtime_priority (80 by default)
 
 
 def main(args: argparse.Namespace, config: Config) -> int:
+    config = with_arguments(config, args)
+    simulated = config.arm.driver == "sim" and config.camera.driver == "sim"
+    logging.basicConfig(
+        level=logging.WARNING if simulated else logging.INFO,
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    world = SimWorld.from_seed(config.scene.seed, config) if config.camera.driver == "sim" else None
+    with simulated_controller(config, world) as config:
+        daemon = Daemon(config, scene_source=None if world is None else WorldScene(world), exit_when_done=simulated)
+        return asyncio.run(daemon.run())
+
+
+def with_arguments(config: Config, args: argparse.Namespace) -> Config:
+    """The configuration with the command line's overrides applied."""
     if args.sim:
         config = config.with_sim()
-    with _controller(config) as (arm, label):
-        print(f"controller {arm.host}:{arm.port} ({label})", flush=True)
-        asyncio.run(_bring_up(arm))
-    return 0
+    if args.record is not None:
+        config = dataclasses.replace(config, record=dataclasses.replace(config.record, path=args.record))
+    if args.seed is not None:
+        config = dataclasses.replace(config, scene=dataclasses.replace(config.scene, seed=args.seed))
+    if args.bunches is not None:
+        config = dataclasses.replace(config, harvest=dataclasses.replace(config.harvest, bunches=args.bunches))
+    return config
+
+
+class WorldScene:
+    """The daemon's view of the simulated world: what the simulated camera shows; one greenhouse, then done."""
+
+    def __init__(self, world: SimWorld) -> None:
+        self.world = world
+
+    def scene(self) -> SimScene:
+        return SimScene(self.world.greenhouse.seed, self.world.removed)
+
+    def next_scene(self) -> bool:
+        return False
 
 
 @contextlib.contextmanager
-def _controller(config: Config) -> Iterator[tuple[ArmConfig, str]]:
-    """The arm configuration to connect with: the configured controller, or a simulated one started here."""
+def simulated_controller(config: Config, world: SimWorld | None) -> Iterator[Config]:
+    """The configuration to run with: as given, or pointing at a simulated controller started here."""
     if config.arm.driver != "sim":
-        yield config.arm, "configured"
+        print(f"controller {config.arm.host}:{config.arm.port}", flush=True)
+        yield config
         return
-    from sim_drivers.arcs import SimArcsThread
-
-    sim = SimArcsThread(port=config.sim.port, model=config.arm.model, cycle_s=config.sim.cycle_s)
+    sim = SimArcsThread(
+        port=config.sim.port,
+        model=config.arm.model,
+        cycle_s=config.sim.cycle_s,
+        on_tool_output=None if world is None else world.on_tool_output,
+    )
     try:
-        host, port = sim.start()
+        host, port = start_realtime(sim, SIMULATOR_PRIORITY)
     except OSError as exc:
         reason = os_error_text(exc)
         raise ControllerError(f"simulated controller: cannot listen on 127.0.0.1:{config.sim.port}: {reason}") from None
+    print(f"controller {host}:{port} (simulated)", flush=True)
     try:
-        yield dataclasses.replace(config.arm, host=host, port=port), "simulated"
+        yield dataclasses.replace(config, arm=dataclasses.replace(config.arm, host=host, port=port))
     finally:
         sim.stop()
 
 
-async def _bring_up(arm: ArmConfig) -> None:
-    client = AuboRpcClient.from_config(arm)
-    try:
-        await client.connect_with_retries(arm.connect_retries)
-    except AuboConnectionError as exc:
-        raise ControllerError(str(exc)) from None
-    try:
-        names = await client.robot_names()
-        if arm.robot_name not in names:
-            raise ControllerError(
-                f"{client.address}: no robot {arm.robot_name!r} (arm.robot_name); the controller has {list(names)}"
-            )
-        print(f"connected, robot {arm.robot_name}, safety {await client.safety_mode()}", flush=True)
-        start = time.monotonic()
-        modes = await client.power_up(POWER_UP_TIMEOUT_S)
-        print(f"powered up: {' -> '.join(modes)} in {time.monotonic() - start:.1f} s", flush=True)
-        q_home = [math.radians(d) for d in arm.home_deg]
-        seconds = await client.home(q_home, speed=arm.home_speed, acceleration=arm.home_acceleration)
-        print(f"homed to {list(arm.home_deg)} deg in {seconds:.1f} s", flush=True)
-        print("idle (the harvest cycle comes with the daemon)", flush=True)
-    except AuboError as exc:
-        raise ControllerError(f"arm start-up failed: {exc}") from None
-    finally:
-        await client.close()
+def start_realtime(sim: SimArcsThread, priority: int) -> tuple[str, int]:
+    """`sim.start()` from a thread at SCHED_FIFO `priority` (when permitted), so the simulator's thread inherits it."""
+    started: Future[tuple[str, int]] = Future()
+
+    def start() -> None:
+        make_current_thread_realtime(priority)
+        try:
+            started.set_result(sim.start())
+        except Exception as exc:  # handed to the caller, who re-raises it
+            started.set_exception(exc)
+
+    starter = threading.Thread(target=start, name="sim-starter")
+    starter.start()
+    starter.join()
+    return started.result()

@@ -1,0 +1,631 @@
+"""The harvesting daemon: asyncio owns the drivers, the planner's worker and telemetry, and wires the parts.
+
+Start-up: connect to the controller (bounded retries; unreachable is a `ControllerError`, one line and
+exit 2), power up, read the calibrated kinematics when `arm.use_controller_kinematics`, start the
+perception worker loading, home with moveJoint, arm the servo loop, open telemetry and the recording,
+and tell systemd READY once homed and the worker is loaded. Shutdown (SIGTERM, SIGINT, or the end of a
+`--sim` harvest): the activity is cancelled (a motion brakes), the servo loop brakes and leaves servo
+mode, the recording is closed with its summary, zenoh is closed; exit 0.
+
+The state machine (`harvestd.states`) says what the robot does; every change is published on `state`
+(repeated at 1 Hz by telemetry) and logged in the recording. One activity task runs at a time: a
+harvest (`harvestd.harvest_cycle`), a homing, or a recovery from a fault. A fault (the servo loop
+stopped the arm, a tool output was refused, the camera or the worker failed) is held: state `fault`
+with its reason, no motion, until `resume` or `home` brings the controller back (reconnected,
+protective stop unlocked, powered), homes with moveJoint and re-arms the servo loop.
+
+Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, figures in its report):
+- the servo loop: a SCHED_FIFO thread with its own blocking controller connection
+  (`harvestd.servo_loop`); nothing else in the process sends servo targets or holds it up for long;
+- this event loop: the state machine, commands, the asyncio arm driver (power, homing, tool outputs),
+  the harvest cycle's bookkeeping and the 10 Hz frame transforms for the recording;
+- the worker process (`harvestd.worker`): camera reads, the detector (torch), the environment model,
+  OPS and its rollout. In this process they would hold the GIL for tens of milliseconds at a time;
+  there they cost the servo thread nothing but a share of the second core;
+- threads of the telemetry publisher, the recorder's writer, zenoh and the systemd watchdog, each
+  draining bounded buffers the servo thread only appends to;
+- the simulated controller (`--sim`): `SimArcsThread` in this process, started at SCHED_FIFO just
+  below the servo thread, so its replies and its arrival log time the sender, as a real controller's
+  real-time core would (see `harvestd.commands.run`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import signal
+import time
+from collections.abc import Awaitable, Callable, Coroutine, Mapping
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from harvestd import foxglove
+from harvestd.config import Config
+from harvestd.control.kinematics import ArmKinematics, DHParams
+from harvestd.control.limiter import JointLimits
+from harvestd.control.transforms import invert
+from harvestd.drivers.aubo_rpc import AuboRpcClient
+from harvestd.drivers.aubo_sync import AuboSyncClient
+from harvestd.drivers.aubo_types import AuboConnectionError, AuboError, AuboStateError, RobotMode, SafetyMode
+from harvestd.errors import ControllerError
+from harvestd.harvest_cycle import CycleFault, HarvestCycle, joint_move
+from harvestd.outcomes import Summary, TrussResult
+from harvestd.realtime import configure_interpreter
+from harvestd.recording import Recorder
+from harvestd.sd_notify import Notifier, WatchdogFeeder
+from harvestd.servo_loop import (
+    ArmStopped,
+    MotionFinished,
+    PhaseEntered,
+    SampleRing,
+    ServoEvent,
+    ServoFault,
+    ServoLoop,
+    ServoSample,
+    ServoSettings,
+    ServoStateError,
+    StreamTrajectory,
+)
+from harvestd.states import CommandContext, Snapshot, State, StateMachine, Verb, decide
+from harvestd.telemetry import CommandReply, DaemonState, PickReport, Telemetry, from_asyncio
+from harvestd.vision.deproject import base_from_camera
+from harvestd.worker import Perception, PlannedPick, PlanningWorker, Refusal, SimScene, WorkerError
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+POWER_UP_TIMEOUT_S = 30.0
+UNLOCK_TIMEOUT_S = 5.0
+TF_INTERVAL_S = 0.1  # frame transforms (and the held truss) in the recording
+SERVO_CALL_TIMEOUT_S = 10.0  # arming, holding, disarming: answered within a tick or a brake
+STOP_WAIT_S = 5.0
+
+
+class SceneSource(Protocol):
+    """The simulated world behind `--sim`: what the simulated camera shows, and the next row when one is done."""
+
+    def scene(self) -> SimScene: ...
+    def next_scene(self) -> bool: ...
+
+
+class Daemon:
+    def __init__(
+        self,
+        config: Config,
+        *,
+        scene_source: SceneSource | None = None,
+        exit_when_done: bool = False,
+        say: Callable[[str], None] | None = None,
+    ) -> None:
+        self.config = config
+        self._scene_source = scene_source
+        self._exit_when_done = exit_when_done
+        self._say = say or _print
+        self.states = StateMachine(self._on_state_change)
+        self._q_home = np.radians(config.arm.home_deg)
+        self._limits = JointLimits.from_arm_config(config.arm)
+        self._home_limits = dataclasses.replace(
+            self._limits,
+            max_velocity=tuple(min(v, config.arm.home_speed) for v in self._limits.max_velocity),
+            max_acceleration=tuple(min(a, config.arm.home_acceleration) for a in self._limits.max_acceleration),
+        )
+        self._period = 1.0 / config.servo.rate_hz
+        self._arm: AuboRpcClient | None = None
+        self._servo: ServoLoop | None = None
+        self._samples: SampleRing | None = None
+        self._latest: ServoSample | None = None
+        self._telemetry: Telemetry | None = None
+        self._recorder: Recorder | None = None
+        self._worker: PlanningWorker | None = None
+        self._kinematics: ArmKinematics | None = None
+        self.cycle: HarvestCycle | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._activity: asyncio.Task[None] | None = None
+        self._pause_requested = False
+        self._resumed = asyncio.Event()
+        self._resume_to = State.PERCEIVING
+        self._phase_sink: Callable[[str], None] | None = None
+        self._holding_truss = False
+        self._shutdown = asyncio.Event()
+        self._finished = asyncio.Event()
+        self._started = asyncio.Event()
+        self.faults = 0
+
+    # --- lifecycle -----------------------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        """Start up, run until SIGTERM/SIGINT (or, with `exit_when_done`, the end of the harvest), shut down."""
+        self._loop = asyncio.get_running_loop()
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            self._loop.add_signal_handler(signum, self.request_shutdown)
+        try:
+            async with contextlib.AsyncExitStack() as stack:
+                await self._start_up(stack)
+                self._started.set()
+                if self._exit_when_done or self.config.harvest.autostart:
+                    self._start_harvest()
+                await self._until_shutdown()
+        finally:
+            for signum in (signal.SIGTERM, signal.SIGINT):
+                self._loop.remove_signal_handler(signum)
+        assert self.cycle is not None
+        self._say(Summary.of(self.cycle.book.results, self.faults).line())
+        return 0
+
+    def request_shutdown(self) -> None:
+        self._shutdown.set()
+
+    async def wait_started(self) -> None:
+        await self._started.wait()
+
+    async def _until_shutdown(self) -> None:
+        waits = [asyncio.ensure_future(self._shutdown.wait())]
+        if self._exit_when_done:
+            waits.append(asyncio.ensure_future(self._finished.wait()))
+        try:
+            await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for wait in waits:
+                wait.cancel()
+
+    async def _start_up(self, stack: contextlib.AsyncExitStack) -> None:
+        config = self.config
+        configure_interpreter(config.servo.switch_interval_s)  # before the worker is spawned: it inherits BLAS=1
+        arm = AuboRpcClient.from_config(config.arm)
+        try:
+            await arm.connect_with_retries(config.arm.connect_retries)
+        except AuboConnectionError as exc:
+            raise ControllerError(str(exc)) from None
+        stack.push_async_callback(arm.close)
+        self._arm = arm
+        try:
+            names = await arm.robot_names()
+            if config.arm.robot_name not in names:
+                raise ControllerError(
+                    f"{arm.address}: no robot {config.arm.robot_name!r} (arm.robot_name); "
+                    f"the controller has {list(names)}"
+                )
+            started = time.monotonic()
+            modes = await arm.power_up(POWER_UP_TIMEOUT_S)
+            self._say(f"powered up: {' -> '.join(modes)} in {time.monotonic() - started:.1f} s")
+            dh = await self._controller_kinematics(arm)
+        except AuboError as exc:
+            raise ControllerError(f"arm start-up failed: {exc}") from None
+        self._kinematics = ArmKinematics.from_config(config, dh)
+        self._worker = worker = PlanningWorker(config, dh)
+        worker.start()
+        stack.callback(worker.close)
+        self.cycle = HarvestCycle(config, worker, self)
+        try:
+            seconds = await self._home_by_move_joint()
+        except AuboError as exc:
+            raise ControllerError(f"arm start-up failed: cannot home: {exc}") from None
+        self._say(f"homed to {list(config.arm.home_deg)} deg in {seconds:.1f} s")
+        await self._start_servo(stack)
+        self._telemetry = Telemetry(config, handler=from_asyncio(asyncio.get_running_loop(), self.command))
+        self._telemetry.open()
+        stack.callback(self._telemetry.close)
+        assert self._servo is not None
+        self._telemetry.follow_servo(self._servo.subscribe(), self._servo.statistics)
+        self._publish(self.states.snapshot)
+        if config.record.path:
+            self._recorder = Recorder(config.record.path, config.record, config.tool).open()
+            stack.callback(self._recorder.close)
+            self._servo.add_sink(self._recorder)
+        source = await worker.ready()
+        transforms = asyncio.create_task(self._record_transforms(), name="transforms")
+        stack.push_async_callback(_cancel, transforms)
+        stack.push_async_callback(self._stop_arm)  # runs first on the way out: nothing may move after it
+        notifier = Notifier()
+        feeder = WatchdogFeeder(notifier, lambda: self._servo is not None and self._servo.alive)
+        feeder.start()
+        stack.callback(feeder.stop)
+        stack.callback(notifier.stopping)
+        record = f", recording {config.record.path}" if config.record.path else ""
+        realtime = self._servo.realtime.describe()
+        notifier.ready(f"homed and idle; servo loop {realtime}")
+        self._say(f"ready: servo loop {realtime}, detector {Path(source).name}{record}")
+
+    async def _controller_kinematics(self, arm: AuboRpcClient) -> DHParams | None:
+        if not self.config.arm.use_controller_kinematics:
+            return None
+        params = await arm.kinematics_param(True)
+        try:
+            return DHParams.from_controller(dataclasses.asdict(params))
+        except ValueError as exc:
+            raise ControllerError(f"arm.use_controller_kinematics: {exc}") from None
+
+    async def _start_servo(self, stack: contextlib.AsyncExitStack) -> None:
+        config = self.config
+        client = AuboSyncClient.from_config(config.arm, timeout=config.servo.reply_timeout_s)
+        servo = ServoLoop(client, self._limits, ServoSettings.from_config(config), on_event=self._on_servo_event)
+        self._samples = servo.subscribe(256)
+        try:
+            await asyncio.to_thread(servo.start)
+        except AuboError as exc:
+            raise ControllerError(f"servo connection: {exc}") from None
+        stack.callback(servo.stop)
+        self._servo = servo
+        try:
+            await self._servo_call(servo.arm())
+        except (ServoFault, ServoStateError) as exc:
+            raise ControllerError(f"cannot enter servo mode: {exc}") from None
+
+    async def _stop_arm(self) -> None:
+        """On the way out: end the activity (a motion brakes), brake the stream and leave servo mode."""
+        await self._end_activity()
+        if self._servo is not None:
+            try:
+                await self._servo_call(self._servo.disarm())
+            except (ServoFault, ServoStateError, TimeoutError) as exc:
+                log.warning("shutdown: leaving servo mode: %s", exc)
+
+    # --- commands (telemetry's queryables) -------------------------------------------------------------------
+
+    async def command(self, verb: str, args: Mapping[str, Any]) -> CommandReply:
+        decision = decide(Verb(verb), self._command_context())
+        if not decision.accepted:
+            return CommandReply.refuse(decision.reason or f"{verb}: refused")
+        action = {
+            Verb.START: self._on_start,
+            Verb.STOP: self._on_stop,
+            Verb.PAUSE: self._on_pause,
+            Verb.RESUME: self._on_resume,
+            Verb.HOME: self._on_home,
+        }[Verb(verb)]
+        await action()
+        leads_to = decision.leads_to or self.states.state
+        self._note(f"command {verb}: accepted, leads to {leads_to}")
+        return CommandReply.accept(DaemonState(str(leads_to)))
+
+    def _command_context(self) -> CommandContext:
+        snapshot = self.states.snapshot
+        return CommandContext(
+            state=snapshot.state,
+            fault=snapshot.fault,
+            pause_pending=self._pause_requested and snapshot.state is not State.PAUSED,
+            resume_state=self._resume_to,
+            controller_connected=self._arm is not None and self._arm.is_connected,
+        )
+
+    async def _on_start(self) -> None:
+        self._start_harvest()
+
+    async def _on_stop(self) -> None:
+        await self._end_activity()
+        self._pause_requested = False
+        await self._open_cutter_quietly()
+        if self.states.state is not State.FAULT:
+            self.states.enter(State.IDLE)
+
+    async def _on_pause(self) -> None:
+        self._pause_requested = True
+        if self.states.state is State.APPROACHING and self._servo is not None:
+            self._servo.hold()  # the motion ends held; the cycle pauses and plans again on resume
+
+    async def _on_resume(self) -> None:
+        if self.states.state is State.FAULT:
+            self._begin(self._recover(then_harvest=True))
+            return
+        self._pause_requested = False
+        self._resumed.set()
+
+    async def _on_home(self) -> None:
+        if self.states.state is State.FAULT:
+            self._begin(self._recover(then_harvest=False))
+            return
+        await self._end_activity()
+        self._pause_requested = False
+        self._begin(self._home_then_idle())
+
+    # --- activities ------------------------------------------------------------------------------------------
+
+    def _begin(self, activity: Coroutine[Any, Any, None]) -> None:
+        assert self._activity is None or self._activity.done(), "one activity at a time"
+        self._activity = asyncio.create_task(activity, name="activity")
+
+    async def _end_activity(self) -> None:
+        task, self._activity = self._activity, None
+        if task is not None and not task.done():
+            await _cancel(task)
+
+    def _start_harvest(self) -> None:
+        self._pause_requested = False
+        self.states.enter(State.PERCEIVING)
+        self._begin(self._harvest())
+
+    async def _harvest(self) -> None:
+        assert self.cycle is not None
+        try:
+            await self.cycle.run(self.config.harvest.bunches)
+            await self._home_streamed()
+            self.states.enter(State.IDLE)
+            self._finished.set()
+        except CycleFault:
+            pass  # the fault is held (state fault, reason published); resume or home recovers
+        except WorkerError as exc:
+            self._hold_now()
+            self._fault(str(exc))
+
+    async def _home_then_idle(self) -> None:
+        try:
+            await self._home_streamed()
+        except CycleFault:
+            return
+        self.states.enter(State.IDLE)
+
+    async def _home_streamed(self) -> None:
+        """Home through the servo loop (a jerk-limited joint move), so the stream and its telemetry go on."""
+        self.states.enter(State.HOMING, phase="home")
+        trajectory = joint_move(self.current_q(), self._q_home, self._home_limits, self._period, "home")
+        await self.stream(trajectory, _no_phase_action)
+
+    async def _home_by_move_joint(self) -> float:
+        """Home with the controller's own moveJoint (start-up, recovery): the servo loop must be disarmed."""
+        assert self._arm is not None
+        self.states.enter(State.HOMING, phase="home")
+        seconds = await self._arm.home(
+            self._q_home, speed=self.config.arm.home_speed, acceleration=self.config.arm.home_acceleration
+        )
+        self.states.enter(State.IDLE)
+        return seconds
+
+    async def _recover(self, then_harvest: bool) -> None:
+        """Out of a fault: the controller back and able to move, home, servo mode again, tools open."""
+        assert self._arm is not None and self._servo is not None and self._worker is not None
+        self.states.enter(State.HOMING, phase="recovery")
+        try:
+            await self._bring_back_controller()
+            await self._servo_call(self._servo.disarm())
+            await self._arm.home(
+                self._q_home, speed=self.config.arm.home_speed, acceleration=self.config.arm.home_acceleration
+            )
+            await self._servo_call(self._servo.arm())
+            tool = self.config.tool
+            await self._arm.set_tool_digital_output(tool.cutter_output, False)
+            await self._arm.set_tool_digital_output(tool.gripper_output, False)
+            self._worker.restart_if_broken()
+        except (AuboError, ServoFault, ServoStateError, TimeoutError) as exc:
+            self._fault(f"recovery failed: {exc}")
+            return
+        self._show_truss(False)
+        self._note("recovered from the fault: controller back, homed, servo mode on")
+        if then_harvest:
+            self.states.enter(State.PERCEIVING)
+            await self._harvest()
+        else:
+            self.states.enter(State.IDLE)
+
+    async def _bring_back_controller(self) -> None:
+        assert self._arm is not None
+        arm = self._arm
+        await arm.wait_connected(self.config.arm.connect_timeout_s)
+        safety = await arm.safety_mode()
+        if safety is SafetyMode.PROTECTIVE_STOP:
+            await arm.unlock_protective_stop()
+            deadline = time.monotonic() + UNLOCK_TIMEOUT_S
+            while not (safety := await arm.safety_mode()).allows_motion and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+        if not safety.allows_motion:
+            raise AuboStateError(f"safety mode is {safety}: release it at the controller first")
+        if await arm.robot_mode() is not RobotMode.RUNNING:
+            await arm.power_up(POWER_UP_TIMEOUT_S)
+
+    # --- faults and servo events -----------------------------------------------------------------------------
+
+    def _on_servo_event(self, event: ServoEvent) -> None:
+        """Called on the servo thread: hand over to the event loop, never block."""
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self._handle_servo_event, event)
+
+    def _handle_servo_event(self, event: ServoEvent) -> None:
+        if isinstance(event, ServoFault):
+            self._fault(f"{event.reason.value}: {event.detail}")
+        elif isinstance(event, PhaseEntered):
+            if self._phase_sink is not None:
+                self._phase_sink(event.phase)
+        elif isinstance(event, ArmStopped):
+            self._note("the arm acknowledged the stop after the fault")
+
+    def _fault(self, reason: str) -> None:
+        """Hold a fault: state fault with its reason; whatever runs stops at its next step."""
+        if self.states.state is State.FAULT:
+            return
+        self.faults += 1
+        paused = self.states.state is State.PAUSED
+        self._pause_requested = False
+        self.states.enter(State.FAULT, fault=reason)
+        log.error("fault: %s", reason)
+        if paused and self._activity is not None and self._activity is not asyncio.current_task():
+            self._activity.cancel()  # nothing moves while paused: the waiting harvest just ends
+
+    def _raise_if_faulted(self) -> None:
+        if self.states.state is State.FAULT:
+            raise CycleFault(self.states.snapshot.fault or "fault")
+
+    def _hold_now(self) -> None:
+        if self._servo is not None and self._servo.armed:
+            self._servo.hold()
+
+    async def _servo_call(self, future: Any) -> Any:
+        return await asyncio.wait_for(asyncio.wrap_future(future), SERVO_CALL_TIMEOUT_S)
+
+    async def _open_cutter_quietly(self) -> None:
+        if self._arm is not None:
+            with contextlib.suppress(AuboError):
+                await self._arm.set_tool_digital_output(self.config.tool.cutter_output, False)
+
+    # --- the harvest cycle's host (harvestd.harvest_cycle.CycleHost) -----------------------------------------
+
+    def enter(self, state: State, phase: str | None = None) -> None:
+        self._raise_if_faulted()
+        self.states.enter(state, phase=phase)
+
+    def current_q(self) -> FloatArray:
+        """Where the stream is: the last target sent (the arm at rest there between motions)."""
+        self._drain_samples()
+        if self._latest is None:
+            raise CycleFault("no servo sample yet: the stream is not running")
+        return self._latest.q_cmd.copy()
+
+    async def stream(self, trajectory: StreamTrajectory, on_phase: Callable[[str], Awaitable[None]]) -> MotionFinished:
+        self._raise_if_faulted()
+        assert self._servo is not None
+        phases: asyncio.Queue[str] = asyncio.Queue()
+        self._phase_sink = phases.put_nowait
+        try:
+            motion = asyncio.wrap_future(self._servo.execute(trajectory))
+            while not (motion.done() and phases.empty()):
+                if phases.empty():
+                    arrival = asyncio.ensure_future(phases.get())
+                    await asyncio.wait({motion, arrival}, return_when=asyncio.FIRST_COMPLETED)
+                    if not arrival.done():
+                        arrival.cancel()
+                        continue
+                    phase = arrival.result()
+                else:
+                    phase = phases.get_nowait()
+                await on_phase(phase)
+            return motion.result()
+        except (ServoFault, ServoStateError) as exc:
+            self._fault(_fault_text(exc))
+            raise CycleFault(_fault_text(exc)) from None
+        except asyncio.CancelledError:
+            await self._brake_quietly()
+            raise
+        finally:
+            self._phase_sink = None
+
+    async def _brake_quietly(self) -> None:
+        if self._servo is not None and self._servo.armed:
+            with contextlib.suppress(ServoFault, ServoStateError, TimeoutError):
+                await self._servo_call(self._servo.hold())
+
+    async def set_tool(self, output: int, value: bool) -> None:
+        assert self._arm is not None
+        self._raise_if_faulted()
+        try:
+            await self._arm.set_tool_digital_output(output, value)
+        except AuboError as exc:
+            reason = f"tool output {output} -> {value}: {exc}"
+            self._hold_now()
+            self._fault(reason)
+            raise CycleFault(reason) from None
+
+    async def checkpoint(self, resume_to: State) -> None:
+        self._raise_if_faulted()
+        if not self._pause_requested:
+            return
+        self._resume_to = resume_to
+        self._resumed.clear()
+        self.states.enter(State.PAUSED)
+        await self._resumed.wait()
+        self._raise_if_faulted()
+
+    def scene(self) -> SimScene | None:
+        return None if self._scene_source is None else self._scene_source.scene()
+
+    def next_scene(self) -> bool:
+        return self._scene_source is not None and self._scene_source.next_scene()
+
+    def report(self, result: TrussResult) -> None:
+        line = result.line()
+        self._say(line)
+        if self._telemetry is not None:
+            reason = None if result.ok else ": ".join(str(part) for part in (result.outcome, result.reason) if part)
+            self._telemetry.publish_pick(PickReport(result.ok, result.cycle_time_s, result.plan_time_s, reason))
+        if self._recorder is not None:
+            level = foxglove.INFO if result.ok else foxglove.WARNING
+            self._recorder.event(time.monotonic(), line, level)
+
+    def note(self, message: str) -> None:
+        self._note(message)
+
+    def show_perception(self, perception: Perception) -> None:
+        if self._recorder is not None and perception.color is not None:
+            self._recorder.image(perception.t, perception.color)
+
+    def show_plan(self, plan: PlannedPick | Refusal) -> None:
+        if self._recorder is None:
+            return
+        now = time.monotonic()
+        context = plan.context
+        self._recorder.point_cloud(now, context.cloud)
+        self._recorder.environment(now, context.stems, context.pick_point)
+
+    def show_truss(self, held: bool) -> None:
+        self._show_truss(held)
+
+    def _show_truss(self, held: bool) -> None:
+        self._holding_truss = held
+        if self._recorder is not None and not held:
+            self._recorder.truss(time.monotonic(), None)
+
+    # --- telemetry and recording -----------------------------------------------------------------------------
+
+    def _on_state_change(self, old: Snapshot, new: Snapshot) -> None:
+        self._publish(new)
+        if self._recorder is not None:
+            detail = f" ({new.fault})" if new.fault else f" [{new.phase}]" if new.phase else ""
+            level = foxglove.ERROR if new.state is State.FAULT else foxglove.INFO
+            self._recorder.event(time.monotonic(), f"state {old.state} -> {new.state}{detail}", level)
+
+    def _publish(self, snapshot: Snapshot) -> None:
+        if self._telemetry is not None:
+            self._telemetry.publish_state(DaemonState(str(snapshot.state), snapshot.phase, snapshot.fault))
+
+    def _note(self, message: str) -> None:
+        log.info("%s", message)
+        if self._recorder is not None:
+            self._recorder.event(time.monotonic(), message)
+
+    def _drain_samples(self) -> None:
+        if self._samples is not None:
+            drained = self._samples.drain()
+            if drained:
+                self._latest = drained[-1]
+
+    async def _record_transforms(self) -> None:
+        """base -> flange -> tcp and base -> camera at 10 Hz from the measured joints, and the held truss."""
+        assert self._kinematics is not None
+        kinematics = self._kinematics
+        camera = base_from_camera(self.config.camera)
+        tool = invert(kinematics.fk_flange(self._q_home)) @ kinematics.fk(self._q_home)
+        while True:
+            await asyncio.sleep(TF_INTERVAL_S)
+            self._drain_samples()
+            sample = self._latest
+            if sample is None or self._recorder is None:
+                continue
+            flange = kinematics.fk_flange(sample.q)
+            self._recorder.transforms(
+                sample.t, [("base", "flange", flange), ("flange", "tcp", tool), ("base", "camera_color", camera)]
+            )
+            if self._holding_truss:
+                self._recorder.truss(sample.t, (flange @ tool)[:3, 3])
+
+
+async def _no_phase_action(phase: str) -> None:
+    """Homing has one phase and nothing to do on it."""
+
+
+async def _cancel(task: asyncio.Task[Any]) -> None:
+    task.cancel()
+    with contextlib.suppress(asyncio.CancelledError):
+        await task
+
+
+def _fault_text(exc: Exception) -> str:
+    if isinstance(exc, ServoFault):
+        return f"{exc.reason.value}: {exc.detail}"
+    return str(exc)
+
+
+def _print(line: str) -> None:
+    print(line, flush=True)

@@ -1,0 +1,354 @@
+"""Perception and planning in a process of their own, so neither can stall the servo thread through the GIL.
+
+The camera reads, the detector (torch), the environment model and the OPS planner with its closed-loop
+rollout all run in one worker process (`ProcessPoolExecutor(max_workers=1)`, "spawn" context: the daemon
+has threads, which a fork would copy in whatever state they were). Its initializer loads the
+configuration, the detector and the camera once. Requests and results are plain picklable dataclasses:
+
+- `perceive(scene)`: one fresh frame -> the ripe pick points seen (`Perception`, best score first),
+  plus the colour frame for the recording. `scene` tells the simulated camera which greenhouse it
+  looks at and which trusses are gone from it (ignored by a real camera);
+- `plan(PlanRequest)`: a target of the last perception, planned from `q_init` (the arm's current
+  configuration) -> a `PlannedPick` (the 8 ms joint stream with its phase labels, the stems and the
+  filtered cloud) or a typed `Refusal`;
+- `prepare(scene)`: let the simulated camera render a changed scene ahead of the next read (ray
+  casting a new scene takes most of a second, a real camera none), while the arm carries the truss.
+
+The daemon awaits each call through `asyncio`; the process keeps the last perception so a plan request
+names its target by index instead of sending the cloud back and forth.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from harvestd.config import Config
+from harvestd.control.kinematics import DHParams
+from harvestd.errors import HarvestdError
+from harvestd.outcomes import Outcome
+from harvestd.vision.stems import StemCurve
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+Point = tuple[float, float, float]
+WORKER_NICENESS = 5  # below the daemon's threads (and the in-process simulator) when the cores are contended
+
+
+class WorkerError(HarvestdError):
+    """The worker could not perceive or plan (camera failure, worker process gone)."""
+
+
+# --- requests and results ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimScene:
+    """What the simulated camera shows: the greenhouse of `seed` without the `removed` trusses."""
+
+    seed: int
+    removed: frozenset[int] = frozenset()
+
+
+@dataclass(frozen=True)
+class Sighting:
+    """A ripe truss's pick point seen in a frame (base frame)."""
+
+    point: Point
+    score: float
+
+
+@dataclass(frozen=True, eq=False)
+class Perception:
+    number: int  # counts the worker's perceptions; a plan request names the one its target comes from
+    t: float  # host time.monotonic() of the frame
+    sightings: tuple[Sighting, ...]  # best score first
+    reason: str | None  # why nothing was seen, None when something was
+    color: NDArray[np.uint8] | None  # the RGB frame, when asked for (the recording)
+    detect_time_s: float
+    duration_s: float  # the whole call in the worker: read, detect, deproject
+
+    def sees(self, point: Point, radius: float) -> bool:
+        """Whether a truss is seen within `radius` of `point` (a failed cut leaves it there)."""
+        p = np.asarray(point)
+        return any(float(np.linalg.norm(np.asarray(s.point) - p)) <= radius for s in self.sightings)
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    perception: int  # Perception.number
+    target: int  # index into its sightings
+    q_init: tuple[float, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class PlanContext:
+    """What the planner saw, for the recording: the filtered cloud and the fitted stems."""
+
+    pick_point: Point
+    stems: tuple[StemCurve, ...]
+    cloud: NDArray[np.float32]  # (m, 3) filtered stem points, base frame
+
+
+@dataclass(frozen=True, eq=False)
+class PlannedPick:
+    context: PlanContext
+    q: FloatArray  # (n, 6) every 8 ms, from q_init through the cut to the place pose
+    phase: tuple[str, ...]
+    dt: float
+    theta: float  # the chosen approach yaw
+    nodes: int
+    plan_time_s: float  # OPS and the rollout
+
+    @property
+    def duration_s(self) -> float:
+        return len(self.q) * self.dt
+
+
+@dataclass(frozen=True, eq=False)
+class Refusal:
+    context: PlanContext
+    outcome: Outcome  # UNREACHABLE or NO_FEASIBLE_SUBSPACE
+    reason: str
+    plan_time_s: float
+
+
+PlanResult = PlannedPick | Refusal
+
+
+def refusal_outcome(reason: str | None, rejections: list[str]) -> Outcome:
+    """Unreachable when only the arm's reach (`W_U`, the place pose) stood in the way, else no sub-space."""
+    if rejections and all(r.startswith("W_U") for r in rejections):
+        return Outcome.UNREACHABLE
+    if not rejections and reason is not None and "place point" in reason:
+        return Outcome.UNREACHABLE
+    return Outcome.NO_FEASIBLE_SUBSPACE
+
+
+def refusal_reason(reason: str | None, rejections: list[str]) -> str:
+    """The planner's reason, shortened to the filter's words when every sub-space fell to the same one."""
+    distinct = list(dict.fromkeys(rejections))
+    if len(distinct) == 1:
+        return distinct[0]
+    return reason or "the planner refused"
+
+
+# --- the worker process --------------------------------------------------------------------------------------
+
+
+class _WorkerState:
+    """Everything the worker process keeps between calls (built once by the initializer)."""
+
+    def __init__(self, config: Config, dh: DHParams | None) -> None:
+        from harvestd.control.kinematics import ArmKinematics
+        from harvestd.control.ops import OpsPlanner
+        from harvestd.vision.detector import Detector
+
+        self.config = config
+        self.detector = Detector.from_config(config.detector)
+        self.kinematics = ArmKinematics.from_config(config, dh)
+        self.planner = OpsPlanner(config, self.kinematics)
+        self.camera: Any = None
+        self.scene: SimScene | None = None
+        self.perceptions = 0
+        self.targets: tuple[Any, ...] = ()  # PickTarget of the last perception
+
+    # The camera
+
+    def camera_for(self, scene: SimScene | None) -> Any:
+        if self.config.camera.driver == "sim":
+            if scene is None:
+                raise WorkerError('the simulated camera needs a scene (camera.driver = "sim")')
+            self._show(scene)
+        elif self.camera is None:
+            from harvestd.drivers.realsense import RealSenseCamera
+
+            self.camera = RealSenseCamera(self.config.camera)
+            self.camera.connect()
+        return self.camera
+
+    def _show(self, scene: SimScene) -> None:
+        if (
+            self.camera is None
+            or self.scene is None
+            or scene.seed != self.scene.seed
+            or not (self.scene.removed <= scene.removed)
+        ):
+            from sim_drivers.d415 import SimulatedD415
+            from sim_drivers.greenhouse import generate_greenhouse
+
+            greenhouse = generate_greenhouse(scene.seed, self.config.scene.trusses, self.config)
+            if self.camera is not None:
+                self.camera.disconnect()
+            self.camera = SimulatedD415(greenhouse, self.config.camera, scene.seed)
+            self.camera.connect()
+            self.scene = SimScene(scene.seed)
+        for index in sorted(scene.removed - self.scene.removed):
+            self.camera.remove_truss(index)
+        self.scene = scene
+
+    # The calls
+
+    def perceive(self, scene: SimScene | None, with_color: bool) -> Perception:
+        from harvestd.drivers.camera import CameraError
+        from harvestd.vision.perception import perceive_frame
+
+        started = time.perf_counter()
+        try:
+            camera = self.camera_for(scene)
+            frame = camera.read(self.config.camera.frame_timeout_s)
+        except CameraError as exc:
+            raise WorkerError(f"camera: {exc}") from None
+        result = perceive_frame(frame, self.detector, self.config, with_stems=False)
+        self.perceptions += 1
+        self.targets = result.targets
+        return Perception(
+            number=self.perceptions,
+            t=frame.received_at,
+            sightings=tuple(Sighting(t.point, t.score) for t in result.targets),
+            reason=result.reason,
+            color=frame.color if with_color else None,
+            detect_time_s=result.detect_time_s,
+            duration_s=time.perf_counter() - started,
+        )
+
+    def prepare(self, scene: SimScene) -> None:
+        if self.config.camera.driver == "sim":
+            self._show(scene)
+            self.camera.render()
+
+    def plan(self, request: PlanRequest) -> PlanResult:
+        if request.perception != self.perceptions or not 0 <= request.target < len(self.targets):
+            raise WorkerError(f"plan request for target {request.target} of perception {request.perception}: stale")
+        target = self.targets[request.target]
+        started = time.perf_counter()
+        ops = self.planner.plan(target.cloud, target.point, np.asarray(request.q_init))
+        environment = ops.environment
+        cloud = np.zeros((0, 3), np.float32) if environment is None else environment.points.astype(np.float32)
+        context = PlanContext(target.point, tuple(ops.stems), cloud)
+        if not ops.ok:
+            rejections = [s.rejection for s in ops.sub_spaces if s.rejection]
+            return Refusal(
+                context,
+                refusal_outcome(ops.reason, rejections),
+                refusal_reason(ops.reason, rejections),
+                time.perf_counter() - started,
+            )
+        return self._roll_out(ops, context, started)
+
+    def _roll_out(self, ops: Any, context: PlanContext, started: float) -> PlanResult:
+        raise NotImplementedError("the rollout lands with harvestd/control/rollout.py")
+
+
+_state: _WorkerState | None = None
+_load_error: str | None = None
+
+
+def _initialize(config: Config, dh: DHParams | None) -> None:
+    """Load once. A user's mistake (no weights file, no camera) is kept for `_ready` to report in one line:
+    raised here, it would break the pool and print a traceback from the child instead."""
+    global _state, _load_error
+    os.nice(WORKER_NICENESS)
+    try:
+        _state = _WorkerState(config, dh)
+    except HarvestdError as exc:
+        _load_error = str(exc)
+
+
+def _loaded() -> _WorkerState:
+    if _state is None:
+        raise WorkerError(_load_error or "the perception worker did not load")
+    return _state
+
+
+def _ready() -> str:
+    return _loaded().detector.source
+
+
+def _perceive(scene: SimScene | None, with_color: bool) -> Perception:
+    return _loaded().perceive(scene, with_color)
+
+
+def _prepare(scene: SimScene) -> None:
+    _loaded().prepare(scene)
+
+
+def _plan(request: PlanRequest) -> PlanResult:
+    return _loaded().plan(request)
+
+
+# --- the daemon's side ---------------------------------------------------------------------------------------
+
+
+class PlanningWorker:
+    """The worker process seen from the daemon's event loop."""
+
+    def __init__(self, config: Config, dh: DHParams | None = None) -> None:
+        self._config = config
+        self._dh = dh
+        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._ready: concurrent.futures.Future[str] | None = None
+        self._broken = False
+
+    def start(self) -> None:
+        """Spawn the process and start loading (detector weights, camera) without waiting for it."""
+        self._pool = concurrent.futures.ProcessPoolExecutor(
+            max_workers=1,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_initialize,
+            initargs=(self._config, self._dh),
+        )
+        self._ready = self._pool.submit(_ready)
+
+    async def ready(self) -> str:
+        """Once loaded: where the detector's weights came from. A failed load raises its error here."""
+        assert self._ready is not None, "start() first"
+        return await self._await(asyncio.wrap_future(self._ready))
+
+    async def perceive(self, scene: SimScene | None, *, with_color: bool) -> Perception:
+        return await self._call(_perceive, scene, with_color)
+
+    async def prepare(self, scene: SimScene) -> None:
+        await self._call(_prepare, scene)
+
+    async def plan(self, request: PlanRequest) -> PlanResult:
+        return await self._call(_plan, request)
+
+    def restart_if_broken(self) -> None:
+        """After the process died (a crash in torch, the OOM killer): a fresh one, loading again."""
+        if self._broken:
+            self.close()
+            self._broken = False
+            self.start()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    async def _call(self, function: Any, *args: Any) -> Any:
+        if self._pool is None:
+            raise WorkerError("the perception worker is not running")
+        try:
+            future = self._pool.submit(function, *args)
+        except concurrent.futures.BrokenExecutor:
+            self._broken = True
+            raise WorkerError("the perception worker process died") from None
+        return await self._await(asyncio.wrap_future(future))
+
+    async def _await(self, future: asyncio.Future[Any]) -> Any:
+        try:
+            return await future
+        except concurrent.futures.BrokenExecutor:
+            self._broken = True
+            raise WorkerError("the perception worker process died") from None
