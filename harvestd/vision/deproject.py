@@ -29,6 +29,8 @@ _UNDISTORT_ITERATIONS = 10  # as librealsense
 SURFACE_GAP = 0.015  # m: depths further apart than this (plus noise) in the window are different surfaces
 SURFACE_GAP_PER_M2 = 0.01  # the gap grows with range squared, like the stereo noise
 MIN_SURFACE_PIXELS = 3
+MIN_CORE_PIXELS = 2
+PEDUNCLE_RADIUS = 0.003  # m: a truss peduncle is 5-8 mm thick; the cut is on its axis
 
 
 def base_from_camera(camera: CameraConfig) -> FloatArray:
@@ -102,7 +104,7 @@ class PickPointResult:
     pixel: tuple[float, float]
     point: FloatArray | None  # base frame
     point_camera: FloatArray | None  # optical frame
-    depth: float | None  # metres, the foreground median
+    depth: float | None  # metres along the optical axis, of the point (the surface median moved to the axis)
     surface_pixels: int  # window pixels on the foreground surface
     valid_pixels: int  # window pixels with any depth
     reason: str | None
@@ -112,41 +114,61 @@ class PickPointResult:
         return self.point is not None
 
 
-def foreground_depth(depths: ArrayLike, min_pixels: int = MIN_SURFACE_PIXELS) -> tuple[float, int] | None:
-    """Median depth of the nearest surface among `depths` (metres, > 0), and how many pixels it has.
+def foreground_depth(window: ArrayLike, centre: tuple[int, int]) -> tuple[float, int] | None:
+    """Median depth of the surface under the window's centre, and how many window pixels it has.
 
-    Sorted depths split into surfaces where consecutive values jump by more than the noise allows;
-    the nearest surface with at least `min_pixels` pixels wins (a lone nearer pixel is noise), else
-    the largest. None when there is no depth at all.
+    `window` holds depths in metres (0 = none); `centre` is the (row, col) of the pixel of interest in
+    it. The sorted valid depths split into surfaces where consecutive values jump by more than noise
+    allows. The surface is the nearest one with at least `MIN_CORE_PIXELS` pixels in the 3x3 core
+    around the centre: a thin peduncle is in the core even when the pixel misses it by one, while the
+    background behind it, or a stem or stray pixel at the window's edge, does not decide. Without
+    such a surface, the nearest with `MIN_SURFACE_PIXELS` in the window, else the largest. None when
+    the window has no depth at all.
     """
-    d = np.sort(np.asarray(depths, dtype=float).ravel())
-    d = d[d > 0]
-    if not len(d):
+    depth = np.asarray(window, dtype=float)
+    rows, cols = np.nonzero(depth > 0)
+    if not len(rows):
         return None
+    values = depth[rows, cols]
+    order = np.argsort(values, kind="stable")
+    d = values[order]
     gap = SURFACE_GAP + SURFACE_GAP_PER_M2 * d[:-1] ** 2
-    starts = np.concatenate(([0], np.flatnonzero(np.diff(d) > gap) + 1, [len(d)]))
-    sizes = np.diff(starts)
-    big = np.flatnonzero(sizes >= min(min_pixels, len(d)))
-    k = int(big[0]) if len(big) else int(np.argmax(sizes))
-    surface = d[starts[k] : starts[k + 1]]
+    surface_of = np.empty(len(d), dtype=np.int64)
+    surface_of[order] = np.concatenate(([0], np.cumsum(np.diff(d) > gap)))
+    core = (np.abs(rows - centre[0]) <= 1) & (np.abs(cols - centre[1]) <= 1)
+    in_core = np.bincount(surface_of[core], minlength=surface_of.max() + 1)
+    sizes = np.bincount(surface_of)
+    candidates = np.flatnonzero(in_core >= MIN_CORE_PIXELS)  # surfaces are numbered nearest first
+    if not len(candidates):
+        candidates = np.flatnonzero(sizes >= min(MIN_SURFACE_PIXELS, len(d)))
+    chosen = int(candidates[0]) if len(candidates) else int(np.argmax(sizes))
+    surface = values[surface_of == chosen]
     return float(np.median(surface)), len(surface)
 
 
 def pick_point(
-    frame: RgbdFrame, pixel: tuple[float, float], camera: CameraConfig, environment: EnvironmentConfig
+    frame: RgbdFrame,
+    pixel: tuple[float, float],
+    camera: CameraConfig,
+    environment: EnvironmentConfig,
+    surface_offset: float = PEDUNCLE_RADIUS,
 ) -> PickPointResult:
-    """The base-frame point under `pixel` (sub-pixel, colour image) with the window's foreground depth."""
+    """The base-frame point under `pixel` (sub-pixel, colour image) with the window's foreground depth.
+
+    The camera sees the peduncle's near surface; the cutting point is on its axis, `surface_offset`
+    further along the ray.
+    """
     u, v = float(pixel[0]), float(pixel[1])
     intr = frame.intrinsics
-    if not (math.isfinite(u) and math.isfinite(v)) or not (
-        -0.5 <= u < intr.width - 0.5 and -0.5 <= v < intr.height - 0.5
-    ):
+    inside = -0.5 <= u < intr.width - 0.5 and -0.5 <= v < intr.height - 0.5
+    if not (math.isfinite(u) and math.isfinite(v)) or not inside:
         return PickPointResult((u, v), None, None, None, 0, 0, f"pixel ({u:.1f}, {v:.1f}) is outside the image")
     half = environment.depth_window_px // 2
     col, row = round(u), round(v)
-    window = frame.depth[max(row - half, 0) : row + half + 1, max(col - half, 0) : col + half + 1]
-    valid = window[window > 0].astype(float) * frame.depth_scale
-    found = foreground_depth(valid)
+    top, left = max(row - half, 0), max(col - half, 0)
+    window = frame.depth[top : row + half + 1, left : col + half + 1].astype(float) * frame.depth_scale
+    valid = int(np.count_nonzero(window))
+    found = foreground_depth(window, (row - top, col - left))
     if found is None:
         size = environment.depth_window_px
         return PickPointResult(
@@ -154,9 +176,10 @@ def pick_point(
         )
     depth, surface = found
     point_camera = deproject_pixels(intr, [(u, v)], [depth])[0]
+    point_camera *= 1.0 + surface_offset / np.linalg.norm(point_camera)
     T = base_from_camera(camera)
     point = T[:3, :3] @ point_camera + T[:3, 3]
-    return PickPointResult((u, v), point, point_camera, depth, surface, int(valid.size), None)
+    return PickPointResult((u, v), point, point_camera, float(point_camera[2]), surface, valid, None)
 
 
 def obstacle_cloud(
