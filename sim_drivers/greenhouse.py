@@ -284,6 +284,8 @@ def stems_near(stems: tuple[StemCurve, ...], point: FloatArray, radius: float = 
 
 def stem_axes(stems: tuple[StemCurve, ...], z: FloatArray) -> FloatArray:
     """(stems, len(z), 3) axis points of every stem at heights `z`: `StemCurve.centre`, all stems at once."""
+    if not stems:
+        return np.zeros((0, np.size(z), 3))
     coef = np.array([(s.coef_x, s.coef_y) for s in stems])  # (S, 2, 5)
     lo = np.array([s.z_range[0] for s in stems])[:, None]
     hi = np.array([s.z_range[1] for s in stems])[:, None]

@@ -171,6 +171,8 @@ class Scene:
             radii.append(np.where(np.arange(n) < 3, truss.peduncle_radius, 0.7 * truss.peduncle_radius))
             colours.append(np.tile(_PEDUNCLE, (n, 1)))
             labels.append(np.full(n, PEDUNCLE_LABEL + k))
+        if not starts:
+            return _empty({"start": (0, 3), "end": (0, 3), "radius": (0,)})
         return _Primitives(
             {
                 "start": self.view.to_camera(np.concatenate(starts)),
