@@ -190,6 +190,7 @@ class Daemon:
                     f"{arm.address}: no robot {config.arm.robot_name!r} (arm.robot_name); "
                     f"the controller has {list(names)}"
                 )
+            self._say(f"connected, robot {config.arm.robot_name}, safety {await arm.safety_mode()}")
             started = time.monotonic()
             modes = await arm.power_up(POWER_UP_TIMEOUT_S)
             self._say(f"powered up: {' -> '.join(modes)} in {time.monotonic() - started:.1f} s")
@@ -218,8 +219,9 @@ class Daemon:
             stack.callback(self._recorder.close)
             self._servo.add_sink(self._recorder)
         source = await worker.ready()
-        transforms = asyncio.create_task(self._record_transforms(), name="transforms")
-        stack.push_async_callback(_cancel, transforms)
+        if self._recorder is not None:
+            transforms = asyncio.create_task(self._record_transforms(), name="transforms")
+            stack.push_async_callback(_cancel, transforms)
         stack.push_async_callback(self._stop_arm)  # runs first on the way out: nothing may move after it
         notifier = Notifier()
         feeder = WatchdogFeeder(notifier, lambda: self._servo is not None and self._servo.alive)
@@ -300,8 +302,12 @@ class Daemon:
         await self._end_activity()
         self._pause_requested = False
         await self._open_cutter_quietly()
-        if self.states.state is not State.FAULT:
-            self.states.enter(State.IDLE)
+        if self.states.state is State.FAULT:
+            return
+        if self._servo is not None and not self._servo.armed:  # stopped in the middle of a recovery
+            self._fault("stopped before servo mode was on again; home or resume to recover")
+            return
+        self.states.enter(State.IDLE)
 
     async def _on_pause(self) -> None:
         self._pause_requested = True
@@ -310,16 +316,17 @@ class Daemon:
 
     async def _on_resume(self) -> None:
         if self.states.state is State.FAULT:
+            await self._end_activity()  # a harvest that met the fault may not have noticed yet
             self._begin(self._recover(then_harvest=True))
             return
         self._pause_requested = False
         self._resumed.set()
 
     async def _on_home(self) -> None:
+        await self._end_activity()
         if self.states.state is State.FAULT:
             self._begin(self._recover(then_harvest=False))
             return
-        await self._end_activity()
         self._pause_requested = False
         self._begin(self._home_then_idle())
 
@@ -328,6 +335,16 @@ class Daemon:
     def _begin(self, activity: Coroutine[Any, Any, None]) -> None:
         assert self._activity is None or self._activity.done(), "one activity at a time"
         self._activity = asyncio.create_task(activity, name="activity")
+        self._activity.add_done_callback(self._activity_ended)
+
+    def _activity_ended(self, task: asyncio.Task[None]) -> None:
+        """An activity that died of an error nobody expected (a bug): the arm holds and the daemon says why."""
+        if task.cancelled() or task.exception() is None:
+            return
+        exc = task.exception()
+        log.error("the %s failed", task.get_name(), exc_info=exc)
+        self._hold_now()
+        self._fault(f"internal error: {exc!r}")
 
     async def _end_activity(self) -> None:
         task, self._activity = self._activity, None

@@ -172,6 +172,8 @@ def decide(verb: Verb, context: CommandContext) -> Decision:
     if verb is Verb.RESUME:
         if state is State.PAUSED:
             return Decision.accept(context.resume_state)
+        if context.pause_pending and state in HARVESTING:  # the pause had not taken effect yet: call it off
+            return Decision.accept(state)
         if state is State.FAULT:
             return _recover(verb, context)
         return Decision.refuse(verb, "not paused")

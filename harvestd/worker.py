@@ -162,6 +162,13 @@ class _WorkerState:
         self.scene: SimScene | None = None
         self.perceptions = 0
         self.targets: tuple[Any, ...] = ()  # PickTarget of the last perception
+        if config.camera.driver != "sim":  # a camera that is not there is a start-up error, not a fault later
+            from harvestd.drivers.realsense import RealSenseCamera
+
+            self.camera = RealSenseCamera(config.camera)
+            self.camera.connect()
+        else:  # the first scene rendered while the daemon homes, not at the first look
+            self.prepare(SimScene(config.scene.seed))
 
     # The camera
 
@@ -170,11 +177,6 @@ class _WorkerState:
             if scene is None:
                 raise WorkerError('the simulated camera needs a scene (camera.driver = "sim")')
             self._show(scene)
-        elif self.camera is None:
-            from harvestd.drivers.realsense import RealSenseCamera
-
-            self.camera = RealSenseCamera(self.config.camera)
-            self.camera.connect()
         return self.camera
 
     def _show(self, scene: SimScene) -> None:

@@ -119,6 +119,11 @@ def test_resume_goes_back_to_where_the_pause_stopped():
     assert decision.accepted and decision.leads_to is State.PLANNING
 
 
+def test_resume_calls_off_a_pause_that_has_not_taken_effect():
+    decision = decide(Verb.RESUME, CommandContext(State.RETRACTING, pause_pending=True))
+    assert decision.accepted and decision.leads_to is State.RETRACTING
+
+
 def test_pause_is_accepted_while_harvesting_once():
     for state in HARVESTING:
         assert decide(Verb.PAUSE, CommandContext(state)).leads_to is State.PAUSED

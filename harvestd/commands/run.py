@@ -39,11 +39,7 @@ SIMULATOR_PRIORITY = 70  # below servo.realtime_priority (80 by default)
 def main(args: argparse.Namespace, config: Config) -> int:
     config = with_arguments(config, args)
     simulated = config.arm.driver == "sim" and config.camera.driver == "sim"
-    logging.basicConfig(
-        level=logging.WARNING if simulated else logging.INFO,
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
     world = SimWorld.from_seed(config.scene.seed, config) if config.camera.driver == "sim" else None
     with simulated_controller(config, world) as config:
         daemon = Daemon(config, scene_source=None if world is None else WorldScene(world), exit_when_done=simulated)

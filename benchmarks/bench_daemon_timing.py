@@ -1,0 +1,220 @@
+"""Servo timing of the whole daemon at work: perception, planning, telemetry and recording running beside it.
+
+Runs `harvestd.daemon.Daemon` for `--minutes` on the simulated drivers, as `harvestd run --sim` does
+(the simulated controller in this process at SCHED_FIFO below the servo thread, the simulated D415 in the
+daemon's worker process, zenoh on loopback, and an MCAP recording unless `--no-record`), harvesting one
+greenhouse after another (seed, seed + 1, ...: a new scene when one is exhausted). Then it reports, from
+the simulated controller's arrival log of servo targets (the ground truth of `Sim.getServoLog`, read
+in-process through `SimArcsThread.servo_log` every few seconds so the ring never wraps):
+
+- lateness of each arrival against the ideal 8 ms grid (phase of the earliest arrivals): median,
+  p99, max, and the ticks later than one period (8 ms), listed: the VM host stalls now and then for
+  10-18 ms, and those ticks are counted here, not hidden;
+- grid slots with no arrival while streaming (deadlines the loop skipped after a late wake);
+- the per-truss cycle time (perceiving to release) median, and what the world says was harvested.
+
+    .venv/bin/python benchmarks/bench_daemon_timing.py [--minutes 10] [--seed 1] [--no-record]
+
+Goals: lateness p99 <= 1 ms, no tick later than 8 ms. The machine has 2 cores shared with whatever
+else runs; say so when quoting the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import os
+import socket
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+from harvestd.commands.run import SIMULATOR_PRIORITY, start_realtime
+from harvestd.config import Config, HarvestConfig, RecordConfig, ZenohConfig
+from harvestd.daemon import Daemon
+from harvestd.outcomes import Outcome
+from harvestd.worker import SimScene
+from sim_drivers.arcs import SimArcsThread
+from sim_drivers.greenhouse import generate_greenhouse
+from sim_drivers.world import SimWorld, WorldEventKind
+
+LOG_READ_INTERVAL_S = 5.0
+STALL_MS = 8.0
+
+
+class RotatingScene:
+    """One greenhouse after another until the time is up (then the daemon homes and idles)."""
+
+    def __init__(self, world: SimWorld, config: Config) -> None:
+        self.world = world
+        self._config = config
+        self._deadline = float("inf")
+        self.seeds = [world.greenhouse.seed]
+
+    def until(self, deadline: float) -> None:
+        """No new greenhouse within 30 s of `deadline` (monotonic)."""
+        self._deadline = deadline
+
+    def scene(self) -> SimScene:
+        return SimScene(self.world.greenhouse.seed, self.world.removed)
+
+    def next_scene(self) -> bool:
+        if time.monotonic() > self._deadline - 30.0:
+            return False
+        seed = self.seeds[-1] + 1
+        self.world.replace_greenhouse(generate_greenhouse(seed, self._config.scene.trusses, self._config))
+        self.seeds.append(seed)
+        return True
+
+
+class ArrivalLog:
+    """Pages the simulator's servo log out as it grows (its ring holds ~13 minutes at 125 Hz)."""
+
+    def __init__(self, sim: SimArcsThread) -> None:
+        self._sim = sim
+        self._next = 0
+        self._rows: list[np.ndarray] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="arrival-log", daemon=True)
+
+    def start(self) -> None:
+        self._next, _ = self._sim.servo_log(0)  # from now on: the daemon's start-up homing is no servo stream
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(LOG_READ_INTERVAL_S):
+            self.read()
+
+    def read(self) -> None:
+        self._next, rows = self._sim.servo_log(self._next)
+        if len(rows):
+            self._rows.append(rows)
+
+    def stop(self) -> np.ndarray:
+        self._stop.set()
+        self._thread.join()
+        self.read()
+        return np.concatenate(self._rows) if self._rows else np.zeros((0, 7))
+
+
+def lateness_against_grid(arrivals: np.ndarray, period: float) -> tuple[np.ndarray, int]:
+    """Each arrival's lateness (s) against the grid `phase + k * period` whose phase is that of the earliest
+    arrivals (just after the widest gap between arrival phases), and the grid slots nothing arrived in."""
+    t = arrivals - arrivals[0]
+    phases = np.sort(np.mod(t, period))
+    gaps = np.diff(np.append(phases, phases[0] + period))
+    phase = phases[(int(np.argmax(gaps)) + 1) % len(phases)]
+    slots = np.floor((t - phase) / period)
+    lateness = (t - phase) - slots * period
+    skipped = int(slots[-1] - slots[0] + 1 - len(np.unique(slots)))
+    return lateness, skipped
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--seed", type=int, default=1, help="the first greenhouse")
+    parser.add_argument("--no-record", action="store_true", help="run without the MCAP recording")
+    args = parser.parse_args()
+    run_seconds = args.minutes * 60.0
+
+    with tempfile.TemporaryDirectory() as tmp:
+        record = "" if args.no_record else str(Path(tmp) / "bench.mcap")
+        base = Config().with_sim()
+        config = dataclasses.replace(
+            base,
+            scene=dataclasses.replace(base.scene, seed=args.seed),
+            harvest=HarvestConfig(autostart=True, max_retries=base.harvest.max_retries),
+            zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+            record=dataclasses.replace(RecordConfig(), path=record),
+        )
+        world = SimWorld.from_seed(args.seed, config)
+        sim = SimArcsThread(model=config.arm.model, on_tool_output=world.on_tool_output)
+        host, port = start_realtime(sim, SIMULATOR_PRIORITY)
+        config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, host=host, port=port))
+        lines: list[str] = []
+        try:
+            started = time.monotonic()
+            scenes = RotatingScene(world, config)
+            daemon = Daemon(config, scene_source=scenes, say=lambda line: (lines.append(line), print(line, flush=True)))
+            log = ArrivalLog(sim)
+            asyncio.run(_run(daemon, log, scenes, run_seconds))
+            arrivals = log.stop()
+            wall = time.monotonic() - started
+        finally:
+            sim.stop()
+        recorded = Path(record).stat().st_size if record else 0
+
+    report(daemon, world, scenes, arrivals, 1.0 / config.servo.rate_hz, wall, recorded)
+
+
+async def _run(daemon: Daemon, log: ArrivalLog, scenes: RotatingScene, seconds: float) -> None:
+    task = asyncio.create_task(daemon.run())
+    started = asyncio.create_task(daemon.wait_started())
+    await asyncio.wait({task, started}, return_when=asyncio.FIRST_COMPLETED)
+    if task.done():
+        task.result()  # start-up failed: its error
+        return
+    log.start()
+    scenes.until(time.monotonic() + seconds)
+    asyncio.get_running_loop().call_later(seconds, daemon.request_shutdown)
+    await task
+
+
+def report(
+    daemon: Daemon,
+    world: SimWorld,
+    scenes: RotatingScene,
+    arrivals: np.ndarray,
+    period: float,
+    wall: float,
+    recorded_bytes: int,
+) -> None:
+    print()
+    print(f"harvestd daemon on the simulated drivers, {wall / 60:.1f} min, {os.cpu_count()} cores shared")
+    if len(arrivals) < 2:
+        print("no servo targets arrived")
+        return
+    lateness, skipped = lateness_against_grid(arrivals[:, 0], period)
+    late_ms = lateness * 1e3
+    p50, p99 = np.percentile(late_ms, [50, 99])
+    stalls = np.sort(late_ms[late_ms > STALL_MS])[::-1]
+    print(
+        f"servo targets at the controller: {len(arrivals)} over {arrivals[-1, 0] - arrivals[0, 0]:.0f} s, "
+        f"lateness median {p50:.2f} ms, p99 {p99:.2f} ms, max {late_ms.max():.2f} ms"
+    )
+    listed = ", ".join(f"{v:.1f}" for v in stalls[:10])
+    print(f"ticks later than one period ({STALL_MS:g} ms): {len(stalls)}" + (f" ({listed} ms ...)" if listed else ""))
+    print(f"grid slots skipped: {skipped}")
+    assert daemon.cycle is not None
+    results = daemon.cycle.book.results
+    cycles = [r.cycle_time_s for r in results if r.ok and r.cycle_time_s is not None]
+    outcomes: dict[Outcome, int] = {}
+    for r in results:
+        outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+    median = f"{statistics.median(cycles):.2f} s" if cycles else "-"
+    print(f"trusses: {len(results)} over {len(scenes.seeds)} greenhouses, per-truss cycle time median {median}")
+    print("outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())) + f"; faults {daemon.faults}")
+    harvested = sum(e.kind is WorldEventKind.HARVESTED for e in world.events())
+    dropped = sum(e.kind is WorldEventKind.DROPPED for e in world.events())
+    print(f"the world's ground truth: {harvested} trusses in the bin, {dropped} dropped")
+    if recorded_bytes:
+        print(f"recording: {recorded_bytes / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

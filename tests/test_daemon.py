@@ -1,0 +1,182 @@
+"""The daemon in this process against the simulated controller (a real TCP server) and the simulated world.
+
+Start-up brings the arm up homed and idle in servo mode; `start` harvests (a pick goes all the way to
+the bin, as the world's ground truth confirms); `pause` on the way in holds the arm and `resume` goes
+on; SIGTERM (the real signal, to this process) stops the arm mid-motion and leaves servo mode. A
+protective stop and a dropped connection are faults the daemon holds, state `fault` with the reason
+and no servo target sent, until `resume` or `home` recovers.
+
+The waits are upper bounds, never timing assertions.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+import signal
+import socket
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+
+from harvestd.commands.run import WorldScene
+from harvestd.config import Config, ZenohConfig
+from harvestd.daemon import Daemon
+from harvestd.drivers.aubo_sync import AuboSyncClient
+from harvestd.states import State
+from sim_drivers.arcs import SimArcsThread, SimArmParams
+from sim_drivers.world import SimWorld, WorldEventKind
+
+WAIT_S = 60.0
+HOME = tuple(np.radians(Config().arm.home_deg))
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Rig:
+    """The simulated controller with the world on its tool outputs, a control connection, and a daemon's config."""
+
+    def __init__(self) -> None:
+        base = Config().with_sim()
+        self.world = SimWorld.from_seed(base.scene.seed, base)
+        quick = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02, initial_q=HOME)
+        self.sim = SimArcsThread(arm=quick, on_tool_output=self.world.on_tool_output)
+        host, port = self.sim.start()
+        self.control = AuboSyncClient(host, port, timeout=5.0)
+        self.control.connect()
+        self.config = dataclasses.replace(
+            base,
+            arm=dataclasses.replace(base.arm, host=host, port=port, reconnect_backoff_max_s=0.5),
+            zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+        )
+        self.lines: list[str] = []
+
+    def daemon(self) -> Daemon:
+        return Daemon(self.config, scene_source=WorldScene(self.world), say=self.lines.append)
+
+    def servo_targets(self) -> int:
+        return int(self.control.call("Sim.getState")["servo_log_next"])
+
+    def close(self) -> None:
+        self.control.close()
+        self.sim.stop()
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    rig = Rig()
+    try:
+        yield rig
+    finally:
+        rig.close()
+
+
+async def wait_for(condition: Callable[[], bool], what: str, timeout: float = WAIT_S) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+async def command_until_accepted(daemon: Daemon, verb: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not (reply := await daemon.command(verb, {})).accepted:
+        assert "not connected yet" in reply.reason, reply.reason
+        assert time.monotonic() < deadline, f"{verb} still refused: {reply.reason}"
+        await asyncio.sleep(0.05)
+
+
+async def started(daemon: Daemon) -> asyncio.Task[int]:
+    task = asyncio.create_task(daemon.run())
+    ready = asyncio.create_task(daemon.wait_started())
+    await asyncio.wait({task, ready}, timeout=WAIT_S, return_when=asyncio.FIRST_COMPLETED)
+    if task.done():
+        task.result()
+    assert ready.done(), "the daemon did not start"
+    return task
+
+
+async def test_start_up_a_pick_a_pause_and_sigterm_that_stops_the_arm_and_leaves_servo_mode(rig):
+    daemon = rig.daemon()
+    run = await started(daemon)
+    state = rig.sim.state()
+    assert daemon.states.state is State.IDLE
+    assert state.servo_mode == 1 and state.mode == "Running"
+    assert np.allclose(state.q, HOME, atol=1e-3)
+    assert any(line.startswith("ready: servo loop ") for line in rig.lines)
+
+    refused = await daemon.command("resume", {})
+    assert not refused.accepted and refused.reason == "resume: not paused"
+    reply = await daemon.command("start", {})
+    assert reply.accepted and reply.state.mode == "perceiving"
+
+    await wait_for(lambda: rig.world.harvested, "a truss in the bin")
+    await wait_for(lambda: len(daemon.cycle.book.results) >= 1, "the first truss's outcome")
+    first = daemon.cycle.book.results[0]
+    assert first.ok, first
+    assert rig.lines[-1] == first.line()
+
+    await wait_for(lambda: daemon.states.state is State.APPROACHING, "the next approach")
+    assert (await daemon.command("pause", {})).accepted
+    await wait_for(lambda: daemon.states.state is State.PAUSED, "paused")
+    held = rig.servo_targets()
+    await wait_for(lambda: rig.sim.state().steady, "the arm at rest")
+    q_held = rig.sim.state().q
+    await asyncio.sleep(0.3)
+    assert np.allclose(rig.sim.state().q, q_held, atol=1e-6)  # held still; the stream holds, it goes on
+    assert rig.servo_targets() > held
+    resumed = await daemon.command("resume", {})
+    assert resumed.accepted and resumed.state.mode == "planning"
+
+    await wait_for(lambda: daemon.states.state is State.APPROACHING, "the approach again, planned from where it held")
+    os.kill(os.getpid(), signal.SIGTERM)
+    assert await asyncio.wait_for(run, WAIT_S) == 0
+    after = rig.sim.state()
+    assert after.servo_mode == 0  # left servo mode
+    targets = rig.servo_targets()
+    await asyncio.sleep(0.2)
+    assert rig.servo_targets() == targets  # no target after shutdown
+    await wait_for(lambda: rig.sim.state().steady, "the arm braked to rest", timeout=5.0)
+    assert rig.lines[-1].startswith("summary: picked ")
+
+
+async def test_a_controller_fault_is_held_without_motion_until_resume_or_home(rig):
+    daemon = rig.daemon()
+    run = await started(daemon)
+
+    rig.control.call("Sim.triggerProtectiveStop")
+    await wait_for(lambda: daemon.states.state is State.FAULT, "the fault")
+    assert "safety" in daemon.states.snapshot.fault and "ProtectiveStop" in daemon.states.snapshot.fault
+    await wait_for(lambda: rig.sim.state().servo_mode == 0, "servo mode left after the stop")
+    targets = rig.servo_targets()
+    await asyncio.sleep(0.3)
+    assert rig.servo_targets() == targets  # nothing streamed while the fault is held
+    refused = await daemon.command("start", {})
+    assert not refused.accepted and refused.reason.startswith("start: in fault (safety_mode: ")
+
+    resumed = await daemon.command("resume", {})
+    assert resumed.accepted and resumed.state.mode == "homing"
+    await wait_for(lambda: daemon.states.state in (State.PERCEIVING, State.PLANNING, State.APPROACHING), "harvesting")
+    assert rig.sim.state().safety == "Normal" and rig.servo_targets() > targets
+    assert (await daemon.command("stop", {})).accepted
+    assert daemon.states.state is State.IDLE
+
+    rig.control.call("Sim.closeConnections")
+    await wait_for(lambda: daemon.states.state is State.FAULT, "the lost connection as a fault")
+    assert daemon.states.snapshot.fault.startswith(("connection_lost", "no_reply"))
+    await command_until_accepted(daemon, "home")  # refused until the driver has reconnected
+    await wait_for(lambda: daemon.states.state is State.IDLE, "homed and idle again")
+    assert rig.sim.state().servo_mode == 1
+    assert daemon.faults == 2
+
+    daemon.request_shutdown()
+    assert await asyncio.wait_for(run, WAIT_S) == 0
+    assert all(e.kind is not WorldEventKind.DROPPED for e in rig.world.events())
