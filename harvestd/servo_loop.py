@@ -392,7 +392,11 @@ class _Motion:
 
 
 class ServoLoop:
-    """Owns the servo thread and its controller connection; every other thread talks to it by commands."""
+    """Owns the servo thread and its controller connection; every other thread talks to it by commands.
+
+    Events go to `on_event` (called on the servo thread: it must not block, e.g. `call_soon_threadsafe`),
+    or, without one, to the `events` queue for the owner to drain.
+    """
 
     def __init__(
         self,
@@ -479,10 +483,12 @@ class ServoLoop:
         return self._send(_Command("disarm"))
 
     def _send(self, command: _Command) -> concurrent.futures.Future[Any]:
-        if self._thread is None or not self._thread.is_alive():
-            command.future.set_exception(ServoStateError("the servo loop is not running"))
-        else:
+        thread = self._thread
+        if thread is not None and thread.is_alive():
             self._commands.put(command)
+        if thread is None or not thread.is_alive():  # not running, or it ended before it took the command
+            with contextlib.suppress(concurrent.futures.InvalidStateError):
+                command.future.set_exception(ServoStateError("the servo loop is not running"))
         return command.future
 
     # --- observation (any thread) --------------------------------------------------------------------------
