@@ -33,8 +33,10 @@ from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.ompl_legs import BASELINES, BaselineName, LegResult, plan_leg, seed_process
+from harvestd.control.ops import OpsPlan
 from harvestd.control.swept_check import SweptCheck, lever_arms
 from harvestd.control.time_parameterization import Dwell, Move, TimedTrajectory, TrajectoryError, time_parameterize
+from harvestd.control.transforms import approach_pose
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
@@ -50,6 +52,18 @@ class PickGoals:
     q_pick: tuple[float, ...]
     q_exit: tuple[float, ...]
     q_place: tuple[float, ...]
+
+
+def goals_from_ops(plan: OpsPlan, kinematics: ArmKinematics) -> PickGoals | None:
+    """The configurations of OPS's plan: q_pick = q*, q_exit at its exit waypoint (the IK solution
+    nearest q*), q_place; None when OPS refused (then the baselines have no goal and refuse too)."""
+    if not plan.ok or plan.chosen is None or plan.q_place is None:
+        return None
+    exit_point = next(w for w in plan.waypoints if w.name == "exit")
+    solutions = kinematics.ik(approach_pose(exit_point.position, exit_point.theta), plan.chosen.q)
+    if not len(solutions):
+        return None
+    return PickGoals(plan.q_init, plan.chosen.q, tuple(float(v) for v in solutions[0]), plan.q_place)
 
 
 @dataclass(frozen=True)

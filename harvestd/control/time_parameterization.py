@@ -7,7 +7,7 @@ obeys: ruckig drives the arm time-optimally toward the next via point and, once 
 radius of it, already toward the one after, so the arm sweeps around inner via points instead of
 stopping at each. Blending leaves the checked segments near the corners, so every sample (and the
 straight line between consecutive samples) is checked again; a corner whose blend collides gets a
-smaller radius, down to an exact stop. Moving from rest to rest with ruckig's phase synchronization
+quarter of its radius, down to an exact stop. Moving from rest to rest with ruckig's phase synchronization
 is a straight line in joint space, so with all radii zero the motion lies on the checked polyline.
 """
 
@@ -32,8 +32,9 @@ MotionCheck = Callable[[FloatArray, str], BoolArray]
 # Ruckig's one-period solve fails numerically on a stream that runs exactly at the limits, so the
 # trajectory is timed at 99 % of them: the servo loop's limiter then passes it through unchanged.
 LIMIT_MARGIN = 0.99
-_MAX_REPAIRS = 12  # halvings of a corner's blend radius before it becomes an exact stop
-_MIN_BLEND_RAD = 1e-3
+_SHRINK = 4.0  # a colliding corner's blend radius is divided by this per repair
+_MAX_REPAIRS = 4  # repairs before every corner becomes an exact stop (each re-checks the whole move)
+_MIN_BLEND_RAD = 0.01
 
 
 @dataclass(frozen=True)
@@ -136,7 +137,7 @@ def _blend_move(
             # Segment `index` runs from via `index` to via `index + 1`; inner via k is waypoint k + 1.
             for corner in (index - 1, index):
                 if 0 <= corner < inner:
-                    radii[corner] = radii[corner] / 2 if radii[corner] / 2 >= _MIN_BLEND_RAD else 0.0
+                    radii[corner] = radii[corner] / _SHRINK if radii[corner] / _SHRINK >= _MIN_BLEND_RAD else 0.0
     radii[:] = 0.0
     q, qd, qdd, segment = _track(move.waypoints, radii, limits, dt)
     return q, qd, qdd, [move.phases[i] for i in segment]
