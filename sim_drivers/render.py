@@ -209,7 +209,7 @@ class Scene:
         intr = self.view.intrinsics
         h, w = intr.height, intr.width
         rays = _rays(intr)
-        depth, label = self._planes(rays)
+        depth, label, plane_coords = self._planes(rays)
         hits = [
             (self.spheres, self._hit_spheres(rays, w, h)),
             (self.tubes, self._hit_tubes(rays, w, h)),
@@ -219,57 +219,60 @@ class Scene:
             np.minimum.at(depth, hit.pix, hit.t)
         lit = np.empty((h * w, 3), dtype=np.float32)
         covered = np.zeros(h * w, dtype=bool)
-        silhouette: dict[int, list[IntArray]] = {}
+        trusses = [k for k, _ in self.greenhouse.present()]
+        seen = np.zeros((len(trusses), h * w), dtype=bool)  # where each truss would show, unoccluded
+        row_of = np.full(len(self.greenhouse.trusses), -1)
+        row_of[trusses] = np.arange(len(trusses))
         for prims, hit in hits:
             win = hit.t == depth[hit.pix]
             p, i = hit.pix[win], hit.index[win]
             label[p] = prims.label[i]
             covered[p] = True
             lit[p] = self._shade(prims, i, hit.normals(win), rays[p], depth[p])
-            trusses = truss_of(prims.label[hit.index])
-            mine = trusses >= 0
-            if mine.any():
-                keys = np.unique(trusses[mine] * (h * w) + hit.pix[mine])
-                owner, pix = keys // (h * w), keys % (h * w)
-                for k in np.unique(owner):
-                    silhouette.setdefault(int(k), []).append(pix[owner == k])
+            owner = truss_of(prims.label[hit.index])
+            mine = owner >= 0
+            seen[row_of[owner[mine]], hit.pix[mine]] = True
+        lighting = self.greenhouse.lighting
         R = self.view.base_from_camera[:3, :3]
         for plane_label, colour, normal in (
             (LABEL_GROUND, _GROUND, np.array([0.0, 0.0, 1.0])),
             (LABEL_BACKDROP, _BACKDROP, np.array([0.0, 1.0, 0.0])),
         ):
             p = np.flatnonzero(~covered & (label == plane_label))
-            lit[p] = self._shade_surface(colour, R.T @ normal, rays[p], depth[p], 0.0)
+            a, b = plane_coords[0][p], plane_coords[1][p]
+            texture = 1.0 + 0.15 * _value_noise_2d(a, b, 60.0) + 0.08 * _value_noise_2d(a, b, 9.0)
+            shade = lighting.ambient + lighting.diffuse * max(0.0, float((R.T @ normal) @ self.light))
+            lit[p] = (texture * np.float32(shade))[:, None] * colour.astype(np.float32)
         sky = label == LABEL_NONE
         lit[sky] = _SKY
         depth[sky] = 0.0
+        silhouette = {k: _Silhouette.of(np.flatnonzero(seen[r]), w) for r, k in enumerate(trusses) if seen[r].any()}
         return Render(
-            color=_to_srgb(lit * np.asarray(self.greenhouse.lighting.white_balance, dtype=np.float32)).reshape(h, w, 3),
+            color=_to_srgb(lit * np.asarray(lighting.white_balance, dtype=np.float32)).reshape(h, w, 3),
             depth=depth.reshape(h, w).astype(np.float32),
-            label=label.reshape(h, w).astype(np.int32),
-            silhouette={k: _Silhouette.of(np.unique(np.concatenate(p)), w) for k, p in silhouette.items()},
+            label=label.reshape(h, w),
+            silhouette=silhouette,
         )
 
-    def _planes(self, rays: FloatArray) -> tuple[FloatArray, IntArray]:
-        """Depth and label of the ground foil and the backdrop (the next row) at every pixel."""
+    def _planes(self, rays: FloatArray) -> tuple[FloatArray, NDArray[np.int32], tuple[FloatArray, FloatArray]]:
+        """Depth, label and in-plane coordinates of the ground foil and the backdrop at every pixel."""
         depth = np.full(len(rays), np.inf)
-        label = np.zeros(len(rays), dtype=np.int64)
+        label = np.zeros(len(rays), dtype=np.int32)
         R, t = self.view.base_from_camera[:3, :3], self.view.base_from_camera[:3, 3]
         g = self.greenhouse
-        world = rays @ R.T  # ray directions in the base frame, scaled to unit depth
-        for axis, level, plane_label in (
-            (2, g.ground_z, LABEL_GROUND),
-            (1, g.row_y - BACKDROP_DISTANCE, LABEL_BACKDROP),
-        ):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = (level - t[axis]) / world[:, axis]
-            hit = (s > NEAR_CLIP) & (s < depth)
-            if axis == 1:
-                height = t[2] + s * world[:, 2]
-                hit &= (height > g.ground_z) & (height < BACKDROP_TOP)
-            depth[hit] = s[hit]
-            label[hit] = plane_label
-        return depth, label
+        dx, dy, dz = _world_rays(self.view.intrinsics, R.tobytes())  # base-frame directions, per unit depth
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ground = (g.ground_z - t[2]) / dz
+            backdrop = (g.row_y - BACKDROP_DISTANCE - t[1]) / dy
+        height = t[2] + backdrop * dz
+        on_backdrop = (backdrop > NEAR_CLIP) & (height > g.ground_z) & (height < BACKDROP_TOP)
+        on_ground = (ground > NEAR_CLIP) & ~(on_backdrop & (backdrop < ground))
+        depth[on_backdrop], label[on_backdrop] = backdrop[on_backdrop], LABEL_BACKDROP
+        depth[on_ground], label[on_ground] = ground[on_ground], LABEL_GROUND
+        s = np.where(np.isfinite(depth), depth, 0.0)
+        across = t[0] + s * dx  # both planes run along x; the second coordinate is y or z
+        along = np.where(label == LABEL_GROUND, t[1] + s * dy, t[2] + s * dz)
+        return depth, label, (across, along)
 
     def _shade(
         self, prims: _Primitives, index: IntArray, normal: FloatArray, rays: FloatArray, depth: FloatArray
@@ -387,6 +390,15 @@ def _rays(intr: CameraIntrinsics) -> FloatArray:
     return rays
 
 
+@functools.lru_cache(maxsize=8)
+def _world_rays(intr: CameraIntrinsics, rotation: bytes) -> FloatArray:
+    """(3, H*W) base-frame x, y, z of every pixel's ray (unit depth) for a camera rotation (its bytes)."""
+    R = np.frombuffer(rotation, dtype=np.float64).reshape(3, 3)
+    out = R @ _rays(intr).T
+    out.flags.writeable = False
+    return out
+
+
 _SRGB = np.clip(
     np.where((levels := np.linspace(0.0, 1.0, 4096)) <= 0.0031308, 12.92 * levels, 1.055 * levels ** (1 / 2.4) - 0.055)
     * 255.0
@@ -462,6 +474,13 @@ def _candidates(x0: IntArray, x1: IntArray, y0: IntArray, y1: IntArray, w: int) 
     col = x0[index] + offset % np.maximum(bw[index], 1)
     row = y0[index] + offset // np.maximum(bw[index], 1)
     return row * w + col, index
+
+
+def _value_noise_2d(a: FloatArray, b: FloatArray, frequency: float) -> NDArray[np.float32]:
+    """`_value_noise` on a plane's two coordinates."""
+    ia, ib = np.floor(a * frequency).astype(np.int64), np.floor(b * frequency).astype(np.int64)
+    hashed = (ia * 73856093) ^ (ib * 19349663)
+    return ((hashed & 0xFFFF) / 32767.5 - 1.0).astype(np.float32)
 
 
 def _value_noise(points: FloatArray, frequency: float) -> FloatArray:
