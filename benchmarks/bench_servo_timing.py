@@ -16,9 +16,11 @@ time on the shared monotonic clock): lateness of each arrival against the ideal 
 earliest arrivals (median, p99, max), the spacing of arrivals, and the deadlines missed, i.e. ticks
 later than one period (by the loop's design such a tick takes the next slot and its own is skipped).
 
-    .venv/bin/python benchmarks/bench_servo_timing.py [--seconds 20] [--variants asyncio,other,fifo]
+    .venv/bin/python benchmarks/bench_servo_timing.py [--seconds 20] [--rounds 4] [--variants asyncio,other,fifo]
 
-The machine has 2 cores shared with the simulator process and whatever else runs: figures are noisy.
+The variants take turns in short rounds so that a change in the machine's load hits them alike. The
+machine has 2 cores shared with the simulator process and whatever else runs, and a virtual machine's
+host may take time away from it (steal, printed beside each run): figures are noisy.
 """
 
 from __future__ import annotations
@@ -61,6 +63,16 @@ class Figures:
     lateness_ms: np.ndarray
     spacing_ms: np.ndarray
     missed: int
+
+    def merged(self, other: Figures) -> Figures:
+        """Two runs of the same variant pooled (each measured against its own grid)."""
+        return Figures(
+            self.label,
+            self.targets + other.targets,
+            np.concatenate([self.lateness_ms, other.lateness_ms]),
+            np.concatenate([self.spacing_ms, other.spacing_ms]),
+            self.missed + other.missed,
+        )
 
     def row(self) -> str:
         late50, late99 = np.percentile(self.lateness_ms, [50, 99])
@@ -218,49 +230,54 @@ def power_up(control: AuboSyncClient) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=20.0, help="streaming time of each run")
+    parser.add_argument("--seconds", type=float, default=20.0, help="streaming time of each variant, in all")
+    parser.add_argument("--rounds", type=int, default=4, help="interleave the variants in this many rounds")
     parser.add_argument("--variants", default="asyncio,other,fifo", help="comma-separated: asyncio, other, fifo")
     args = parser.parse_args()
     sys.setswitchinterval(SETTINGS.switch_interval_s)
     port = free_port()
     simulator, simulator_scheduling = start_simulator(port)
-    figures: list[Figures] = []
+    figures: dict[str, Figures] = {}
+    steal: dict[str, list[float]] = {}
     try:
         with AuboSyncClient("127.0.0.1", port, timeout=2.0) as control:
             power_up(control)
             q0 = np.asarray(control.joint_positions())
-            trajectory = sine_stream(q0, args.seconds)
+            trajectory = sine_stream(q0, args.seconds / args.rounds)
             runs: dict[str, Callable[[], str]] = {
                 "asyncio": lambda: (asyncio.run(stream_asyncio(port, trajectory)), "asyncio task|")[1],
                 "other": lambda: "thread SCHED_OTHER|" + stream_thread(port, trajectory, 0).split("|")[1],
                 "fifo": lambda: "thread " + stream_thread(port, trajectory, SETTINGS.realtime_priority),
             }
-            for variant in args.variants.split(","):
-                for loaded in (False, True):
-                    start = control.call("Sim.getState")["servo_log_next"]
-                    labels: list[str] = []
-                    before = cpu_times()
-                    with_load(loaded, lambda: labels.append(runs[variant]()))  # noqa: B023 - called at once
-                    steal = steal_share(before, cpu_times())
-                    log = servo_log(control, start)
-                    name, own = labels[0].split("|")
-                    figures.append(grid_figures(f"{name}, {'python load' if loaded else 'idle'}", log[:, 0], PERIOD))
-                    notes = [f"VM steal {steal:.0%}"] + ([own] if own else [])
-                    print(figures[-1].row(), f"  [{'; '.join(notes)}]", flush=True)
+            for round_ in range(args.rounds):
+                for variant in args.variants.split(","):
+                    for loaded in (False, True):
+                        start = control.call("Sim.getState")["servo_log_next"]
+                        labels: list[str] = []
+                        before = cpu_times()
+                        with_load(loaded, lambda: labels.append(runs[variant]()))  # noqa: B023 - called at once
+                        name, own = labels[0].split("|")
+                        label = f"{name}, {'python load' if loaded else 'idle'}"
+                        steal.setdefault(label, []).append(steal_share(before, cpu_times()))
+                        run = grid_figures(label, servo_log(control, start)[:, 0], PERIOD)
+                        figures[label] = figures[label].merged(run) if label in figures else run
+                        notes = [f"round {round_ + 1}", f"VM steal {steal[label][-1]:.0%}"] + ([own] if own else [])
+                        print(run.row(), f"  [{'; '.join(notes)}]", flush=True)
     finally:
         simulator.terminate()
         simulator.wait(10)
     print()
     print(
-        f"servo targets at `harvestd sim-arm` (separate process, {simulator_scheduling}), {args.seconds:g} s a run "
-        f"at {1 / PERIOD:g} Hz, switch interval {SETTINGS.switch_interval_s * 1e3:g} ms, {os.cpu_count()} cores shared"
+        f"servo targets at `harvestd sim-arm` (separate process, {simulator_scheduling}), {args.seconds:g} s a "
+        f"variant in {args.rounds} interleaved rounds at {1 / PERIOD:g} Hz, switch interval "
+        f"{SETTINGS.switch_interval_s * 1e3:g} ms, {os.cpu_count()} cores shared"
     )
     print(
         f"{'variant':<40} {'ticks':>6} {'late50':>7} {'late99':>7} {'lateMax':>7} {'gap50':>7} {'gap99':>7}"
-        f" {'gapMax':>7} {'>period':>7}   (ms)"
+        f" {'gapMax':>7} {'>period':>7}   (ms)  VM steal"
     )
-    for figure in figures:
-        print(figure.row())
+    for label, figure in figures.items():
+        print(figure.row(), f"   {np.mean(steal[label]):.0%}")
 
 
 if __name__ == "__main__":
