@@ -162,7 +162,7 @@ class TrussLabel:
     pick_pixel: tuple[float, float]
     pick_point: tuple[float, float, float]  # base frame
     pick_point_camera: tuple[float, float, float]  # optical frame
-    pick_visible: bool  # the peduncle itself shows at the pick pixel
+    pick_visible: bool  # the pick pixel is in the image and the peduncle itself shows there
     visible_fraction: float  # visible pixels over the pixels the truss would cover unoccluded
     visible_pixels: int
 
@@ -190,7 +190,8 @@ def truth_labels(
         pick_pixel = project_points(intr, point_camera[None])[0]
         u, v = round(float(pick_pixel[0])), round(float(pick_pixel[1]))
         window = render.label[max(v - 1, 0) : v + 2, max(u - 1, 0) : u + 2]
-        pick_visible = point_camera[2] > 0 and bool(np.any(window == PEDUNCLE_LABEL + k))
+        in_image = -0.5 <= pick_pixel[0] < intr.width - 0.5 and -0.5 <= pick_pixel[1] < intr.height - 0.5
+        pick_visible = point_camera[2] > 0 and in_image and bool(np.any(window == PEDUNCLE_LABEL + k))
         labels.append(
             TrussLabel(
                 truss_index=k,

@@ -442,7 +442,7 @@ def _try_truss(
         peduncle=_peduncle(rng, stem, point, direction, centres),
         peduncle_radius=float(rng.uniform(0.0025, 0.0035)),
         reachable_yaws=reachable,
-        exits=_exits(stems, point, reachable, config),
+        exits=free_exits(stems, point, reachable, config),
     )
 
 
@@ -496,7 +496,15 @@ def _reachable_yaws(kinematics: ArmKinematics, pick: FloatArray) -> tuple[float,
     return tuple(theta for theta, ok in zip(YAWS, kinematics.reachable(poses), strict=True) if ok)
 
 
-def _exits(stems: tuple[StemCurve, ...], pick: FloatArray, yaws: tuple[float, ...], config: Config) -> tuple[Exit, ...]:
+def free_exits(
+    stems: tuple[StemCurve, ...], pick: FloatArray, yaws: tuple[float, ...], config: Config
+) -> tuple[Exit, ...]:
+    """The yaws of `yaws` with a free way in and out at `pick`, each with the least lift that frees it.
+
+    Free: the gripper capsule swept in along a(theta) from beyond the entry waypoint, then the held truss
+    (the tool's vertical capsule under the TCP) lifted straight up by the lift and withdrawn `WITHDRAW`
+    along -a(theta), together with the gripper, all keep `CONTACT_MARGIN` from every stem surface.
+    """
     tool, lifts = config.tool, [h for h in LIFTS if h <= config.planner.max_lift + 1e-9]
     axis = stem_points(stems, pick[2] - tool.truss_bottom - 0.05, pick[2] + max(lifts) + 0.05)
     exits = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -19,15 +20,19 @@ from sim_drivers.greenhouse import (
     RIPE_HEIGHT,
     UNRIPE_HEIGHT,
     WITHDRAW,
+    Exit,
     Greenhouse,
+    free_exits,
     generate_greenhouse,
     pick_scene,
     sample_stem_cloud,
     stem_axes,
 )
+from sim_drivers.stem_cloud import RANGE_NOISE
 
 SEEDS = range(10)
 CONFIG = Config()
+NO_LIFT = dataclasses.replace(CONFIG.planner, max_lift=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -142,6 +147,20 @@ def test_an_exit_is_free_for_gripper_and_truss_along_its_whole_path(greenhouses:
             assert gripper_gap >= tool.radius
 
 
+def test_stems_converging_below_the_pick_point_call_for_a_lift() -> None:
+    pick = np.array([0.0, -0.55, 0.25])
+
+    def stem(x: float, lean: float) -> StemCurve:  # through (x, -0.45) at the pick height, dx/dz = lean
+        return StemCurve((x - lean * pick[2], lean, 0.0, 0.0, 0.0), (-0.45, 0.0, 0.0, 0.0, 0.0), (-0.8, 1.8), 0.008)
+
+    own = StemCurve((0.0, 0.0, 0.0, 0.0, 0.0), (-0.64, 0.0, 0.0, 0.0, 0.0), (-0.8, 1.8), 0.006)  # behind the truss
+    parallel = (own, stem(-0.09, 0.0), stem(0.09, 0.0))
+    converging = (own, stem(-0.09, -0.27), stem(0.09, 0.27))  # 36 mm either side of the way out, 0.2 m down
+    assert free_exits(parallel, pick, (0.0,), CONFIG) == (Exit(0.0, 0.0),)
+    assert free_exits(converging, pick, (0.0,), CONFIG) == (Exit(0.0, 0.15),)
+    assert free_exits(converging, pick, (0.0,), dataclasses.replace(CONFIG, planner=NO_LIFT)) == ()
+
+
 def test_without_truss_keeps_indices_and_hides_it(greenhouses: list[Greenhouse]) -> None:
     g = greenhouses[0]
     picked = g.without_truss(2)
@@ -169,7 +188,8 @@ def test_stem_cloud_is_the_camera_facing_surface_with_noise_and_outliers(greenho
     columns = np.arange(len(cloud))
     radii = np.array([s.radius for s in g.stems])
     off_surface = np.abs(distance[nearest, columns] - radii[nearest])
-    on_stem = off_surface < 0.004
+    ranges = np.linalg.norm(cloud - camera, axis=1)
+    on_stem = off_surface < 0.002 + 3.0 * RANGE_NOISE * ranges**2  # within 3 sigma of the range noise
     assert 0.95 <= on_stem.mean() < 0.995, "about 1-2 % outliers and flying points"
     to_camera = (camera - axes[nearest, columns])[:, :2]
     to_camera /= np.linalg.norm(to_camera, axis=1, keepdims=True)
