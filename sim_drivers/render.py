@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from harvestd.config import CameraConfig
 from harvestd.drivers.camera import CameraIntrinsics
@@ -83,6 +83,19 @@ class CameraView:
     def from_config(cls, camera: CameraConfig, intrinsics: CameraIntrinsics) -> CameraView:
         return cls(intrinsics, base_from_camera(camera))
 
+    @classmethod
+    def looking_at(cls, intrinsics: CameraIntrinsics, eye: ArrayLike, target: ArrayLike) -> CameraView:
+        """A camera at `eye` looking at `target` with its image level (x horizontal): e.g. other viewpoints
+        for training images. The default `camera.base_from_camera_*` is such a pose."""
+        z = np.asarray(target, dtype=float) - np.asarray(eye, dtype=float)
+        z /= np.linalg.norm(z)
+        x = np.cross(z, (0.0, 0.0, 1.0))
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack((x, np.cross(z, x), z))
+        T[:3, 3] = eye
+        return cls(intrinsics, T)
+
     def to_camera(self, points: FloatArray) -> FloatArray:
         """Base-frame points (n, 3) in the optical frame."""
         R, t = self.base_from_camera[:3, :3], self.base_from_camera[:3, 3]
@@ -90,14 +103,14 @@ class CameraView:
 
 
 @dataclass(frozen=True)
-class _Silhouette:
+class Silhouette:
     """Where a truss would show if nothing hid it."""
 
     pixels: int
     box: tuple[float, float, float, float]  # x0, y0, x1, y1 around whole pixels (centres are integers)
 
     @classmethod
-    def of(cls, flat: IntArray, width: int) -> _Silhouette:
+    def of(cls, flat: IntArray, width: int) -> Silhouette:
         rows, cols = flat // width, flat % width
         box = (float(cols.min()) - 0.5, float(rows.min()) - 0.5, float(cols.max()) + 0.5, float(rows.max()) + 0.5)
         return cls(len(flat), box)
@@ -108,7 +121,7 @@ class Render:
     color: NDArray[np.uint8]  # (H, W, 3) RGB, noise-free
     depth: NDArray[np.float32]  # (H, W) metres along the optical axis, 0 where nothing was hit
     label: NDArray[np.int32]  # (H, W)
-    silhouette: dict[int, _Silhouette] = field(default_factory=dict)  # per truss in view, unoccluded
+    silhouette: dict[int, Silhouette] = field(default_factory=dict)  # per truss in view, unoccluded
 
 
 @dataclass(frozen=True, eq=False)
@@ -246,7 +259,7 @@ class Scene:
         sky = label == LABEL_NONE
         lit[sky] = _SKY
         depth[sky] = 0.0
-        silhouette = {k: _Silhouette.of(np.flatnonzero(seen[r]), w) for r, k in enumerate(trusses) if seen[r].any()}
+        silhouette = {k: Silhouette.of(np.flatnonzero(seen[r]), w) for r, k in enumerate(trusses) if seen[r].any()}
         return Render(
             color=_to_srgb(lit * np.asarray(lighting.white_balance, dtype=np.float32)).reshape(h, w, 3),
             depth=depth.reshape(h, w).astype(np.float32),
@@ -488,16 +501,3 @@ def _value_noise(points: FloatArray, frequency: float) -> FloatArray:
     cell = np.floor(points * frequency).astype(np.int64)
     hashed = (cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)
     return ((hashed & 0xFFFF) / 32767.5 - 1.0).astype(np.float32)
-
-
-def look_at(eye: FloatArray, target: FloatArray) -> FloatArray:
-    """A camera pose (4x4, optical frame: x right, y down, z forward) at `eye` looking at `target`, level."""
-    z = np.asarray(target, dtype=float) - np.asarray(eye, dtype=float)
-    z /= np.linalg.norm(z)
-    x = np.cross(z, (0.0, 0.0, 1.0))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack((x, y, z))
-    T[:3, 3] = eye
-    return T

@@ -68,6 +68,14 @@ def test_intrinsics_are_d415_like() -> None:
     assert wide.fx == pytest.approx(2 * intr.fx)
 
 
+def test_the_default_camera_looks_at_the_pick_band() -> None:
+    view = CameraView.looking_at(d415_intrinsics(), (0.30, 0.15, 0.35), (0.0, -0.55, 0.25))
+    configured = CameraView.from_config(CONFIG.camera, d415_intrinsics())
+    np.testing.assert_allclose(configured.base_from_camera, view.base_from_camera, atol=2e-4)
+    labels = truth_labels(generate_greenhouse(0), configured)
+    assert sum(lab.pick_visible for lab in labels) >= 4
+
+
 def test_rendered_surfaces_lie_on_the_true_stems_and_fruits(camera: SimulatedD415, greenhouse: Greenhouse) -> None:
     render = camera.render()
     stem_pixels = 0
