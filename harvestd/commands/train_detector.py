@@ -2,7 +2,8 @@
 
 Renders N frames of simulated greenhouses (seeds S, S + 1, ...; two frames each: as generated and part
 harvested) through the simulated D415, trains the network from scratch with augmentation, and writes
-harvestd weights (load them with `detector.weights = "FILE"`). The shipped weights were made with
+harvestd weights (load them with `detector.weights = "FILE"`), after every epoch too, so an interrupted
+run leaves the latest weights behind. The shipped weights were made with
 `--seed 1000`; benchmarks use seeds below that.
 """
 
@@ -20,6 +21,7 @@ from harvestd.errors import HarvestdError
 from harvestd.vision.detector import SHIPPED_WEIGHTS
 from harvestd.vision.model_io import save_weights
 from harvestd.vision.training import TrainingClasses, TrainingSettings, render_training_set, train_network
+from harvestd.vision.yolo import YoloNet
 
 
 def main(args: argparse.Namespace, config: Config) -> int:
@@ -27,15 +29,20 @@ def main(args: argparse.Namespace, config: Config) -> int:
     if not output.parent.is_dir():
         raise HarvestdError(f"-o {output}: the folder {output.parent} does not exist")
     TrainingClasses.from_config(config)  # fail on unusable class names before rendering anything
-    workers = max(1, os.cpu_count() or 1)
-    torch.set_num_threads(workers)
+    cores = os.cpu_count() or 1
+    workers = min(cores, (args.frames + 1) // 2)  # one greenhouse gives two frames
+    torch.set_num_threads(cores)
     started = time.monotonic()
     _log(f"rendering {args.frames} frames from greenhouse seeds {args.seed} up, {workers} worker(s)")
     samples = render_training_set(args.seed, args.frames, config, workers=workers, log=_log)
     boxes = sum(len(s.boxes) for s in samples)
     _log(f"training on {len(samples)} frames, {boxes} boxes, {args.epochs} epochs")
     settings = TrainingSettings(epochs=args.epochs, seed=args.seed)
-    net = train_network(samples, len(config.detector.class_names), settings, log=_log)
+
+    def checkpoint(epoch: int, net: YoloNet) -> None:
+        save_weights(net, output, config.detector.class_names, config.detector.input_size)
+
+    net = train_network(samples, len(config.detector.class_names), settings, log=_log, on_epoch_end=checkpoint)
     save_weights(net, output, config.detector.class_names, config.detector.input_size)
     _log(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB) in {time.monotonic() - started:.0f} s")
     return 0

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from numpy.typing import NDArray
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torch.optim.swa_utils import AveragedModel
 
 from harvestd.config import Config
 from harvestd.drivers.camera import RgbdFrame
@@ -93,11 +93,12 @@ class Augmentation:
 @dataclass(frozen=True)
 class TrainingSettings:
     epochs: int
-    batch_size: int = 16
+    batch_size: int = 8
     learning_rate: float = 2e-3
     weight_decay: float = 5e-4
     warmup_steps: int = 100
     ema_decay: float = 0.998
+    ema_warmup_steps: int = 300
     seed: int = 0
     canvas: tuple[int, int] = (256, 192)
     """Training crop (w, h), multiples of the stride: the network is fully convolutional, and crops of the
@@ -347,8 +348,12 @@ def train_network(
     settings: TrainingSettings,
     augmentation: Augmentation | None = None,
     log: Callable[[str], None] | None = None,
+    on_epoch_end: Callable[[int, YoloNet], None] | None = None,
 ) -> YoloNet:
-    """Train from scratch on letterboxed `samples`; returns the EMA of the weights, in eval mode."""
+    """Train from scratch on letterboxed `samples`; returns the EMA of the weights, in eval mode.
+
+    `on_epoch_end(epoch, ema_net)` lets the caller keep a checkpoint (the net is in training mode and must
+    not be modified)."""
     if not samples:
         raise ValueError("no training samples")
     augmentation = augmentation or Augmentation()
@@ -357,7 +362,7 @@ def train_network(
     canvas = settings.canvas
     grid = (canvas[1] // STRIDE, canvas[0] // STRIDE)
     net = YoloNet(num_classes).to(memory_format=torch.channels_last).train()
-    ema = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(settings.ema_decay), use_buffers=True)
+    ema = AveragedModel(net, avg_fn=_ramped_ema(settings.ema_decay, settings.ema_warmup_steps), use_buffers=True)
     optimiser = torch.optim.AdamW(net.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
     steps_per_epoch = math.ceil(len(samples) / settings.batch_size)
     total_steps = settings.epochs * steps_per_epoch
@@ -382,9 +387,23 @@ def train_network(
         if log:
             detail = " ".join(f"{k} {v:.3f}" for k, v in sums.items())
             log(f"epoch {epoch + 1}/{settings.epochs}: {detail} ({time.monotonic() - started:.0f} s)")
+        if on_epoch_end:
+            assert isinstance(ema.module, YoloNet)
+            on_epoch_end(epoch + 1, ema.module)
     trained = ema.module
     assert isinstance(trained, YoloNet)
     return trained.to(memory_format=torch.contiguous_format).eval()
+
+
+def _ramped_ema(decay: float, warmup_steps: int) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+    """EMA whose decay ramps up from 0 (as YOLOv5's): a fixed decay would keep the random initial weights
+    in the average for most of a short training."""
+
+    def average(averaged: torch.Tensor, current: torch.Tensor, updates: torch.Tensor) -> torch.Tensor:
+        d = decay * (1.0 - math.exp(-float(updates) / warmup_steps))
+        return averaged * d + current * (1.0 - d)
+
+    return average
 
 
 def _lr_factor(step: int, total: int, warmup: int) -> float:

@@ -29,8 +29,8 @@ MAX_LOG_SIZE = 6.0  # exp(6) * 8 px: no box is larger than the input; keeps exp 
 class YoloArch:
     """The widths of the five backbone stages and of the FPN; stored with the weights."""
 
-    widths: tuple[int, int, int, int, int] = (16, 32, 64, 96, 128)
-    neck: int = 64
+    widths: tuple[int, int, int, int, int] = (16, 24, 48, 64, 96)
+    neck: int = 48
 
     def to_json(self) -> dict[str, object]:
         return {"widths": list(self.widths), "neck": self.neck}
