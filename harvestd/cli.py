@@ -67,8 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     train = command("train-detector", "train the pick-point detector on simulated frames")
-    train.add_argument("--frames", type=_positive_int, default=1200, metavar="N", help="training frames to render")
-    train.add_argument("--epochs", type=_positive_int, default=60, metavar="N")
+    train.add_argument("--frames", type=_positive_int, default=600, metavar="N", help="training frames to render")
+    train.add_argument("--epochs", type=_positive_int, default=30, metavar="N")
     train.add_argument("--seed", type=_non_negative_int, default=1000, metavar="S", help="first training scene seed")
     train.add_argument("-o", "--output", default=None, metavar="FILE", help="where the weights go")
     return parser
