@@ -395,17 +395,19 @@ def _try_truss(
     distance = np.hypot(pick[:, 0], pick[:, 1])
     bearing = np.abs(np.arctan2(pick[:, 0], -pick[:, 1]))
     near = (np.hypot(axes[..., 0] - pick[:, 0], axes[..., 1] - pick[:, 1]) < NEAR_STEM).sum(axis=0)
-    below = stem_axes(stems, (z[:, None] - np.linspace(tool.truss_top, tool.truss_bottom, 10)).ravel())
-    radii = np.array([st.radius for st in stems])[:, None, None]
-    gap = np.hypot(*(below[..., :2].reshape(len(stems), n, 10, 2) - pick[None, :, None, :2]).transpose(3, 0, 1, 2))
-    clearance = (gap - radii).min(axis=(0, 2))
     ok = (
         (distance >= PICK_DISTANCE[0])
         & (distance <= PICK_DISTANCE[1])
         & (bearing <= PICK_BEARING)
         & (near <= MAX_NEAR_STEMS)
-        & (clearance >= tool.truss_radius + TRUSS_CLEARANCE + 0.002)
     )
+    # The truss under the pick point clears every stem (checked on the candidates left, at 10 heights).
+    rest = np.flatnonzero(ok)
+    heights = np.linspace(tool.truss_top, tool.truss_bottom, 10)
+    below = stem_axes(stems, (z[rest, None] - heights).ravel()).reshape(len(stems), len(rest), len(heights), 3)
+    radii = np.array([st.radius for st in stems])[:, None, None]
+    gap = np.hypot(below[..., 0] - pick[rest, None, 0], below[..., 1] - pick[rest, None, 1]) - radii
+    ok[rest] = gap.min(axis=(0, 2)) >= tool.truss_radius + TRUSS_CLEARANCE + 0.002
     for other in placed:
         other_pick = np.array(other.pick_point)
         apart = np.hypot(pick[:, 0] - other_pick[0], pick[:, 1] - other_pick[1])
