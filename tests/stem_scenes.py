@@ -1,8 +1,8 @@
 """Hand-made stem scenes for the planning tests: stems as StemCurves, clouds sampled from their surfaces.
 
 A stem is a quartic space curve (here at most quadratic: a lean and a bend) over the greenhouse's full
-height; the camera sees the half of each stem's surface that faces it, with depth noise and a few
-stray points, as the simulated D415 would.
+height; the camera sees the half of each stem's surface that faces it, evenly across its silhouette
+(as depth pixels fall), with noise and a few stray points.
 """
 
 from __future__ import annotations
@@ -52,8 +52,8 @@ def sample_cloud(
         towards = viewpoint[:2] - axis[:, :2]
         towards /= np.linalg.norm(towards, axis=1, keepdims=True)
         side = np.stack((-towards[:, 1], towards[:, 0]), axis=1)
-        phi = rng.uniform(-np.pi / 2, np.pi / 2, n)
-        offset = s.radius * (np.cos(phi)[:, None] * towards + np.sin(phi)[:, None] * side)
+        lateral = rng.uniform(-1.0, 1.0, n)  # depth pixels fall evenly across the silhouette
+        offset = s.radius * (np.sqrt(1.0 - lateral**2)[:, None] * towards + lateral[:, None] * side)
         surface = axis + np.concatenate((offset, np.zeros((n, 1))), axis=1)
         clouds.append(surface + rng.normal(0.0, noise, surface.shape))
     lo = np.array([-0.6, -0.9, z_range[0]])

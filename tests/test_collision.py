@@ -12,7 +12,6 @@ from harvestd.control.collision import (
     StemObstacles,
     clearance,
     closest_points_segments,
-    frame_poses_batch,
 )
 from harvestd.control.kinematics import ArmKinematics
 
@@ -123,7 +122,7 @@ def test_clearance_of_configurations_is_the_minimum_over_capsules_and_is_vectori
     assert batch.shape == (12,)
     curve = obstacles.stems[0].centre(np.linspace(-1.0, 2.0, 60001))
     for i in range(12):
-        a, b = capsules.segments(frame_poses_batch(kin, q[i])[0], bool(held[i]))
+        a, b = capsules.segments(kin.frame_poses(q[i]), bool(held[i]))
         radii = capsules.radii(bool(held[i]))
         brute = min(brute_segment_to_points(a[m], b[m], curve) - r for m, r in enumerate(radii)) - 0.008
         assert batch[i] == pytest.approx(brute, abs=1e-4)

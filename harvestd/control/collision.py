@@ -196,6 +196,48 @@ class StemObstacles:
         )
 
 
+class StemSamples:
+    """Stem axes sampled densely over a z window, for volumes swept by vertical segments (a held truss).
+
+    A vertical segment [z_lo, z_hi] moving horizontally from `start` to `end` sweeps a vertical strip;
+    a capsule of radius R sweeps the strip grown by R, which is free when the strip's distance to every
+    stem surface is at least R. `strip_clearance` gives that distance from the axis samples, minus half
+    the 3-D spacing of consecutive samples (between two samples the curve is nearer by at most that),
+    so it never overstates the clearance and understates it by at most one sample spacing.
+    """
+
+    def __init__(self, stems: Sequence[StemCurve], z_lo: float, z_hi: float, step: float = 0.004) -> None:
+        self.stems = tuple(stems)
+        self.z = np.arange(z_lo, z_hi + step, step)
+        axes = np.stack([s.centre(self.z) for s in self.stems]) if self.stems else np.zeros((0, len(self.z), 3))
+        self.xy = axes[..., :2]  # (K, Z, 2)
+        spacing = np.linalg.norm(np.diff(axes, axis=1), axis=-1).max(axis=1) if len(self.z) > 1 else np.zeros(len(axes))
+        self.radii = np.array([s.radius for s in self.stems], dtype=float)
+        self._margin = 0.5 * spacing  # (K,)
+
+    def strip_clearance(
+        self, start: ArrayLike, end: ArrayLike, z_lo: float, z_hi: float, horizon: float = 0.15
+    ) -> FloatArray:
+        """Distance (...) from the strips over the horizontal segments start-end (..., 2), all between heights
+        z_lo and z_hi, to the nearest stem surface; +inf with no stems.
+
+        Only stem samples within `horizon` of the heights are looked at: the axis distance is exact below
+        `horizon` and reported as `horizon` above it (a stem further away in z is at least that far).
+        """
+        levels = (self.z >= z_lo - horizon) & (self.z <= z_hi + horizon)
+        xy, z = self.xy[:, levels], self.z[levels]
+        p = np.asarray(start, dtype=float)[..., None, None, :]  # (..., 1, 1, 2)
+        d = np.asarray(end, dtype=float)[..., None, None, :] - p
+        rel = xy - p  # (..., K, Z, 2)
+        dd = np.maximum(d[..., 0] ** 2 + d[..., 1] ** 2, _TINY)
+        t = np.clip((rel[..., 0] * d[..., 0] + rel[..., 1] * d[..., 1]) / dd, 0.0, 1.0)
+        gx, gy = rel[..., 0] - t * d[..., 0], rel[..., 1] - t * d[..., 1]
+        vertical = np.maximum(0.0, np.maximum(z_lo - z, z - z_hi))
+        axis = np.sqrt(gx * gx + gy * gy + vertical * vertical).min(axis=-1, initial=horizon)  # (..., K)
+        distance = np.minimum(axis, horizon) - self.radii - self._margin
+        return distance.min(axis=-1) if distance.shape[-1] else np.full(distance.shape[:-1], np.inf)
+
+
 @dataclass(frozen=True)
 class RobotCapsules:
     """The robot's collision capsules (SPEC section 2), placed from DH frame poses."""
@@ -237,12 +279,6 @@ class RobotCapsules:
         return obstacles.capsule_clearance(a, b, self.radii(holding_truss))
 
 
-def frame_poses_batch(kinematics: ArmKinematics, q: ArrayLike) -> FloatArray:
-    """DH frame poses (n, 7, 4, 4) for joint vectors (n, 6)."""
-    qs = np.asarray(q, dtype=float).reshape(-1, 6)
-    return np.stack([kinematics.frame_poses(qi) for qi in qs]) if len(qs) else np.zeros((0, 7, 4, 4))
-
-
 def clearance(
     kinematics: ArmKinematics,
     q: ArrayLike,
@@ -254,7 +290,7 @@ def clearance(
 
     `holding_truss` is one flag for all configurations or one per configuration.
     """
-    frames = frame_poses_batch(kinematics, q)
+    frames = kinematics.frame_poses_batch(np.asarray(q, dtype=float).reshape(-1, 6))
     held = np.broadcast_to(np.asarray(holding_truss, dtype=bool), (len(frames),))
     per_capsule = capsules.clearances(frames, obstacles, holding_truss=True)  # (n, 5)
     per_capsule[~held, -1] = np.inf

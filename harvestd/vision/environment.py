@@ -32,7 +32,10 @@ unusable cloud gives a model with zero stems and a `reason`.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,7 +55,9 @@ _FIT_ITERATIONS = 10
 _FIT_TOLERANCE = 1e-5  # m: a Gauss-Newton step this small has converged
 _HUBER = 0.002  # m: residuals beyond this are down-weighted in the axis fit (noise, stray points)
 _MAX_FIT_POINTS = 300  # an evenly strided subset of a cluster this large pins its eleven parameters
-_RADIUS_RANGE = (0.25, 1.5)  # a thin tube's fitted radius stays within these multiples of the nominal
+_RADIUS_RANGE = (0.25, 1.25)  # a thin tube's fitted radius stays within these multiples of the nominal
+_RADIUS_SLABS = 8  # height slabs of a cluster for the silhouette radius
+_RADIUS_SLAB_POINTS = 10  # a slab with fewer points gives no estimate
 _INLIER = 0.004  # m: a point this near a tube's surface belongs to that stem
 _CLAIM = 0.004  # m: points this much further out are still taken by a stem split off a cluster
 _MAX_SPLIT_POINTS = 1500  # the subset of a cluster that the split works on
@@ -60,6 +65,8 @@ _MAX_SPLIT_STEMS = 6
 _RANSAC_HYPOTHESES = 64  # with two equal stems in a cluster, P(no pure sample) = 0.75^64 ~ 1e-8
 _RANSAC_BAND = 0.012  # m: horizontal distance from a hypothesised line that counts as support
 _STRAY_FRACTION = 0.05  # a split may leave this share of the points unexplained
+_JOIN_DISTANCE = 0.03  # m: pieces whose axes meet this near in the gap between them may be one stem
+_JOIN_OVERLAP = 0.03  # m: pieces overlapping in z by more than this are side by side, not one above the other
 _SHORT_STEM = 0.12  # m: clusters shorter than this get a quadratic, not a quartic (too little to pin x^4)
 
 
@@ -228,6 +235,7 @@ class ClusterFit:
     stems: tuple[StemCurve, ...]
     reason: str | None
     residual: float | None  # RMS distance of the points from the surface of their tube, m
+    members: tuple[FloatArray, ...] = ()  # the points behind each thin stem; empty for a thick tube
 
 
 def fit_cluster(points: FloatArray, viewpoint: ArrayLike, limits: StemLimits) -> ClusterFit:
@@ -243,12 +251,12 @@ def fit_cluster(points: FloatArray, viewpoint: ArrayLike, limits: StemLimits) ->
     if shape is not None:
         return ClusterFit((), shape, None)
     single = _fit_tube(points, eye, limits)
-    if single.stem is not None and single.residual <= limits.max_residual:
-        return ClusterFit((single.stem,), None, single.residual)
+    if single.is_thin(limits):
+        return ClusterFit((single.stem,), None, single.residual, (points,))
     split = _split_into_tubes(points, eye, limits)
     if split:
         residual = max(fit.residual for fit in split)
-        return ClusterFit(tuple(fit.stem for fit in split), None, residual)
+        return ClusterFit(tuple(fit.stem for fit in split), None, residual, tuple(fit.points for fit in split))
     return _enclosing_tube(points, limits, single.residual)
 
 
@@ -256,7 +264,39 @@ def fit_cluster(points: FloatArray, viewpoint: ArrayLike, limits: StemLimits) ->
 class _TubeFit:
     stem: StemCurve | None
     residual: float  # RMS of (horizontal distance to the axis - radius)
-    inliers: NDArray[np.bool_] | None  # points within _INLIER of the tube surface
+    points: FloatArray  # what it was fitted to
+    axis: _ScaledAxis | None = None
+    at_radius_limit: bool = False  # the fit wanted the thickest tube allowed
+
+    def is_thin(self, limits: StemLimits) -> bool:
+        """One stem: a tube that fits its points within `max_residual` without wanting to be thicker."""
+        return self.stem is not None and self.residual <= limits.max_residual and not self.at_radius_limit
+
+    def surface_distance(self, points: FloatArray) -> FloatArray:
+        """Horizontal distance of each point from the tube's axis at its height, minus the radius."""
+        assert self.axis is not None and self.stem is not None
+        xy = self.axis.at(points[:, 2])
+        return np.hypot(points[:, 0] - xy[:, 0], points[:, 1] - xy[:, 1]) - self.stem.radius
+
+
+@dataclass(frozen=True)
+class _ScaledAxis:
+    """A fitted axis in the fit's own variable u = (z - mid) / half: what StemCurve.centre gives, evaluated fast."""
+
+    coef: FloatArray  # (k, 2)
+    mid: float
+    half: float
+
+    def at(self, z: FloatArray) -> FloatArray:
+        """(n, 2) axis points; beyond the fitted range along the end tangents, as `StemCurve`."""
+        u = (z - self.mid) / self.half
+        inside = np.clip(u, -1.0, 1.0)
+        value = np.zeros((len(u), 2)) + self.coef[-1]
+        slope = np.zeros((len(u), 2))
+        for c in self.coef[-2::-1]:  # Horner, with the derivative alongside
+            slope = slope * inside[:, None] + value
+            value = value * inside[:, None] + c
+        return value + (u - inside)[:, None] * slope
 
 
 def _shape_rejection(points: FloatArray, limits: StemLimits) -> str | None:
@@ -281,63 +321,86 @@ def _fit_tube(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> _Tu
     """
     n = len(points)
     if n < limits.min_points:
-        return _TubeFit(None, math.inf, None)
+        return _TubeFit(None, math.inf, points)
     z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
     if z1 - z0 < limits.min_length:
-        return _TubeFit(None, math.inf, None)
+        return _TubeFit(None, math.inf, points)
     sample = points[:: max(1, -(-n // _MAX_FIT_POINTS))]
     mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
     degree = 4 if z1 - z0 >= _SHORT_STEM else 2
-    basis = np.vander((sample[:, 2] - mid) / half, degree + 1, increasing=True)
-    coef, radius = _tube_gauss_newton(sample[:, :2], basis, limits, eye_xy)
+    u = (sample[:, 2] - mid) / half
+    basis = np.vander(u, degree + 1, increasing=True)
+    xy = sample[:, :2]
+    nominal = limits.nominal_radius
+    bounds = (_RADIUS_RANGE[0] * nominal, _RADIUS_RANGE[1] * nominal)
+    # Start: the points' own curve (the surface the camera saw) moved the nominal radius away from the camera.
+    surface = basis @ np.linalg.lstsq(basis, xy, rcond=None)[0]
+    away = surface - eye_xy
+    away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
+    coef = np.linalg.lstsq(basis, surface + nominal * away, rcond=None)[0]
+    coef, arc_radius = _tube_gauss_newton(xy, basis, coef, nominal, bounds)
+    silhouette = _silhouette_radius(xy, basis @ coef, u, eye_xy)
+    radius = arc_radius if silhouette is None else float(np.clip(silhouette, *bounds))
+    coef, _ = _tube_gauss_newton(xy, basis, coef, radius, None)
     stem = StemCurve(
         coef_x=_absolute_z(coef[:, 0], mid, half),
         coef_y=_absolute_z(coef[:, 1], mid, half),
         z_range=(z0, z1),
         radius=radius,
     )
-    surface = _surface_distance(stem, points)
-    residual = float(np.sqrt(np.mean(surface[:: max(1, -(-n // _MAX_FIT_POINTS))] ** 2)))
-    return _TubeFit(stem, residual, np.abs(surface) <= _INLIER)
-
-
-def _surface_distance(stem: StemCurve, points: FloatArray) -> FloatArray:
-    """Horizontal distance of each point from the tube's axis at its height, minus the radius."""
-    axis = stem.centre(points[:, 2])
-    return np.hypot(points[:, 0] - axis[:, 0], points[:, 1] - axis[:, 1]) - stem.radius
+    thick = max(arc_radius, radius) >= bounds[1] - 1e-9  # a tube this thick is likely two stems in one
+    fit = _TubeFit(stem, math.inf, points, _ScaledAxis(coef, mid, half), thick)
+    residual = float(np.sqrt(np.mean(fit.surface_distance(sample) ** 2)))
+    return dataclasses.replace(fit, residual=residual)
 
 
 def _tube_gauss_newton(
-    xy: FloatArray, basis: FloatArray, limits: StemLimits, eye_xy: FloatArray
+    xy: FloatArray, basis: FloatArray, coef: FloatArray, radius: float, bounds: tuple[float, float] | None
 ) -> tuple[FloatArray, float]:
-    """Axis coefficients (k, 2) in scaled z and the radius of the tube through the points.
+    """Refine axis coefficients (k, 2) in scaled z, and the radius when `bounds` are given, to the points.
 
-    Iteratively reweighted Gauss-Newton on r_i = ||p_i,xy - c(z_i)|| - R with Huber weights, over the
-    2k coefficients and R (stems differ in thickness; the camera sees the near half of each). The
-    start is the points' own curve moved the nominal radius away from the camera.
+    Iteratively reweighted Gauss-Newton on r_i = ||p_i,xy - c(z_i)|| - R with Huber weights.
     """
     k = basis.shape[1]
-    radius = limits.nominal_radius
-    lo, hi = _RADIUS_RANGE[0] * radius, _RADIUS_RANGE[1] * radius
-    surface = basis @ np.linalg.lstsq(basis, xy, rcond=None)[0]
-    away = surface - eye_xy
-    away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
-    coef = np.linalg.lstsq(basis, surface + radius * away, rcond=None)[0]
-    regulariser = 1e-9 * np.eye(2 * k + 1)
+    free = bounds is not None
+    regulariser = 1e-9 * np.eye(2 * k + free)
     for _ in range(_FIT_ITERATIONS):
         offset = xy - basis @ coef
         rho = np.maximum(np.sqrt(np.einsum("ij,ij->i", offset, offset)), 1e-9)
         residual = rho - radius
         weight = np.minimum(1.0, _HUBER / np.maximum(np.abs(residual), 1e-12))
         unit = offset / rho[:, None]
-        jac = np.concatenate((unit[:, :1] * basis, unit[:, 1:] * basis, np.ones((len(xy), 1))), axis=1)
-        jw = jac * weight[:, None]  # jac = -d residual / d (coef, R)
+        columns = [unit[:, :1] * basis, unit[:, 1:] * basis] + ([np.ones((len(xy), 1))] if free else [])
+        jac = np.concatenate(columns, axis=1)  # -d residual / d (coef, R)
+        jw = jac * weight[:, None]
         step = np.linalg.solve(jw.T @ jac + regulariser, jw.T @ residual)
-        coef = coef + step[:-1].reshape(2, k).T
-        radius = float(np.clip(radius + step[-1], lo, hi))
+        coef = coef + step[: 2 * k].reshape(2, k).T
+        if bounds is not None:
+            radius = float(np.clip(radius + step[-1], *bounds))
         if np.max(np.abs(step)) < _FIT_TOLERANCE:
             break
     return coef, radius
+
+
+def _silhouette_radius(xy: FloatArray, axis: FloatArray, u: FloatArray, eye_xy: FloatArray) -> float | None:
+    """The stem radius from the points' spread across the line of sight.
+
+    Depth pixels fall evenly across a stem's silhouette, so the lateral offsets from the axis are
+    uniform in [-R, R] while depth noise acts along the line of sight, where it biases a radius fitted
+    to the arc: R is the 90th percentile of |lateral| / 0.9, per slab of height and then the median
+    over slabs (robust to another stem's points in a few slabs). None with too few points.
+    """
+    towards = eye_xy - axis
+    towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-12)
+    offset = xy - axis
+    lateral = np.abs(offset[:, 0] * towards[:, 1] - offset[:, 1] * towards[:, 0])
+    slab = np.minimum(((u + 1.0) * 0.5 * _RADIUS_SLABS).astype(int), _RADIUS_SLABS - 1)
+    estimates = [
+        np.quantile(lateral[slab == i], 0.9) / 0.9
+        for i in range(_RADIUS_SLABS)
+        if np.count_nonzero(slab == i) >= _RADIUS_SLAB_POINTS
+    ]
+    return float(np.median(estimates)) if estimates else None
 
 
 def _split_into_tubes(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> list[_TubeFit]:
@@ -366,16 +429,50 @@ def _split_into_tubes(points: FloatArray, eye_xy: FloatArray, limits: StemLimits
         if len(members) < limits.min_points:
             break
         fit = _fit_tube(members, eye_xy, limits)
-        for _ in range(2):  # re-collect the points the quartic tube explains (the line misses bows), refit
-            if fit.stem is None:
-                break
-            members = remaining[np.abs(_surface_distance(fit.stem, remaining)) <= _INLIER]
-            fit = _fit_tube(members, eye_xy, limits)
-        if fit.stem is None or fit.residual > limits.max_residual:
+        if not fit.is_thin(limits):
             break
+        for _ in range(2):  # re-collect the points the quartic tube explains (the line misses bows), refit
+            refit = _fit_tube(remaining[np.abs(fit.surface_distance(remaining)) <= _INLIER], eye_xy, limits)
+            if not refit.is_thin(limits):
+                break  # it took in another stem's points: keep the fit before
+            fit = refit
         fits.append(fit)
-        remaining = remaining[np.abs(_surface_distance(fit.stem, remaining)) > _INLIER + _CLAIM]
+        remaining = remaining[np.abs(fit.surface_distance(remaining)) > _INLIER + _CLAIM]
     return fits if len(remaining) < max(limits.min_points, _STRAY_FRACTION * len(points)) else []
+
+
+def join_fragments(
+    stems: Sequence[StemCurve], members: Sequence[FloatArray], viewpoint: ArrayLike, limits: StemLimits
+) -> tuple[list[StemCurve], list[FloatArray]]:
+    """Stems that DBSCAN cut into pieces along their length (a sparse or strongly leaning stem), joined.
+
+    A short piece extrapolates badly along its end tangent, so two pieces one above the other whose
+    axes meet within `_JOIN_DISTANCE` in the gap between them are refitted as one tube, kept when that
+    tube is thin. Greedy, nearest gap first.
+    """
+    eye = np.asarray(viewpoint, dtype=float)[:2]
+    stems, members = list(stems), list(members)
+    joined = True
+    while joined:
+        joined = False
+        pairs = []
+        for i, j in itertools.permutations(range(len(stems)), 2):
+            below, above = stems[i], stems[j]
+            gap = above.z_range[0] - below.z_range[1]
+            if gap < -_JOIN_OVERLAP:
+                continue
+            z = 0.5 * (above.z_range[0] + below.z_range[1])
+            apart = float(np.linalg.norm(below.centre(z)[:2] - above.centre(z)[:2]))
+            if apart <= _JOIN_DISTANCE:
+                pairs.append((gap, i, j))
+        for _, i, j in sorted(pairs):
+            fit = _fit_tube(np.concatenate((members[i], members[j])), eye, limits)
+            if fit.is_thin(limits):
+                stems[i], members[i] = fit.stem, fit.points  # type: ignore[assignment]
+                del stems[j], members[j]
+                joined = True
+                break
+    return stems, members
 
 
 def _enclosing_tube(points: FloatArray, limits: StemLimits, thin_residual: float) -> ClusterFit:
@@ -425,14 +522,22 @@ def build_environment_model(
     clusters = int(labels.max(initial=NOISE)) + 1
     bounds = np.searchsorted(point_label[order], np.arange(clusters + 1))
     limits = StemLimits.from_config(config)
-    stems: list[StemCurve] = []
+    thin: list[StemCurve] = []
+    thin_members: list[FloatArray] = []
+    thick: list[StemCurve] = []
     reports: list[ClusterReport] = []
     for label in range(clusters):
         members = cropped[order[bounds[label] : bounds[label + 1]]]
         fit = fit_cluster(members, eye, limits)
         span = float(np.ptp(members[:, 2])) if len(members) else 0.0
         reports.append(ClusterReport(label, len(members), span, len(fit.stems), fit.reason, fit.residual))
-        stems.extend(fit.stems)
+        if fit.members:
+            thin.extend(fit.stems)
+            thin_members.extend(fit.members)
+        else:
+            thick.extend(fit.stems)
+    thin, _ = join_fragments(thin, thin_members, eye, limits)
+    stems = thin + thick
 
     diagnostics = EnvironmentDiagnostics(
         raw_points=len(points),

@@ -1,0 +1,211 @@
+"""Sub-space division (eq. 4) and the swept-volume tests of the OPS filters (section 1.2).
+
+Angles. The approach yaw `theta` is measured from the base's -y axis, counter-clockwise about +z;
+the approach axis is `a(theta) = (sin theta, -cos theta, 0)` and the gripper's body lies behind its
+tip, along `b(theta) = -a(theta)`. Seen from the pick point `P_d`, a stem whose axis crosses the
+pick height at `P_h` is at bearing `phi = atan2(-(P_h - P_d)_x, (P_h - P_d)_y)`: the yaw at which
+the gripper's body would point straight at it.
+
+Eq. 4. The gripper is a capsule of radius `r_g` along `b(theta)` from `P_d`; a stem is a tube of
+radius `r_s`. In the horizontal plane of the pick they touch exactly when the ray from `P_d` passes
+within `r = r_s + r_g` of the stem's axis point (the Minkowski sum of the two discs), i.e. for
+`|theta - phi_i| <= asin(r / l_i)`, `l_i = |P_h,i - P_d|` the horizontal distance. So `r` in eq. 4
+is the stem radius plus the gripper radius, each stem blocks `phi_i ± asin(r_i / l_i)`, and the free
+yaws within `planner.yaw_range_deg` between blocked intervals are the sub-spaces; with `k` stems
+around the pick point there are up to `k + 1` of them. A stem nearer than `r` blocks every yaw.
+
+Sweeps. The filters test the volumes the gripper and the held truss sweep on straight moves (entry
+along the approach axis; lift; withdrawal along `b(theta)`) against the stem tubes with
+`StemSamples.strip_clearance`, which never overstates a clearance.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from harvestd.control.collision import StemSamples
+from harvestd.vision.stems import StemCurve
+
+FloatArray = NDArray[np.float64]
+TAU = 2.0 * math.pi
+
+
+def body_direction(theta: ArrayLike) -> FloatArray:
+    """b(theta) = -a(theta), horizontal (..., 3): from the tool tip back along the gripper."""
+    t = np.asarray(theta, dtype=float)
+    return np.stack((-np.sin(t), np.cos(t), np.zeros_like(t)), axis=-1)
+
+
+@dataclass(frozen=True)
+class StemBearing:
+    """A stem as seen from the pick point at its height (the P_h of eq. 4)."""
+
+    stem: int
+    point: tuple[float, float, float]  # P_h
+    bearing: float  # phi, rad
+    distance: float  # l, m
+    half_width: float  # asin(r / l), rad; pi when the stem is nearer than r
+
+
+@dataclass(frozen=True)
+class Sector:
+    """One sub-space: free yaws (lo, hi) between the blocked intervals of its bounding stems."""
+
+    lo: float
+    hi: float
+    left_stem: int | None  # the stem bounding it at lo (None: the edge of the yaw range)
+    right_stem: int | None
+
+    @property
+    def width(self) -> float:
+        return self.hi - self.lo
+
+
+def stem_bearings(stems: Sequence[StemCurve], pick: ArrayLike, gripper_radius: float) -> tuple[StemBearing, ...]:
+    """Eq. 4's ingredients for every stem: P_h at the pick height, bearing, distance and blocked half-width."""
+    p = np.asarray(pick, dtype=float)
+    bearings = []
+    for i, s in enumerate(stems):
+        h = s.centre(p[2])
+        v = h[:2] - p[:2]
+        distance = float(math.hypot(v[0], v[1]))
+        r = s.radius + gripper_radius
+        half = math.pi if distance <= r else math.asin(r / distance)
+        bearings.append(
+            StemBearing(i, (float(h[0]), float(h[1]), float(h[2])), math.atan2(-v[0], v[1]), distance, half)
+        )
+    return tuple(bearings)
+
+
+def divide(bearings: Sequence[StemBearing], yaw_range: tuple[float, float]) -> tuple[Sector, ...]:
+    """The sub-spaces: yaws in `yaw_range` outside every stem's blocked interval, in increasing yaw."""
+    lo_range, hi_range = yaw_range
+    blocked: list[tuple[float, float, int]] = []
+    for b in bearings:
+        if b.half_width >= math.pi:
+            return ()
+        for shift in (-TAU, 0.0, TAU):
+            lo, hi = b.bearing + shift - b.half_width, b.bearing + shift + b.half_width
+            if hi > lo_range and lo < hi_range:
+                blocked.append((lo, hi, b.stem))
+    blocked.sort()
+    sectors = []
+    cursor, left = lo_range, None
+    for lo, hi, stem in blocked:
+        if lo > cursor:
+            sectors.append(Sector(cursor, min(lo, hi_range), left, stem))
+        if hi > cursor:
+            cursor, left = hi, stem
+    if cursor < hi_range:
+        sectors.append(Sector(cursor, hi_range, left, None))
+    return tuple(s for s in sectors if s.width > 1e-9)
+
+
+def yaw_samples(sector: Sector, step: float) -> FloatArray:
+    """Yaws every `step` (on the grid of multiples of `step`) strictly inside the sector; its middle if none."""
+    first = math.floor(sector.lo / step) + 1
+    last = math.ceil(sector.hi / step) - 1
+    grid = step * np.arange(first, last + 1)
+    return grid if len(grid) else np.array([0.5 * (sector.lo + sector.hi)])
+
+
+@dataclass(frozen=True)
+class SweepGeometry:
+    """The moving parts and the clearances the filters demand of them."""
+
+    tool_length: float
+    gripper_radius: float
+    truss_radius: float
+    truss_top: float
+    truss_bottom: float
+    entry_distance: float
+    exit_distance: float
+    d1: float  # the tool tip's clearance at the entry waypoint
+    d2: float  # the held truss's clearance on the way out
+    gripper_clearance: float  # the gripper's clearance along its straight moves
+
+
+@dataclass(frozen=True)
+class ExitCheck:
+    """Per yaw sample: the least lift with a free way out (NaN if none) and the clearances found."""
+
+    lift: FloatArray  # (n,)
+    truss_clearance: FloatArray  # (n,) best over the lifts tried, m
+    required: float  # what the truss had to keep: min(d2, half its clearance as it hangs at the cut)
+    start_clearance: float  # the truss under the pick point, before it moves
+
+
+class Sweeps:
+    """Swept-volume tests around one pick point (vectorised over yaw samples)."""
+
+    def __init__(self, stems: Sequence[StemCurve], pick: ArrayLike, geometry: SweepGeometry, lifts: ArrayLike) -> None:
+        self.pick = np.asarray(pick, dtype=float)
+        self.g = geometry
+        self.lifts = np.asarray(lifts, dtype=float)
+        reach = max(geometry.truss_radius, geometry.gripper_radius) + max(geometry.d1, geometry.d2) + 0.02
+        z = self.pick[2]
+        self.samples = StemSamples(stems, z - geometry.truss_bottom - reach, z + float(self.lifts.max()) + reach)
+
+    def entry_clearance(self, theta: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Per yaw (n,): the gripper surface's clearance over its straight way in (from the entry waypoint
+        to the pick pose), and the tool tip's at the entry waypoint."""
+        g, p = self.g, self.pick
+        b = body_direction(theta)[..., :2]
+        entry = p[:2] + g.entry_distance * b
+        sweep = self.samples.strip_clearance(p[:2], entry + g.tool_length * b, p[2], p[2]) - g.gripper_radius
+        tip = self.samples.strip_clearance(entry, entry, p[2], p[2]) - g.gripper_radius
+        return sweep, tip
+
+    def truss_start_clearance(self) -> float:
+        g, p = self.g, self.pick
+        return float(self.samples.strip_clearance(p[:2], p[:2], p[2] - g.truss_bottom, p[2] - g.truss_top)) - (
+            g.truss_radius
+        )
+
+    def exits(self, theta: ArrayLike) -> ExitCheck:
+        """W_C per yaw: lift the truss by the least lift that frees it, then withdraw it along b(theta).
+
+        The truss must keep `min(d2, c0 / 2)` from every stem surface, c0 being its clearance as it hangs
+        at the cut: where it hangs nearer than 2 d2 to a stem it may use up half of that gap on its way
+        out (it cannot keep a clearance it does not have). The gripper keeps `gripper_clearance`, or
+        its clearance at the pick pose if less.
+        """
+        g, p = self.g, self.pick
+        thetas = np.atleast_1d(np.asarray(theta, dtype=float))
+        b = body_direction(thetas)[:, :2]  # (n, 2)
+        start = self.truss_start_clearance()
+        required = min(g.d2, 0.5 * start)
+        gripper_required = np.minimum(
+            g.gripper_clearance,
+            self.samples.strip_clearance(p[:2], p[:2] + g.tool_length * b, p[2], p[2]) - g.gripper_radius,
+        )
+        lift = np.full(len(thetas), np.nan)
+        best = np.full(len(thetas), -np.inf)
+        if start <= 0.0:
+            return ExitCheck(lift, np.full(len(thetas), start), required, start)
+        for h in self.lifts:
+            open_ = np.isnan(lift)
+            if not open_.any():
+                break
+            top = p + np.array([0.0, 0.0, h])
+            bb = b[open_]
+            truss_up = self.samples.strip_clearance(p[:2], p[:2], p[2] - g.truss_bottom, top[2] - g.truss_top)
+            truss_out = self.samples.strip_clearance(
+                top[:2], top[:2] + g.exit_distance * bb, top[2] - g.truss_bottom, top[2] - g.truss_top
+            )
+            gripper_up = self.samples.strip_clearance(top[:2], top[:2] + g.tool_length * bb, p[2], top[2])
+            gripper_out = self.samples.strip_clearance(
+                top[:2], top[:2] + (g.exit_distance + g.tool_length) * bb, top[2], top[2]
+            )
+            truss = np.minimum(truss_up, truss_out) - g.truss_radius
+            gripper = np.minimum(gripper_up, gripper_out) - g.gripper_radius
+            free = (truss >= required) & (gripper >= gripper_required[open_])
+            index = np.flatnonzero(open_)
+            best[index] = np.maximum(best[index], truss)
+            lift[index[free]] = h
+        return ExitCheck(lift, best, required, start)
