@@ -218,10 +218,11 @@ class Telemetry:
         if self._pump is not None:
             self._pump.join()
             self._pump = None
-        for entity in (self._queryable, self._token, *self._publishers.values()):
+        publishers, self._publishers = self._publishers, {}
+        for entity in (self._queryable, self._token, *publishers.values()):
             if entity is not None:
                 entity.undeclare()
-        self._queryable, self._token, self._publishers = None, None, {}
+        self._queryable, self._token = None, None
         if self._owns_session and self._session is not None:
             self._session.close()
             self._session = None
@@ -252,9 +253,16 @@ class Telemetry:
         self._put("joint_state", sample.to_json())
 
     def _put(self, name: str, message: Mapping[str, Any]) -> None:
+        """Publish one message; one that cannot be sent is logged and dropped, never raised into a caller."""
         publisher = self._publishers.get(name)
-        if publisher is not None:
+        if publisher is None:
+            return
+        try:
             publisher.put(json.dumps(message, allow_nan=False))
+        except ValueError as exc:  # NaN or infinity: not JSON
+            log.error("telemetry: %s message dropped: %s", name, exc)
+        except zenoh.ZError as exc:  # closing under our feet
+            log.debug("telemetry: %s message dropped: %s", name, exc)
 
     # --- the publisher thread (runs while open) -------------------------------------------------------------
 

@@ -171,6 +171,17 @@ def test_every_servo_sample_is_published_as_joint_state_in_order(telemetry, list
     assert received[7]["q_cmd"] == pytest.approx([0.071] * 6)
 
 
+def test_a_sample_that_is_not_json_is_dropped_and_the_stream_goes_on(telemetry, listener, caplog):
+    ring = SampleRing()
+    telemetry.follow_servo(ring, stats)
+    broken = ServoSample(1.0, np.full(6, np.nan), np.zeros(6), np.zeros(6))
+    with caplog.at_level(logging.ERROR, logger="harvestd.telemetry"):
+        ring.offer(broken)
+        ring.offer(sample(3))
+        assert listener.next("joint_state")["t"] == sample(3).t
+    assert "joint_state message dropped" in caplog.text
+
+
 def test_state_is_published_on_change_and_repeated_with_loop_statistics(telemetry, listener):
     telemetry.follow_servo(SampleRing(), lambda: stats(missed=3))
     telemetry.publish_state(DaemonState("harvesting", phase="approach"))
