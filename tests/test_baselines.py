@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
 import pytest
 
+from harvestd.benchmarking.checks import GroundTruthJudge
 from harvestd.config import Config
+from harvestd.control.baselines import BaselinePool, BaselineQuery, PickGoals, goals_from_ops, plan_pick_in_worker
+from harvestd.control.collision import RobotCapsules
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.control.ompl_legs import BASELINES, plan_leg, seed_process
+from harvestd.control.ops import OpsPlanner
 from harvestd.control.swept_check import SweptCheck, lever_arms
 from harvestd.control.time_parameterization import LIMIT_MARGIN, Dwell, Move, limit_violation, time_parameterize
+from harvestd.vision.stems import StemCurve
 
 CONFIG = Config()
 LIMITS = JointLimits.from_arm_config(CONFIG.arm)
@@ -190,3 +196,69 @@ def _distance_to_polyline(q: np.ndarray, polyline: np.ndarray) -> float:
         t = np.clip(np.dot(q - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
         best = min(best, float(np.linalg.norm(q - (a + t * (b - a)))))
     return best
+
+
+# Whole picks on a hand-made stem scene, in worker processes.
+
+
+def vertical_stem(x: float, y: float, radius: float = 0.008) -> StemCurve:
+    return StemCurve((x, 0.0, 0.0, 0.0, 0.0), (y, 0.0, 0.0, 0.0, 0.0), (-0.8, 2.0), radius)
+
+
+SCENE_PICK = np.array([0.05, -0.55, 0.25])
+SCENE_STEMS = (vertical_stem(0.05, -0.64), vertical_stem(0.22, -0.60), vertical_stem(-0.13, -0.61))
+FAST = dataclasses.replace(
+    CONFIG,
+    planner=dataclasses.replace(CONFIG.planner, baseline_timeout_s=3.0, baseline_simplify_s=0.1),
+)
+
+
+@pytest.fixture(scope="module")
+def scene_goals() -> PickGoals:
+    kinematics = ArmKinematics.from_config(FAST)
+    ops_plan = OpsPlanner(FAST, kinematics).plan_with_stems(SCENE_STEMS, SCENE_PICK, np.radians(FAST.arm.home_deg))
+    goals = goals_from_ops(ops_plan, kinematics)
+    assert goals is not None, ops_plan.reason
+    return goals
+
+
+@pytest.mark.parametrize("planner", BASELINES)
+def test_each_baseline_picks_the_hand_made_scene_in_a_worker(planner: str, scene_goals: PickGoals) -> None:
+    plan = plan_pick_in_worker(BaselineQuery(planner, SCENE_STEMS, scene_goals, FAST, seed=3))  # type: ignore[arg-type]
+    assert plan.ok, plan.reason
+    assert plan.trajectory is not None and plan.nodes >= 3 and plan.plan_time_s > 0.0
+    trajectory = plan.trajectory
+    assert limit_violation(trajectory.q, DT, LIMITS) is None
+    assert np.allclose(trajectory.q[0], scene_goals.q_init) and np.allclose(trajectory.q[-1], scene_goals.q_place)
+    order = [p for i, p in enumerate(trajectory.phase) if i == 0 or trajectory.phase[i - 1] != p]
+    assert order == ["approach", "cut", "retract", "place"]
+    cut = np.array([p == "cut" for p in trajectory.phase])
+    assert np.allclose(trajectory.q[cut], scene_goals.q_pick)
+    assert cut.sum() == round(FAST.tool.cut_dwell_s / DT)
+    judge = GroundTruthJudge(ArmKinematics.from_config(FAST), RobotCapsules.from_tool_config(FAST.tool))
+    check = judge.check(trajectory.q, trajectory.phase, SCENE_STEMS, SCENE_PICK)
+    assert check.success, check.reason
+    assert plan.cycle_time_s == pytest.approx(trajectory.duration_s + plan.plan_time_s)
+
+
+def test_the_same_seed_gives_the_same_plan_in_any_worker(scene_goals: PickGoals) -> None:
+    query = BaselineQuery("rrtconnect", SCENE_STEMS, scene_goals, FAST, seed=11)
+    first, second = (plan for _, plan in sorted(BaselinePool(2, 120.0).run([query, query]), key=lambda r: r[0]))
+    assert first.trajectory is not None and second.trajectory is not None
+    assert np.array_equal(first.trajectory.q, second.trajectory.q)
+    assert first.nodes == second.nodes
+
+
+def test_a_pick_that_overruns_its_deadline_is_killed(scene_goals: PickGoals) -> None:
+    query = BaselineQuery("prmstar", SCENE_STEMS, scene_goals, FAST, seed=1)
+    [(index, plan)] = BaselinePool(1, deadline_s=0.05).run([query])
+    assert index == 0 and not plan.ok
+    assert plan.reason is not None and plan.reason.startswith("killed after")
+
+
+def test_a_baseline_refuses_when_ops_has_no_goal() -> None:
+    kinematics = ArmKinematics.from_config(FAST)
+    blocked = (vertical_stem(*SCENE_PICK[:2]),)  # a stem through the pick point itself
+    ops_plan = OpsPlanner(FAST, kinematics).plan_with_stems(blocked, SCENE_PICK, np.radians(FAST.arm.home_deg))
+    assert not ops_plan.ok
+    assert goals_from_ops(ops_plan, kinematics) is None

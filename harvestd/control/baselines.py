@@ -15,25 +15,30 @@ then plans with half the end's clearance as its margin.
 
 OMPL's `solve()` holds the GIL for its whole run and its seed can be set once per process, so a
 pick runs in a fresh process forked from a preloaded server (`BaselinePool`): the caller's threads
-keep running, and the same seed gives the same plan whichever worker runs it.
+keep running, the same seed gives the same plan whichever worker runs it, and a planner stuck in
+native code (AORRTC's improvement phase was seen to hang in OMPL 2.0.1) can be killed.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import multiprocessing
 import time
-from concurrent.futures import Future, ProcessPoolExecutor
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from multiprocessing.process import BaseProcess
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from harvestd.config import Config
 from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.ompl_legs import BASELINES, BaselineName, LegResult, plan_leg, seed_process
-from harvestd.control.ops import OpsPlan
+from harvestd.control.ops import OpsPlan, OpsPlanner
 from harvestd.control.swept_check import SweptCheck, lever_arms
 from harvestd.control.time_parameterization import Dwell, Move, TimedTrajectory, TrajectoryError, time_parameterize
 from harvestd.control.transforms import approach_pose
@@ -187,28 +192,108 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
     )
 
 
+def pick_deadline_s(config: Config) -> float:
+    """Wall-clock limit of one pick in a worker: its three queries' budgets, with room for overruns.
+
+    OMPL checks its termination condition between iterations (and AORRTC simplifies each solution to
+    the end), so a query may overrun its budget; a pick that overruns all of it five times over is
+    taken to be stuck in native code and its process is killed.
+    """
+    p = config.planner
+    return 5.0 * 3 * (p.baseline_timeout_s + p.baseline_optimize_s + p.baseline_simplify_s) + 10.0
+
+
 class BaselinePool:
-    """Worker processes for `plan_pick`: each pick in a fresh fork of a server that has the imports loaded."""
+    """Runs `plan_pick` for many queries, `workers` at a time, each in a fresh process.
 
-    def __init__(self, workers: int) -> None:
-        context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload([__name__])
-        self._executor = ProcessPoolExecutor(max_workers=workers, mp_context=context, max_tasks_per_child=1)
+    Processes fork from a server that has this module's imports loaded (fast to start, OMPL unseeded);
+    one that outlives `deadline_s` is killed and its pick reported as failed.
+    """
 
-    def submit(self, query: BaselineQuery) -> Future[BaselinePlan]:
-        return self._executor.submit(plan_pick, query)
+    def __init__(self, workers: int, deadline_s: float) -> None:
+        self._context = multiprocessing.get_context("forkserver")
+        self._context.set_forkserver_preload([__name__])
+        self._workers = workers
+        self._deadline_s = deadline_s
 
-    def close(self) -> None:
-        self._executor.shutdown(wait=True, cancel_futures=True)
+    def run(self, queries: Sequence[BaselineQuery]) -> Iterator[tuple[int, BaselinePlan]]:
+        """(index into `queries`, plan) as each pick finishes."""
+        waiting = list(enumerate(queries))[::-1]
+        running: dict[Connection, tuple[int, BaselineQuery, BaseProcess, float]] = {}
+        try:
+            while waiting or running:
+                while waiting and len(running) < self._workers:
+                    index, query = waiting.pop()
+                    receiver, sender = self._context.Pipe(duplex=False)
+                    process = self._context.Process(target=_pick_worker, args=(query, sender), daemon=True)
+                    process.start()
+                    sender.close()
+                    running[receiver] = (index, query, process, time.monotonic())
+                now = time.monotonic()
+                next_deadline = min(started for *_, started in running.values()) + self._deadline_s
+                for receiver in wait(list(running), timeout=max(0.0, next_deadline - now)):
+                    index, query, process, _ = running.pop(receiver)  # type: ignore[call-overload]
+                    try:
+                        plan = receiver.recv()
+                    except EOFError:
+                        plan = _failed(query, f"the worker process died (exit code {process.exitcode})")
+                    process.join()
+                    receiver.close()
+                    yield index, plan
+                for receiver, (index, query, process, started) in list(running.items()):
+                    if time.monotonic() - started > self._deadline_s:
+                        process.kill()
+                        process.join()
+                        receiver.close()
+                        del running[receiver]
+                        yield index, _failed(query, f"killed after {self._deadline_s:.0f} s: OMPL did not stop")
+        finally:
+            for receiver, (_, _, process, _) in running.items():
+                process.kill()
+                process.join()
+                receiver.close()
 
-    def __enter__(self) -> BaselinePool:
-        return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+def _pick_worker(query: BaselineQuery, sender: Connection) -> None:
+    sender.send(plan_pick(query))
+    sender.close()
+
+
+def _failed(query: BaselineQuery, reason: str) -> BaselinePlan:
+    return BaselinePlan(query.planner, False, reason, math.nan, 0, None)
 
 
 def plan_pick_in_worker(query: BaselineQuery) -> BaselinePlan:
     """One pick in a worker process: the caller's GIL stays free while OMPL searches."""
-    with BaselinePool(1) as pool:
-        return pool.submit(query).result()
+    [(_, plan)] = BaselinePool(1, pick_deadline_s(query.config)).run([query])
+    return plan
+
+
+def plan_with_ompl(
+    planner: BaselineName,
+    cloud: ArrayLike,
+    pick_point: ArrayLike,
+    q_init: ArrayLike,
+    place_point: ArrayLike | None,
+    config: Config,
+    seed: int = 0,
+) -> tuple[OpsPlan, BaselinePlan]:
+    """`harvestd plan --planner X`: OPS's stem model and goals, then the pick by `planner` in a worker.
+
+    The baseline's `plan_time_s` includes the environment model and the goal selection it shares with
+    OPS (`OpsPlan.plan_time_s`), as OPS's own plan time does. The OPS plan is returned for the plan
+    file's `stems` and `subspace`.
+    """
+    kinematics = ArmKinematics.from_config(config)
+    ops_plan = OpsPlanner(config, kinematics).plan(cloud, pick_point, q_init, place_point)
+    goals = goals_from_ops(ops_plan, kinematics)
+    if goals is None:
+        reason = f"no goal configuration: OPS refused ({ops_plan.reason})"
+        return ops_plan, BaselinePlan(planner, False, reason, ops_plan.plan_time_s, 0, None)
+    plan = plan_pick_in_worker(BaselineQuery(planner, ops_plan.stems, goals, config, seed))
+    return ops_plan, with_goal_time(plan, ops_plan)
+
+
+def with_goal_time(plan: BaselinePlan, ops_plan: OpsPlan) -> BaselinePlan:
+    """The baseline's plan time plus the environment model and goal selection it took from OPS."""
+    return dataclasses.replace(plan, plan_time_s=plan.plan_time_s + ops_plan.plan_time_s)

@@ -1,0 +1,163 @@
+"""Runs every planner on N simulated pick scenes and judges each trajectory against the ground truth.
+
+Order of work, so that timings are not disturbed by each other: all scenes are generated and OPS
+plans each one in this process first (the machine otherwise idle), which also yields the stem model
+and the goal configurations the baselines plan to (the same as OPS's); then the baselines run in
+`workers` forked processes, each pick in a fresh one, seeded with the scene's seed; finally every
+trajectory is checked against the scene's true stems and pick point.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from harvestd.benchmarking.checks import GroundTruthJudge
+from harvestd.benchmarking.report import RunRecord
+from harvestd.config import Config
+from harvestd.control.baselines import (
+    BaselinePlan,
+    BaselinePool,
+    BaselineQuery,
+    goals_from_ops,
+    pick_deadline_s,
+    with_goal_time,
+)
+from harvestd.control.collision import RobotCapsules
+from harvestd.control.kinematics import ArmKinematics
+from harvestd.control.ops import OpsPlan, OpsPlanner
+from sim_drivers.greenhouse import PickScene, pick_scene
+
+FloatArray = NDArray[np.float64]
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class PlannedPick:
+    """What any planner produced for one scene, in the plan file's terms."""
+
+    planner: str
+    ok: bool
+    reason: str | None
+    plan_time_s: float
+    nodes: int
+    q: FloatArray | None  # (T, 6) every dt
+    phase: tuple[str, ...] | None
+    cycle_time_s: float
+
+
+def run_bench(
+    config: Config,
+    scenes: int,
+    first_seed: int,
+    planners: Sequence[str],
+    workers: int,
+    progress: Progress,
+) -> list[RunRecord]:
+    kinematics = ArmKinematics.from_config(config)
+    judge = GroundTruthJudge(kinematics, RobotCapsules.from_tool_config(config.tool))
+    ops = OpsPlanner(config, kinematics)
+    cases: list[PickScene] = []
+    picks: dict[tuple[str, int], PlannedPick] = {}
+    queries: list[BaselineQuery] = []
+    ops_plans: dict[int, OpsPlan] = {}
+    baselines = [p for p in planners if p != "ops"]
+    started = time.perf_counter()
+    for i in range(scenes):
+        scene = pick_scene(first_seed + i, config)
+        cases.append(scene)
+        ops_plan, ops_pick = _plan_ops(ops, scene)
+        ops_plans[scene.seed] = ops_plan
+        if "ops" in planners:
+            picks["ops", scene.seed] = ops_pick
+        goals = goals_from_ops(ops_plan, kinematics)
+        for name in baselines:
+            if goals is None:
+                picks[name, scene.seed] = _refused(name, f"no goal: OPS refused ({ops_plan.reason})")
+            else:
+                queries.append(BaselineQuery(name, ops_plan.stems, goals, config, scene.seed))  # type: ignore[arg-type]
+        progress(f"scene {i + 1}/{scenes} (seed {scene.seed}): OPS {_outcome(ops_pick)}")
+    if queries:
+        progress(f"{len(queries)} baseline picks on {workers} worker processes")
+        pool = BaselinePool(workers, pick_deadline_s(config))
+        for done, (index, plan) in enumerate(pool.run(queries), 1):
+            query = queries[index]
+            pick = _from_baseline(with_goal_time(plan, ops_plans[query.seed]))
+            picks[query.planner, query.seed] = pick
+            progress(f"{done}/{len(queries)} seed {query.seed} {query.planner}: {_outcome(pick)}")
+    records = []
+    for scene in cases:
+        for name in planners:
+            pick = picks[name, scene.seed]
+            records.append(_judge(judge, scene, pick))
+    progress(f"done in {time.perf_counter() - started:.0f} s")
+    return records
+
+
+def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunRecord:
+    if not pick.ok or pick.q is None or pick.phase is None:
+        return RunRecord(
+            planner=pick.planner,
+            scene_seed=scene.seed,
+            planned=False,
+            success=False,
+            reason=pick.reason or "no plan",
+            plan_time_s=pick.plan_time_s,
+            cycle_time_s=math.nan,
+            nodes=pick.nodes,
+            min_clearance_m=math.nan,
+            pick_error_m=math.nan,
+            approach_tilt_deg=math.nan,
+            collided=False,
+        )
+    check = judge.check(pick.q, pick.phase, scene.greenhouse.stems, scene.pick_point)
+    return RunRecord(
+        planner=pick.planner,
+        scene_seed=scene.seed,
+        planned=True,
+        success=check.success,
+        reason=check.reason,
+        plan_time_s=pick.plan_time_s,
+        cycle_time_s=pick.cycle_time_s,
+        nodes=pick.nodes,
+        min_clearance_m=check.min_clearance_m,
+        pick_error_m=check.pick_error_m,
+        approach_tilt_deg=check.approach_tilt_deg,
+        collided=check.collided,
+    )
+
+
+def _from_baseline(plan: BaselinePlan) -> PlannedPick:
+    trajectory = plan.trajectory
+    return PlannedPick(
+        planner=plan.planner,
+        ok=plan.ok,
+        reason=plan.reason,
+        plan_time_s=plan.plan_time_s,
+        nodes=plan.nodes,
+        q=None if trajectory is None else trajectory.q,
+        phase=None if trajectory is None else trajectory.phase,
+        cycle_time_s=plan.cycle_time_s,
+    )
+
+
+def _refused(planner: str, reason: str) -> PlannedPick:
+    return PlannedPick(planner, False, reason, 0.0, 0, None, None, math.nan)
+
+
+def _outcome(pick: PlannedPick) -> str:
+    if not pick.ok:
+        return f"refused ({pick.reason})"
+    return f"planned in {pick.plan_time_s * 1000:.0f} ms, cycle {pick.cycle_time_s:.2f} s"
+
+
+def _plan_ops(ops: OpsPlanner, scene: PickScene) -> tuple[OpsPlan, PlannedPick]:
+    plan = ops.plan(scene.cloud, scene.pick_point, scene.q_init, scene.place_point)
+    return plan, PlannedPick(
+        "ops", False, "TEMPORARY: no rollout yet", plan.plan_time_s, plan.nodes, None, None, math.nan
+    )
