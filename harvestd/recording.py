@@ -260,17 +260,22 @@ class Recorder:
                 while True:
                     entry = pending.popleft()
                     entries.append((entry.topic, entry.ns, entry.build))
-        notice = self._drop_notice()
-        if notice is not None:
-            entries.append(notice)
         entries.sort(key=lambda e: e[1])
-        return self._guard(lambda: self._write(entries))
+        if not self._guard(lambda: self._write(entries)):
+            return False
+        notice = self._drop_notice()  # after the batch, so it counts what the batch itself dropped
+        return notice is None or self._guard(lambda: self._write([notice]))
 
     def _write(self, entries: list[tuple[str, int, Callable[[], dict[str, Any]]]]) -> None:
         writer = self._writer
         assert writer is not None
         for topic, ns, build in entries:
-            data = json.dumps(build(), separators=(",", ":"), allow_nan=False).encode()
+            try:
+                data = json.dumps(build(), separators=(",", ":"), allow_nan=False).encode()
+            except ValueError as exc:  # NaN in a message, a frame OpenCV cannot encode: drop it, go on
+                self._dropped[topic] += 1
+                log.error("recording: %s message dropped: %s", topic, exc)
+                continue
             writer.add_message(self._channels[topic], log_time=ns, data=data, publish_time=ns)
             self.written[topic] += 1
         assert self._file is not None

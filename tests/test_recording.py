@@ -212,6 +212,17 @@ def test_a_full_queue_drops_the_oldest_joint_states_and_says_so(tmp_path):
     assert f"{dropped} on /joint_states)" in notices[-1]
 
 
+def test_a_message_that_is_not_json_is_dropped_and_counted(tmp_path, caplog):
+    path = tmp_path / "nan.mcap"
+    with Recorder(path, SETTINGS) as recorder:
+        recorder.offer(ServoSample(1.0, np.full(6, np.nan), np.zeros(6), np.zeros(6)))
+        recorder.offer(sample(1))
+    _, messages = read_all(path)
+    assert len(messages["/joint_states"]) == 1 and recorder.dropped == {"/joint_states": 1}
+    assert "/joint_states message dropped" in caplog.text
+    assert any(m["level"] == foxglove.WARNING for _, m in messages["/events"])
+
+
 def test_an_unwritable_path_is_a_clear_error(tmp_path):
     with pytest.raises(RecordingError, match=r"missing/run\.mcap: cannot write the recording: No such file"):
         Recorder(tmp_path / "missing" / "run.mcap", SETTINGS).open()
