@@ -12,8 +12,9 @@ trusses; a few remain higher up as distractors.
 Pick-point ranges, tuned on the closed-form inverse kinematics of the default i3 with its 0.24 m tool
 (`ArmKinematics.reachable` for horizontal-approach poses, tool z = a(theta), tool y = down, theta in
 ±45° every 5°): horizontal distance 0.45-0.66 m from the base's z axis, bearing within ±35° of -y,
-height 0.05-0.40 m for ripe trusses (0.05-0.50 m for unripe ones, which ripen later higher up). Every
-such point has IK solutions for at least 5 of those 19 yaws; near 0.66 m and above 0.40 m fewer.
+height 0.05-0.40 m for ripe trusses (0.05-0.50 m for unripe ones, which ripen later higher up). In the
+ripe band every point has IK solutions for at least 9 of those 19 yaws; unripe trusses near 0.66 m and
+above 0.45 m may have none, as on a real plant.
 
 A truss records the yaws at which the arm reaches its pick point and, of those, the ways in and out
 that are physically free for the configured gripper and the held truss (`Exit`): the gripper capsule

@@ -116,7 +116,7 @@ def test_reachable_yaws_have_ik_solutions_and_most_ripe_trusses_are_reachable(
 ) -> None:
     kinematics = ArmKinematics.from_config(CONFIG)
     ripe = [t for g in greenhouses for t in g.trusses if t.ripe]
-    assert sum(t.reachable for t in ripe) >= 0.9 * len(ripe)
+    assert all(t.reachable for t in ripe), "the ripe band is inside the horizontal-approach workspace"
     for truss in ripe[:12]:
         for theta in truss.reachable_yaws[::4]:
             pose = approach_pose(truss.pick_point, theta)
