@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 
-PIXEL_PITCH = 2.0 / 615.0  # rad between sampled depth pixels: the D415 colour focal length, stride 2
+PIXEL_PITCH = 1.0 / 615.0  # rad between sampled depth pixels: every pixel of the D415 at 640x480 (a raw cloud)
 RANGE_NOISE = 0.0025  # m of depth noise per m^2 of range (D415: ~1 mm at 0.65 m)
 LATERAL_NOISE = 0.0003
 OUTLIER_FRACTION = 0.015
