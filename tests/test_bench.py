@@ -122,7 +122,6 @@ def test_planner_list_is_checked() -> None:
 FAST = """
 [planner]
 baseline_timeout_s = 1.0
-baseline_optimize_s = 0.05
 baseline_simplify_s = 0.05
 """
 

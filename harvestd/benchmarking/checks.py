@@ -1,9 +1,10 @@
 """The bench's judge: a planned trajectory against the scene's ground truth, whatever planner made it.
 
-A pick succeeds when the trajectory cuts at the true pick point (TCP within 5 mm of it during the
-`cut` samples, approach axis within 2 degrees of horizontal) and no sample touches a ground-truth
-stem: the gripper, wrist and forearm capsules always, the held truss from the first `retract` sample
-on (the same collision geometry the planners use, on the true stems instead of the modelled ones).
+A pick succeeds when the trajectory cuts at the true pick point (TCP within 5 mm of it and the
+approach axis within 2 degrees of horizontal at every `cut` sample, while the cutter closes) and no
+sample touches a ground-truth stem: the gripper, wrist and forearm capsules always, the held truss
+from the first `retract` sample on (the same collision geometry the planners use, on the true stems
+instead of the modelled ones).
 
 The greenhouse's true stems run from the ground to the wire, most of them far from the arm. Only
 their parts within `_REACH` of the robot's capsules over the whole trajectory can touch it, so the
@@ -75,9 +76,9 @@ class GroundTruthJudge:
         collided = bool(np.any(clearance <= 0.0))
         if not cut.size:
             return PickCheck(False, "the trajectory has no cut", min_clearance, math.nan, math.nan, collided)
-        tcp = self.kinematics.fk(qs[cut[0]])
-        error = float(np.linalg.norm(tcp[:3, 3] - np.asarray(pick_point, dtype=float)))
-        tilt = math.degrees(math.asin(min(1.0, abs(float(tcp[2, 2])))))
+        tcp = frames[cut, 6, :3, 3] + self.capsules.tool_length * frames[cut, 6, :3, 2]
+        error = float(np.max(np.linalg.norm(tcp - np.asarray(pick_point, dtype=float), axis=1)))
+        tilt = math.degrees(math.asin(min(1.0, float(np.max(np.abs(frames[cut, 6, 2, 2]))))))
         if error > PICK_TOLERANCE_M:
             reason = f"cuts {error * 1000:.1f} mm from the pick point"
         elif tilt > TILT_TOLERANCE_DEG:

@@ -28,9 +28,10 @@ from harvestd.control.baselines import (
     pick_deadline_s,
     with_goal_time,
 )
-from harvestd.control.collision import RobotCapsules
+from harvestd.control.collision import RobotCapsules, StemObstacles
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.ops import OpsPlan, OpsPlanner
+from harvestd.control.rollout import rollout
 from sim_drivers.greenhouse import PickScene, pick_scene
 
 FloatArray = NDArray[np.float64]
@@ -157,7 +158,14 @@ def _outcome(pick: PlannedPick) -> str:
 
 
 def _plan_ops(ops: OpsPlanner, scene: PickScene) -> tuple[OpsPlan, PlannedPick]:
+    """OPS as `harvestd plan` runs it: the pose, then the controller's rollout through the waypoints."""
     plan = ops.plan(scene.cloud, scene.pick_point, scene.q_init, scene.place_point)
-    return plan, PlannedPick(
-        "ops", False, "TEMPORARY: no rollout yet", plan.plan_time_s, plan.nodes, None, None, math.nan
-    )
+    if not plan.ok:
+        return plan, PlannedPick("ops", False, plan.reason, plan.plan_time_s, 0, None, None, math.nan)
+    result = rollout(plan.waypoints, scene.q_init, StemObstacles(plan.stems), ops.kinematics, ops.config)
+    plan_time = plan.plan_time_s + result.compute_time_s
+    if not result.ok:
+        return plan, PlannedPick("ops", False, f"rollout: {result.reason}", plan_time, plan.nodes, None, None, math.nan)
+    trajectory = result.trajectory
+    cycle = (len(trajectory.q) - 1) * trajectory.dt + plan_time
+    return plan, PlannedPick("ops", True, None, plan_time, plan.nodes, trajectory.q, trajectory.phase, cycle)
