@@ -46,8 +46,6 @@ from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
 
-DT = 0.008  # s: the servo period every trajectory is sampled at
-
 
 @dataclass(frozen=True)
 class PickGoals:
@@ -128,18 +126,23 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
         _Leg("place", np.array(goals.q_exit), np.array(goals.q_place), True),
     )
     checks: dict[str, SweptCheck] = {}
+    paths: dict[str, FloatArray] = {}
     results: list[LegResult] = []
+
+    def failed(reason: str) -> BaselinePlan:
+        nodes = sum(r.nodes for r in results)
+        return BaselinePlan(query.planner, False, reason, time.perf_counter() - started, nodes, None, tuple(results))
+
     for leg in legs:
         clearance_fn = clearance_of(leg.holding_truss)
         ends = clearance_fn(np.stack([leg.start, leg.goal]))
-        margin = min(planner_config.baseline_clearance, 0.5 * float(ends.min()))
-        check = SweptCheck(clearance_fn, levers, max(margin, 0.0), planner_config.baseline_check_step)
-        checks[leg.name] = check
+        margin = max(0.0, min(planner_config.baseline_clearance, 0.5 * float(ends.min())))
+        checks[leg.name] = SweptCheck(clearance_fn, levers, margin, planner_config.baseline_check_step)
         result = plan_leg(
             query.planner,
             leg.start,
             leg.goal,
-            check,
+            checks[leg.name],
             kinematics.lower,
             kinematics.upper,
             planner_config.baseline_timeout_s,
@@ -147,19 +150,11 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
             planner_config.baseline_simplify_s,
         )
         results.append(result)
-        if not result.ok:
-            return BaselinePlan(
-                query.planner,
-                False,
-                f"{leg.name}: {result.reason}",
-                time.perf_counter() - started,
-                sum(r.nodes for r in results),
-                None,
-                tuple(results),
-            )
+        if result.path is None:
+            return failed(f"{leg.name}: {result.reason}")
+        paths[leg.name] = result.path
 
-    approach, retract, place = (r.path for r in results)
-    assert approach is not None and retract is not None and place is not None
+    approach, retract, place = paths["approach"], paths["retract"], paths["place"]
     program: list[Move | Dwell] = [
         Move(approach, ("approach",) * (len(approach) - 1)),
         Dwell("cut", config.tool.cut_dwell_s),
@@ -168,28 +163,18 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
             ("retract",) * (len(retract) - 1) + ("place",) * (len(place) - 1),
         ),
     ]
-    phase_check = {"approach": checks["approach"], "retract": checks["retract"], "place": checks["place"]}
     try:
         trajectory = time_parameterize(
             program,
             JointLimits.from_arm_config(config.arm),
-            DT,
+            1.0 / config.servo.rate_hz,
             planner_config.baseline_blend_radius,
-            lambda q, phase: phase_check[phase].polyline_is_free(q),
+            lambda q, phase: checks[phase].polyline_is_free(q),
         )
     except TrajectoryError as exc:
-        return BaselinePlan(
-            query.planner, False, f"timing: {exc}", time.perf_counter() - started, 0, None, tuple(results)
-        )
-    return BaselinePlan(
-        query.planner,
-        True,
-        None,
-        time.perf_counter() - started,
-        sum(r.nodes for r in results),
-        trajectory,
-        tuple(results),
-    )
+        return failed(f"timing: {exc}")
+    nodes = sum(r.nodes for r in results)
+    return BaselinePlan(query.planner, True, None, time.perf_counter() - started, nodes, trajectory, tuple(results))
 
 
 def pick_deadline_s(config: Config) -> float:
