@@ -163,13 +163,19 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
             ("retract",) * (len(retract) - 1) + ("place",) * (len(place) - 1),
         ),
     ]
+    # A certified motion keeps more than margin - step / 2 between its checked configurations (an
+    # interval accepted on its free ends may dip by half its sweep), which the re-check must allow.
+    timing_checks = {
+        name: dataclasses.replace(check, margin=max(0.0, check.margin - 0.5 * check.step))
+        for name, check in checks.items()
+    }
     try:
         trajectory = time_parameterize(
             program,
             JointLimits.from_arm_config(config.arm),
             1.0 / config.servo.rate_hz,
             planner_config.baseline_blend_radius,
-            lambda q, phase: checks[phase].polyline_is_free(q),
+            lambda q, phase: timing_checks[phase].polyline_is_free(q),
         )
     except TrajectoryError as exc:
         return failed(f"timing: {exc}")

@@ -8,7 +8,8 @@ clearances `c_a`, `c_b` (above the margin `m`) satisfy `(c_a - m) + (c_b - m) >=
 free over its whole length: at any point of it, the nearer end is close enough. Intervals that
 cannot be certified are cut in four (all of them in one vectorised call per level) until their sweep is
 below `step`, where both ends being free is accepted: no robot point then moves more than `step`
-(a few millimetres) between checked configurations, so nothing can slip through a 1 cm stem.
+(a few millimetres) between checked configurations, so nothing can slip through a 1 cm stem, and
+every configuration of a motion that passes keeps more than `margin - step / 2`.
 
 Far from the stems a motion is certified from a handful of configurations; near them the check
 becomes the dense one. The lever arms bound the distance from each joint axis to the capsule end
