@@ -7,10 +7,18 @@ import itertools
 
 import numpy as np
 import pytest
+from stem_scenes import sample_cloud
 
 from harvestd.benchmarking.checks import GroundTruthJudge
 from harvestd.config import Config
-from harvestd.control.baselines import BaselinePool, BaselineQuery, PickGoals, goals_from_ops, plan_pick_in_worker
+from harvestd.control.baselines import (
+    BaselinePool,
+    BaselineQuery,
+    PickGoals,
+    goals_from_ops,
+    plan_pick_in_worker,
+    plan_with_ompl,
+)
 from harvestd.control.collision import RobotCapsules
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
@@ -262,3 +270,17 @@ def test_a_baseline_refuses_when_ops_has_no_goal() -> None:
     ops_plan = OpsPlanner(FAST, kinematics).plan_with_stems(blocked, SCENE_PICK, np.radians(FAST.arm.home_deg))
     assert not ops_plan.ok
     assert goals_from_ops(ops_plan, kinematics) is None
+
+
+def test_plan_with_ompl_goes_from_a_cloud_to_a_checked_pick() -> None:
+    cloud = sample_cloud(list(SCENE_STEMS), (SCENE_PICK[2] - 0.35, SCENE_PICK[2] + 0.35), seed=2)
+    q_init = np.radians(FAST.arm.home_deg)
+    ops_plan, plan = plan_with_ompl("rrtconnect", cloud, SCENE_PICK, q_init, None, FAST, seed=4)
+    assert ops_plan.ok, ops_plan.reason
+    assert len(ops_plan.stems) == len(SCENE_STEMS)  # the environment model found the three stems
+    assert plan.ok, plan.reason
+    assert plan.trajectory is not None
+    assert plan.plan_time_s > ops_plan.plan_time_s  # the shared environment model and goal are included
+    judge = GroundTruthJudge(ArmKinematics.from_config(FAST), RobotCapsules.from_tool_config(FAST.tool))
+    check = judge.check(plan.trajectory.q, plan.trajectory.phase, SCENE_STEMS, SCENE_PICK)
+    assert check.success, check.reason
