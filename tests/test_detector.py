@@ -293,3 +293,17 @@ def test_a_few_training_steps_lower_the_loss() -> None:
         optimiser.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0]
+
+
+def test_pick_points_a_few_pixels_apart_are_one_cutting_point() -> None:
+    def model(image: np.ndarray) -> np.ndarray:
+        rows = [
+            [100, 100, 10, 10, 0.9, 0, 0, 1.0],
+            [104, 100, 10, 10, 0.8, 0, 0, 1.0],
+            [130, 100, 10, 10, 0.7, 0, 0, 1.0],
+        ]
+        return np.asarray(rows + [[0, 0, 1, 1, 0, 0, 0, 0]] * 20, np.float32)[None]
+
+    detections = Detector(model, DetectorConfig(), source="hand-made").detect(np.zeros((320, 320, 3), np.uint8))
+    assert box_iou(np.array([[95, 95, 105, 105]]), np.array([[99, 95, 109, 105]]))[0, 0] < 0.5  # NMS keeps both
+    assert [d.centre for d in detections] == [(100.0, 100.0), (130.0, 100.0)]

@@ -117,10 +117,23 @@ class Detector:
         image_boxes = letterbox.to_source(boxes[kept])
         image_boxes[:, 0::2] = np.clip(image_boxes[:, 0::2], -0.5, width - 0.5)
         image_boxes[:, 1::2] = np.clip(image_boxes[:, 1::2], -0.5, height - 0.5)
-        return tuple(
+        detections = tuple(
             Detection(self.config.class_names[int(c)], float(s), tuple(float(v) for v in box))  # type: ignore[arg-type]
             for box, s, c in zip(image_boxes, scores[kept], classes[kept], strict=True)
         )
+        return self._without_nested_pick_points(detections)
+
+    def _without_nested_pick_points(self, detections: tuple[Detection, ...]) -> tuple[Detection, ...]:
+        """Drop a pick point whose centre lies in a better pick point's box: two small boxes a few pixels apart
+        overlap too little for IoU-based NMS, yet they are one cutting point."""
+        kept: list[Detection] = []
+        for detection in detections:  # best first within each class
+            if detection.class_name == self.config.pick_point_class and any(
+                k.class_name == detection.class_name and k.contains(detection.centre) for k in kept
+            ):
+                continue
+            kept.append(detection)
+        return tuple(kept)
 
     def ripe_pick_points(self, detections: tuple[Detection, ...]) -> tuple[Detection, ...]:
         """The pick points that belong to a ripe truss (harvest targets), best first.
