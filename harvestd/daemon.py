@@ -134,12 +134,16 @@ class Daemon:
         self._shutdown = asyncio.Event()
         self._finished = asyncio.Event()
         self._started = asyncio.Event()
+        self._ended_in_fault = False
         self.faults = 0
 
     # --- lifecycle -----------------------------------------------------------------------------------------
 
     async def run(self) -> int:
-        """Start up, run until SIGTERM/SIGINT (or, with `exit_when_done`, the end of the harvest), shut down."""
+        """Start up, run until SIGTERM/SIGINT (or, with `exit_when_done`, the end of the harvest), shut down.
+
+        Returns the exit status: 0, or 1 when an `exit_when_done` run ended in a fault.
+        """
         self._loop = asyncio.get_running_loop()
         for signum in (signal.SIGTERM, signal.SIGINT):
             self._loop.add_signal_handler(signum, self.request_shutdown)
@@ -155,7 +159,7 @@ class Daemon:
                 self._loop.remove_signal_handler(signum)
         assert self.cycle is not None
         self._say(Summary.of(self.cycle.book.results, self.faults).line())
-        return 0
+        return 1 if self._ended_in_fault else 0
 
     def request_shutdown(self) -> None:
         self._shutdown.set()
@@ -459,6 +463,10 @@ class Daemon:
         self._pause_requested = False
         self.states.enter(State.FAULT, fault=reason)
         log.error("fault: %s", reason)
+        if self._exit_when_done:  # nobody is there to resume: the arm is stopped, the run ends (exit 1)
+            self._say(f"fault: {reason}")
+            self._ended_in_fault = True
+            self._finished.set()
         if paused and self._activity is not None and self._activity is not asyncio.current_task():
             self._activity.cancel()  # nothing moves while paused: the waiting harvest just ends
 
@@ -561,7 +569,9 @@ class Daemon:
             level = foxglove.INFO if result.ok else foxglove.WARNING
             self._recorder.event(time.monotonic(), line, level)
 
-    def note(self, message: str) -> None:
+    def note(self, message: str, *, say: bool = False) -> None:
+        if say:
+            self._say(message)
         self._note(message)
 
     def show_perception(self, perception: Perception) -> None:
@@ -588,8 +598,9 @@ class Daemon:
 
     def _on_state_change(self, old: Snapshot, new: Snapshot) -> None:
         self._publish(new)
+        detail = f" ({new.fault})" if new.fault else f" [{new.phase}]" if new.phase else ""
+        log.info("state %s -> %s%s", old.state, new.state, detail)
         if self._recorder is not None:
-            detail = f" ({new.fault})" if new.fault else f" [{new.phase}]" if new.phase else ""
             level = foxglove.ERROR if new.state is State.FAULT else foxglove.INFO
             self._recorder.event(time.monotonic(), f"state {old.state} -> {new.state}{detail}", level)
 

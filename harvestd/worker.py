@@ -249,7 +249,24 @@ class _WorkerState:
         return self._roll_out(ops, context, started)
 
     def _roll_out(self, ops: Any, context: PlanContext, started: float) -> PlanResult:
-        raise NotImplementedError("the rollout lands with harvestd/control/rollout.py")
+        """The task-priority controller run closed-loop through OPS's waypoints: the stream the arm gets."""
+        from harvestd.control.collision import StemObstacles
+        from harvestd.control.rollout import rollout
+
+        result = rollout(ops.waypoints, ops.q_init, StemObstacles(ops.stems), self.kinematics, self.config)
+        elapsed = time.perf_counter() - started
+        if not result.ok:
+            return Refusal(context, Outcome.UNREACHABLE, f"rollout: {result.reason}", elapsed)
+        trajectory = result.trajectory
+        return PlannedPick(
+            context=context,
+            q=trajectory.q,
+            phase=trajectory.phase,
+            dt=trajectory.dt,
+            theta=ops.chosen.theta,
+            nodes=ops.nodes,
+            plan_time_s=elapsed,
+        )
 
 
 _state: _WorkerState | None = None

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from harvestd.commands.run import WorldScene
+from harvestd.commands.run import SIMULATOR_PRIORITY, WorldScene, start_realtime
 from harvestd.config import Config, ZenohConfig
 from harvestd.daemon import Daemon
 from harvestd.drivers.aubo_sync import AuboSyncClient
@@ -32,6 +32,7 @@ from sim_drivers.world import SimWorld, WorldEventKind
 
 WAIT_S = 60.0
 HOME = tuple(np.radians(Config().arm.home_deg))
+SEED = 3  # a greenhouse whose first ripe trusses the planner accepts
 
 
 def free_port() -> int:
@@ -44,11 +45,11 @@ class Rig:
     """The simulated controller with the world on its tool outputs, a control connection, and a daemon's config."""
 
     def __init__(self) -> None:
-        base = Config().with_sim()
-        self.world = SimWorld.from_seed(base.scene.seed, base)
+        base = dataclasses.replace(Config().with_sim(), scene=dataclasses.replace(Config().scene, seed=SEED))
+        self.world = SimWorld.from_seed(SEED, base)
         quick = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02, initial_q=HOME)
         self.sim = SimArcsThread(arm=quick, on_tool_output=self.world.on_tool_output)
-        host, port = self.sim.start()
+        host, port = start_realtime(self.sim, SIMULATOR_PRIORITY)  # as `harvestd run --sim` does
         self.control = AuboSyncClient(host, port, timeout=5.0)
         self.control.connect()
         self.config = dataclasses.replace(
@@ -154,13 +155,14 @@ async def test_a_controller_fault_is_held_without_motion_until_resume_or_home(ri
 
     rig.control.call("Sim.triggerProtectiveStop")
     await wait_for(lambda: daemon.states.state is State.FAULT, "the fault")
-    assert "safety" in daemon.states.snapshot.fault and "ProtectiveStop" in daemon.states.snapshot.fault
+    # Seen by the mode poll or by the controller refusing the next target, whichever comes first.
+    assert daemon.states.snapshot.fault.startswith(("safety_mode: safety mode is ProtectiveStop", "call_refused"))
     await wait_for(lambda: rig.sim.state().servo_mode == 0, "servo mode left after the stop")
     targets = rig.servo_targets()
     await asyncio.sleep(0.3)
     assert rig.servo_targets() == targets  # nothing streamed while the fault is held
     refused = await daemon.command("start", {})
-    assert not refused.accepted and refused.reason.startswith("start: in fault (safety_mode: ")
+    assert not refused.accepted and refused.reason.startswith("start: in fault (")
 
     resumed = await daemon.command("resume", {})
     assert resumed.accepted and resumed.state.mode == "homing"

@@ -31,6 +31,7 @@ from harvestd.telemetry import open_session
 
 ROBOT = "sim-harvester"
 BUNCHES = 3
+SEED = 2  # a greenhouse with at least three ripe trusses in view
 RUN_TIMEOUT_S = 150.0  # an upper bound on the whole run, never a timing assertion
 
 
@@ -82,7 +83,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     config = tmp / "config.toml"
     config.write_text(f'robot_id = "{ROBOT}"\n[zenoh]\nlisten = ["{endpoint}"]\n')
     recording = tmp / "harvest.mcap"
-    command = [sys.executable, "-m", "harvestd", "run", "--sim", "--bunches", str(BUNCHES)]
+    command = [sys.executable, "-m", "harvestd", "run", "--sim", "--seed", str(SEED), "--bunches", str(BUNCHES)]
     command += ["--record", str(recording), "--config", str(config)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert process.stdout is not None

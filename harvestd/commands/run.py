@@ -5,7 +5,8 @@ Without `--sim` it runs as a systemd service until SIGTERM: homed and idle, harv
 "sim"`) the simulated ARCS controller runs in this process on loopback, the simulated D415 in the
 daemon's worker looks at the greenhouse of `scene.seed` (`--seed`), and a `SimWorld` decides from the
 controller's tool outputs what each cut really did; the daemon harvests every ripe truss it can (or
-`--bunches N`), prints one line per truss and a summary, and exits 0.
+`--bunches N`), prints one line per truss and a summary, and exits 0 (1 if a fault stopped it: with
+nobody to send `resume`, a `--sim` run stops the arm and ends rather than holding the fault forever).
 
 The simulator thread is started at SCHED_FIFO `SIMULATOR_PRIORITY`, below the servo thread, when the
 process may: a real controller answers from a real-time core, and an in-process simulator scheduled
