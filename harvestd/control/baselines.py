@@ -11,7 +11,8 @@ trajectory format, phases and limits as OPS's rollout, so cycle times compare fa
 
 A configuration is free when it keeps `planner.baseline_clearance` from the modelled stems, except
 where a leg's own end (the pick pose, with the truss right beside its stem) keeps less: that leg
-then plans with half the end's clearance as its margin.
+then plans with half the end's clearance as its margin, and checks motions finely enough that no
+configuration between checked ones comes nearer the model than zero.
 
 OMPL's `solve()` holds the GIL for its whole run and its seed can be set once per process, so a
 pick runs in a fresh process forked from a preloaded server (`BaselinePool`): the caller's threads
@@ -45,6 +46,9 @@ from harvestd.control.transforms import approach_pose
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
+
+
+_FINEST_STEP = 5e-4  # m: the finest motion-check resolution a tight leg gets
 
 
 @dataclass(frozen=True)
@@ -137,7 +141,9 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
         clearance_fn = clearance_of(leg.holding_truss)
         ends = clearance_fn(np.stack([leg.start, leg.goal]))
         margin = max(0.0, min(planner_config.baseline_clearance, 0.5 * float(ends.min())))
-        checks[leg.name] = SweptCheck(clearance_fn, levers, margin, planner_config.baseline_check_step)
+        # Certified motions keep more than margin - step / 2: a tight leg checks finer so that stays >= 0.
+        step = max(_FINEST_STEP, min(planner_config.baseline_check_step, 2.0 * margin))
+        checks[leg.name] = SweptCheck(clearance_fn, levers, margin, step)
         result = plan_leg(
             query.planner,
             leg.start,
@@ -163,11 +169,10 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
             ("retract",) * (len(retract) - 1) + ("place",) * (len(place) - 1),
         ),
     ]
-    # A certified motion keeps more than margin - step / 2 between its checked configurations (an
-    # interval accepted on its free ends may dip by half its sweep), which the re-check must allow.
+    # The blends are re-checked at what the planned motions are certified to keep (margin - step / 2:
+    # an interval accepted on its free ends may dip by half its sweep), so the polyline itself passes.
     timing_checks = {
-        name: dataclasses.replace(check, margin=max(0.0, check.margin - 0.5 * check.step))
-        for name, check in checks.items()
+        name: dataclasses.replace(check, margin=check.margin - 0.5 * check.step) for name, check in checks.items()
     }
     try:
         trajectory = time_parameterize(
