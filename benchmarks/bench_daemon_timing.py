@@ -209,9 +209,11 @@ def report(
     median = f"{statistics.median(cycles):.2f} s" if cycles else "-"
     print(f"trusses: {len(results)} over {len(scenes.seeds)} greenhouses, per-truss cycle time median {median}")
     print("outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())) + f"; faults {daemon.faults}")
-    harvested = sum(e.kind is WorldEventKind.HARVESTED for e in world.events())
-    dropped = sum(e.kind is WorldEventKind.DROPPED for e in world.events())
-    print(f"the world's ground truth: {harvested} trusses in the bin, {dropped} dropped")
+    kinds = [e.kind for e in world.events()]
+    print(
+        f"the world's ground truth: {kinds.count(WorldEventKind.HARVESTED)} trusses in the bin, "
+        f"{kinds.count(WorldEventKind.DROPPED)} dropped, {kinds.count(WorldEventKind.MISSED)} cuts that missed"
+    )
     if recorded_bytes:
         print(f"recording: {recorded_bytes / 1e6:.1f} MB")
 

@@ -84,6 +84,8 @@ UNLOCK_TIMEOUT_S = 5.0
 TF_INTERVAL_S = 0.1  # frame transforms (and the held truss) in the recording
 SERVO_CALL_TIMEOUT_S = 10.0  # arming, holding, disarming: answered within a tick or a brake
 STOP_WAIT_S = 5.0
+SETTLE_TOLERANCE_RAD = 5e-4  # measured joints this close to the last target: the arm is there (~0.3 mm at the TCP)
+REST_STEP_RAD = 1e-6  # successive targets this close: the stream is at rest
 
 
 class SceneSource(Protocol):
@@ -526,6 +528,29 @@ class Daemon:
             raise
         finally:
             self._phase_sink = None
+
+    async def settle(self, q_target: FloatArray | None, timeout: float) -> bool:
+        """Until the measured joints reach `q_target` (None: wherever the stream comes to rest).
+
+        A controller trails its servo targets (its lookahead), so the last target sent is not yet the pose.
+        """
+        deadline = time.monotonic() + timeout
+        previous: FloatArray | None = None
+        while True:
+            self._raise_if_faulted()
+            self._drain_samples()
+            latest = self._latest
+            if latest is not None:
+                resting = q_target is not None or (
+                    previous is not None and float(np.max(np.abs(latest.q_cmd - previous))) <= REST_STEP_RAD
+                )
+                target = latest.q_cmd if q_target is None else q_target
+                if resting and float(np.max(np.abs(latest.q - target))) <= SETTLE_TOLERANCE_RAD:
+                    return True
+                previous = latest.q_cmd
+            if time.monotonic() >= deadline:
+                return False
+            await asyncio.sleep(self._period)
 
     async def _brake_quietly(self) -> None:
         if self._servo is not None and self._servo.armed:

@@ -6,9 +6,18 @@
 
 On the servo loop's phase events: entering `cut` closes the gripper, then the cutter (the trajectory
 dwells there for `tool.cut_dwell_s`); entering `retract` opens the cutter and keeps the gripper closed;
-at the end of `place` the gripper opens and the arm waits `tool.release_dwell_s`. The next truss is
+at the end of `place` the gripper opens and the arm waits `tool.release_dwell_s`. The controller trails
+its servo targets (its lookahead), so the tools act once the measured joints have reached the pose the
+stream rests on, not when the target was sent. The next truss is
 perceived from the place pose (the bin is behind the base, out of the camera's view), so the arm only
 goes home when the harvest ends.
+
+Planning ahead: while the arm carries out a pick, the worker plans the next open target of the same
+perception from the configuration that pick ends in (the last sample of its stream). After the release,
+the new perception confirms the last pick and names the best open target; when that is the one planned
+ahead (within `MATCH_RADIUS_M`) and the arm stands where that plan starts, the plan is used as it is,
+otherwise the target is planned there and then from the arm's configuration. Either way the stream
+starts where the arm is; the ahead-made plan is marked as such in the truss's line.
 
 Whether a pick worked is seen, not assumed: the next perception still showing a truss within
 `MATCH_RADIUS_M` of the last pick point makes that attempt a `cut failed` (retried within
@@ -40,6 +49,8 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 MAX_JOINT_MOVE_TICKS = 125 * 60  # a joint move longer than a minute is a bug in its limits
+SETTLE_TIMEOUT_S = 1.0  # for the arm to come to rest over the bin after the last target went out
+LOOKAHEAD_START_TOLERANCE_RAD = 1e-3  # a plan made ahead is used only if the arm ended where it was to start
 
 
 class CycleFault(Exception):
@@ -57,6 +68,10 @@ class CycleHost(Protocol):
 
     async def set_tool(self, output: int, value: bool) -> None:
         """A tool output; CycleFault (the arm held) when the controller refuses it."""
+        ...
+
+    async def settle(self, q_target: FloatArray | None, timeout: float) -> bool:
+        """Wait until the measured joints reach `q_target` (None: where the stream rests); False on timeout."""
         ...
 
     async def checkpoint(self, resume_to: State) -> None:
@@ -82,6 +97,29 @@ class _Attempt:
     point: Point
     cycle_time_s: float
     plan_time_s: float
+    planned_ahead: bool
+
+
+@dataclass
+class _Lookahead:
+    """The next target planned while the arm carries the current one, from where that motion ends."""
+
+    point: Point
+    q_init: FloatArray
+    plan: asyncio.Task[PlannedPick | Refusal]
+
+    def fits(self, point: Point, q_now: FloatArray) -> bool:
+        return self.misfit(point, q_now) is None
+
+    def misfit(self, point: Point, q_now: FloatArray) -> str | None:
+        """Why the plan made ahead is not the one to stream now, None when it is."""
+        distance = float(np.linalg.norm(np.asarray(point) - np.asarray(self.point)))
+        if distance > MATCH_RADIUS_M:
+            return f"another target ({distance * 1000:.0f} mm from the one planned)"
+        offset = float(np.max(np.abs(q_now - self.q_init)))
+        if offset > LOOKAHEAD_START_TOLERANCE_RAD:
+            return f"the arm is {offset:.4f} rad from where that plan starts"
+        return None
 
 
 class HarvestCycle:
@@ -92,6 +130,7 @@ class HarvestCycle:
         self.book = TargetBook(config.harvest.max_retries)
         self._pending: _Attempt | None = None
         self._preparing: asyncio.Task[None] | None = None
+        self._lookahead: _Lookahead | None = None
 
     @property
     def recording_images(self) -> bool:
@@ -99,6 +138,12 @@ class HarvestCycle:
 
     async def run(self, limit: int = 0) -> None:
         """Harvest until no target is left or `limit` trusses have ended (0: no limit)."""
+        try:
+            await self._run(limit)
+        finally:
+            self._drop_lookahead()
+
+    async def _run(self, limit: int) -> None:
         while True:
             await self._host.checkpoint(State.PERCEIVING)
             started = time.monotonic()
@@ -142,7 +187,12 @@ class HarvestCycle:
         else:
             outcome, reason = Outcome.PICKED, None
         result = self.book.record(
-            attempt.point, outcome, cycle_time_s=attempt.cycle_time_s, plan_time_s=attempt.plan_time_s, reason=reason
+            attempt.point,
+            outcome,
+            cycle_time_s=attempt.cycle_time_s,
+            plan_time_s=attempt.plan_time_s,
+            planned_ahead=attempt.planned_ahead,
+            reason=reason,
         )
         if result is None:
             self._host.note(f"{outcome} at {_format(attempt.point)}; trying again")
@@ -153,39 +203,84 @@ class HarvestCycle:
 
     async def _plan_and_pick(self, perception: Perception, candidates: list[int], started: float, limit: int) -> None:
         """Plan the best open target; on a refusal the next. Returns after one pick (or when all refused)."""
-        for index in candidates:
+        for position, index in enumerate(candidates):
             point = perception.sightings[index].point
             while True:
                 self._host.enter(State.PLANNING)
-                q_now = self._host.current_q()
-                plan = await self._worker.plan(PlanRequest(perception.number, index, tuple(q_now.tolist())))
+                plan, ahead = await self._plan(perception, index)
                 self._host.show_plan(plan)
                 if isinstance(plan, Refusal):
-                    result = self.book.record(point, plan.outcome, plan_time_s=plan.plan_time_s, reason=plan.reason)
+                    result = self.book.record(
+                        point, plan.outcome, plan_time_s=plan.plan_time_s, planned_ahead=ahead, reason=plan.reason
+                    )
                     if result is not None:
                         self._host.report(result)
                     break
                 await self._host.checkpoint(State.APPROACHING)
-                if await self._pick(plan, point, started):
+                following = self._next_open(perception, candidates[position + 1 :])
+                if await self._pick(plan, point, started, ahead, perception, following):
                     return
                 # Held by a pause on the way in: once resumed, plan again from where the arm stopped.
                 await self._host.checkpoint(State.PLANNING)
             if self._reached(limit):
                 return
 
-    async def _pick(self, plan: PlannedPick, point: Point, started: float) -> bool:
+    async def _plan(self, perception: Perception, index: int) -> tuple[PlannedPick | Refusal, bool]:
+        """The target planned from the arm's configuration now: ahead of time if that plan fits, else here."""
+        point = perception.sightings[index].point
+        q_now = self._host.current_q()
+        lookahead, self._lookahead = self._lookahead, None
+        if lookahead is not None and lookahead.fits(point, q_now):
+            with contextlib.suppress(WorkerError):  # planned again just below, where the error is reported
+                return await lookahead.plan, True
+        elif lookahead is not None:
+            log.info("the plan made ahead does not fit: %s", lookahead.misfit(point, q_now))
+            lookahead.plan.cancel()
+        request = PlanRequest(perception.number, index, tuple(q_now.tolist()))
+        return await self._worker.plan(request), False
+
+    def _next_open(self, perception: Perception, later: list[int]) -> int | None:
+        return next((i for i in later if not self.book.is_closed(perception.sightings[i].point)), None)
+
+    def _plan_ahead(self, perception: Perception, index: int | None, q_end: FloatArray) -> None:
+        """While the arm moves, the worker plans the next target from where this motion ends."""
+        self._drop_lookahead()
+        if index is None:
+            return
+        request = PlanRequest(perception.number, index, tuple(q_end.tolist()))
+        task = asyncio.ensure_future(self._worker.plan(request))
+        self._lookahead = _Lookahead(perception.sightings[index].point, q_end.copy(), task)
+
+    def _drop_lookahead(self) -> None:
+        lookahead, self._lookahead = self._lookahead, None
+        if lookahead is not None:
+            lookahead.plan.cancel()
+
+    async def _pick(
+        self,
+        plan: PlannedPick,
+        point: Point,
+        started: float,
+        planned_ahead: bool,
+        perception: Perception,
+        following: int | None,
+    ) -> bool:
         """Stream the pick and release at the bin; False when it was held before the end (a pause)."""
         trajectory = StreamTrajectory.from_samples(plan.q, plan.phase, plan.dt)
         tool = self._config.tool
         cut_started = False
+        q_cut = plan.q[max(i for i, phase in enumerate(plan.phase) if phase == "cut")]  # at rest on the pick pose
 
         async def on_phase(phase: str) -> None:
             nonlocal cut_started
             if phase == "approach":
                 self._host.enter(State.APPROACHING, phase)
+                self._plan_ahead(perception, following, plan.q[-1])
             elif phase == "cut":
                 self._host.enter(State.CUTTING, phase)
                 cut_started = True
+                if not await self._host.settle(q_cut, tool.cut_dwell_s):
+                    self._host.note("the arm had not settled on the pick pose within the cut dwell; cutting now")
                 await self._host.set_tool(tool.gripper_output, True)
                 await self._host.set_tool(tool.cutter_output, True)
             elif phase == "retract":
@@ -199,16 +294,20 @@ class HarvestCycle:
         try:
             finished = await self._host.stream(trajectory, on_phase)
         except CycleFault as exc:
+            self._drop_lookahead()
             self._record_fault(point, started, plan, str(exc))
             raise
         if not finished.completed:
+            self._drop_lookahead()
             if cut_started:
                 await self._host.set_tool(tool.cutter_output, False)
             return False
+        if not await self._host.settle(None, SETTLE_TIMEOUT_S):
+            self._host.note("the arm had not settled over the bin; releasing now")
         await self._host.set_tool(tool.gripper_output, False)
         self._host.show_truss(False)
         await asyncio.sleep(tool.release_dwell_s)
-        self._pending = _Attempt(point, time.monotonic() - started, plan.plan_time_s)
+        self._pending = _Attempt(point, time.monotonic() - started, plan.plan_time_s, planned_ahead)
         return True
 
     def _record_fault(self, point: Point, started: float, plan: PlannedPick, reason: str) -> None:

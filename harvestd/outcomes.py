@@ -48,6 +48,7 @@ class TrussResult:
     cycle_time_s: float | None  # perceiving to release, summed over the attempts that moved
     plan_time_s: float | None  # of the last plan
     reason: str | None = None
+    planned_ahead: bool = False  # the last plan was made while the arm carried the truss before
 
     @property
     def ok(self) -> bool:
@@ -56,7 +57,8 @@ class TrussResult:
     def line(self) -> str:
         """`truss 3: picked in 5.4 s (plan 12 ms)` or `truss 4: unreachable (W_U: no IK solution ...)`."""
         if self.ok:
-            return f"truss {self.number}: picked in {self.cycle_time_s or 0.0:.1f} s (plan {_ms(self.plan_time_s)})"
+            plan = _ms(self.plan_time_s) + (" ahead" if self.planned_ahead else "")
+            return f"truss {self.number}: picked in {self.cycle_time_s or 0.0:.1f} s (plan {plan})"
         after = f" after {self.attempts} attempts" if self.attempts > 1 else ""
         why = f" ({self.reason})" if self.reason else ""
         return f"truss {self.number}: {self.outcome}{after}{why}"
@@ -117,6 +119,7 @@ class TargetBook:
         *,
         cycle_time_s: float | None = None,
         plan_time_s: float | None = None,
+        planned_ahead: bool = False,
         reason: str | None = None,
     ) -> TrussResult | None:
         """One attempt's outcome; returns the truss's final result when this one settles it, else None."""
@@ -138,6 +141,7 @@ class TargetBook:
             cycle_time_s=entry.cycle_time_s if entry.cycle_time_s > 0 else None,
             plan_time_s=plan_time_s,
             reason=reason,
+            planned_ahead=planned_ahead,
         )
         entry.final = result
         self.results.append(result)
