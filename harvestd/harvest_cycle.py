@@ -101,7 +101,7 @@ class _Attempt:
 
 
 @dataclass
-class _Lookahead:
+class Lookahead:
     """The next target planned while the arm carries the current one, from where that motion ends."""
 
     point: Point
@@ -130,7 +130,7 @@ class HarvestCycle:
         self.book = TargetBook(config.harvest.max_retries)
         self._pending: _Attempt | None = None
         self._preparing: asyncio.Task[None] | None = None
-        self._lookahead: _Lookahead | None = None
+        self._lookahead: Lookahead | None = None
 
     @property
     def recording_images(self) -> bool:
@@ -249,7 +249,7 @@ class HarvestCycle:
             return
         request = PlanRequest(perception.number, index, tuple(q_end.tolist()))
         task = asyncio.ensure_future(self._worker.plan(request))
-        self._lookahead = _Lookahead(perception.sightings[index].point, q_end.copy(), task)
+        self._lookahead = Lookahead(perception.sightings[index].point, q_end.copy(), task)
 
     def _drop_lookahead(self) -> None:
         lookahead, self._lookahead = self._lookahead, None

@@ -24,8 +24,12 @@ import pytest
 
 from harvestd.commands.run import SIMULATOR_PRIORITY, WorldScene, start_realtime
 from harvestd.config import Config, ZenohConfig
+from harvestd.control.limiter import JointLimits
+from harvestd.control.time_parameterization import limit_violation
 from harvestd.daemon import Daemon
 from harvestd.drivers.aubo_sync import AuboSyncClient
+from harvestd.harvest_cycle import Lookahead, joint_move
+from harvestd.outcomes import MATCH_RADIUS_M
 from harvestd.states import State
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.world import SimWorld, WorldEventKind
@@ -182,3 +186,26 @@ async def test_a_controller_fault_is_held_without_motion_until_resume_or_home(ri
     daemon.request_shutdown()
     assert await asyncio.wait_for(run, WAIT_S) == 0
     assert all(e.kind is not WorldEventKind.DROPPED for e in rig.world.events())
+
+
+# --- the cycle's pure parts: homing moves and plans made ahead ---------------------------------------------
+
+
+def test_a_joint_move_goes_from_rest_to_rest_within_the_limits_it_is_given():
+    limits = JointLimits.from_arm_config(Config().arm)
+    slow = dataclasses.replace(limits, max_velocity=(1.0,) * 6, max_acceleration=(2.0,) * 6)
+    start, goal = np.zeros(6), np.array(HOME)
+    move = joint_move(start, goal, slow, 0.008, "home")
+    assert np.allclose(move.q[0], start) and np.allclose(move.q[-1], goal, atol=1e-9)
+    assert set(move.phase) == {"home"}
+    assert limit_violation(move.q, 0.008, slow) is None
+    assert limit_violation(move.q, 0.008, dataclasses.replace(slow, max_velocity=(0.9,) * 6)) is not None
+    assert np.allclose(move.qd[[0, -1]], 0.0, atol=1e-6)
+
+
+def test_a_plan_made_ahead_fits_only_its_own_target_from_where_it_starts():
+    q_end = np.array(HOME)
+    ahead = Lookahead((0.1, -0.55, 0.2), q_end, plan=None)  # type: ignore[arg-type]
+    assert ahead.fits((0.1 + MATCH_RADIUS_M / 2, -0.55, 0.2), q_end + 1e-4)
+    assert "another target" in ahead.misfit((0.1 + 2 * MATCH_RADIUS_M, -0.55, 0.2), q_end)
+    assert "rad from where that plan starts" in ahead.misfit((0.1, -0.55, 0.2), q_end + 0.01)
