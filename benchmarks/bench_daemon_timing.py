@@ -14,6 +14,7 @@ in-process through `SimArcsThread.servo_log` every few seconds so the ring never
 - the per-truss cycle time (perceiving to release) median, and what the world says was harvested.
 
     .venv/bin/python benchmarks/bench_daemon_timing.py [--minutes 10] [--seed 1] [--no-record]
+        [--worker process|thread] [--simulator fifo|other]
 
 Goals: lateness p99 <= 1 ms, no tick later than 8 ms. The machine has 2 cores shared with whatever
 else runs; say so when quoting the figures.
@@ -129,6 +130,18 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=1, help="the first greenhouse")
     parser.add_argument("--no-record", action="store_true", help="run without the MCAP recording")
+    parser.add_argument(
+        "--worker",
+        choices=("process", "thread"),
+        default="process",
+        help="where perception and planning run (thread: in the daemon's process, to measure what the process buys)",
+    )
+    parser.add_argument(
+        "--simulator",
+        choices=("fifo", "other"),
+        default="fifo",
+        help="the in-process simulator's thread at SCHED_FIFO below the servo thread, or at SCHED_OTHER",
+    )
     args = parser.parse_args()
     run_seconds = args.minutes * 60.0
 
@@ -144,13 +157,12 @@ def main() -> None:
         )
         world = SimWorld.from_seed(args.seed, config)
         sim = SimArcsThread(model=config.arm.model, on_tool_output=world.on_tool_output)
-        host, port = start_realtime(sim, SIMULATOR_PRIORITY)
+        host, port = start_realtime(sim, SIMULATOR_PRIORITY) if args.simulator == "fifo" else sim.start()
         config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, host=host, port=port))
-        lines: list[str] = []
         try:
             started = time.monotonic()
             scenes = RotatingScene(world, config)
-            daemon = Daemon(config, scene_source=scenes, say=lambda line: (lines.append(line), print(line, flush=True)))
+            daemon = Daemon(config, scene_source=scenes, say=_print, worker_placement=args.worker)
             log = ArrivalLog(sim)
             asyncio.run(_run(daemon, log, scenes, run_seconds))
             arrivals = log.stop()
@@ -159,7 +171,13 @@ def main() -> None:
             sim.stop()
         recorded = Path(record).stat().st_size if record else 0
 
+    scheduling = "SCHED_FIFO" if args.simulator == "fifo" else "SCHED_OTHER"
+    print(f"\nworker in a {args.worker}, simulator thread at {scheduling}")
     report(daemon, world, scenes, arrivals, 1.0 / config.servo.rate_hz, wall, recorded)
+
+
+def _print(line: str) -> None:
+    print(line, flush=True)
 
 
 async def _run(daemon: Daemon, log: ArrivalLog, scenes: RotatingScene, seconds: float) -> None:

@@ -74,7 +74,7 @@ from harvestd.servo_loop import (
 from harvestd.states import CommandContext, Snapshot, State, StateMachine, Verb, decide
 from harvestd.telemetry import CommandReply, DaemonState, PickReport, Telemetry, from_asyncio
 from harvestd.vision.deproject import base_from_camera
-from harvestd.worker import Perception, PlannedPick, PlanningWorker, Refusal, SimScene, WorkerError
+from harvestd.worker import Perception, PlannedPick, PlanningWorker, Refusal, SimScene, WorkerError, WorkerPlacement
 
 log = logging.getLogger(__name__)
 
@@ -103,8 +103,10 @@ class Daemon:
         scene_source: SceneSource | None = None,
         exit_when_done: bool = False,
         say: Callable[[str], None] | None = None,
+        worker_placement: WorkerPlacement = "process",
     ) -> None:
         self.config = config
+        self._worker_placement = worker_placement
         self._scene_source = scene_source
         self._exit_when_done = exit_when_done
         self._say = say or _print
@@ -204,7 +206,7 @@ class Daemon:
         except AuboError as exc:
             raise ControllerError(f"arm start-up failed: {exc}") from None
         self._kinematics = ArmKinematics.from_config(config, dh)
-        self._worker = worker = PlanningWorker(config, dh)
+        self._worker = worker = PlanningWorker(config, dh, self._worker_placement)
         worker.start()
         stack.callback(worker.close)
         self.cycle = HarvestCycle(config, worker, self)

@@ -27,7 +27,7 @@ import multiprocessing
 import os
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -309,24 +309,37 @@ def _plan(request: PlanRequest) -> PlanResult:
 # --- the daemon's side ---------------------------------------------------------------------------------------
 
 
-class PlanningWorker:
-    """The worker process seen from the daemon's event loop."""
+WorkerPlacement = Literal["process", "thread"]
 
-    def __init__(self, config: Config, dh: DHParams | None = None) -> None:
+
+class PlanningWorker:
+    """The worker process seen from the daemon's event loop.
+
+    `placement = "thread"` runs the same calls in a thread of the daemon's process instead: not for use,
+    but to measure what the process buys the servo loop (`benchmarks/bench_daemon_timing.py --worker`).
+    """
+
+    def __init__(self, config: Config, dh: DHParams | None = None, placement: WorkerPlacement = "process") -> None:
         self._config = config
         self._dh = dh
-        self._pool: concurrent.futures.ProcessPoolExecutor | None = None
+        self._placement = placement
+        self._pool: concurrent.futures.Executor | None = None
         self._ready: concurrent.futures.Future[str] | None = None
         self._broken = False
 
     def start(self) -> None:
         """Spawn the process and start loading (detector weights, camera) without waiting for it."""
-        self._pool = concurrent.futures.ProcessPoolExecutor(
-            max_workers=1,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_initialize,
-            initargs=(self._config, self._dh),
-        )
+        if self._placement == "thread":
+            self._pool = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix="worker", initializer=_initialize, initargs=(self._config, self._dh)
+            )
+        else:
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                max_workers=1,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_initialize,
+                initargs=(self._config, self._dh),
+            )
         self._ready = self._pool.submit(_ready)
 
     async def ready(self) -> str:
