@@ -15,15 +15,22 @@ Normal/ReducedMode, the stream stops at once, a `ServoFault` is reported, and `s
 as soon as the controller is reachable (reconnecting with backoff), then servo mode is left. No
 target is sent again until the daemon calls `arm()`.
 
-Why a thread and not an asyncio task (`benchmarks/bench_servo_timing.py`, 20 s at 125 Hz against the
-simulated controller in a subprocess, lateness of the targets' arrival at the controller against an
-ideal 8 ms grid, median / p99 / max, ticks later than one period; 2 shared cores, other work running):
-- asyncio task on the daemon's client, idle:       {ASYNCIO_IDLE}
-- asyncio task, pure-Python work in a thread beside: {ASYNCIO_LOADED}
-- this thread (SCHED_FIFO 80, 0.5 ms switch interval), idle:   {THREAD_IDLE}
-- this thread, the same Python work beside it:     {THREAD_LOADED}
-An event loop shares its turn with every coroutine and epoll rounds its timeouts to milliseconds;
-the thread wakes on its own deadline and waits at most one switch interval for the GIL.
+Why a thread and not an asyncio task: `benchmarks/bench_servo_timing.py` streamed 20 s per variant
+(4 interleaved rounds) to the simulated controller in another process and timed each target's
+arrival there against an ideal 8 ms grid: lateness median / p99 / max, and ticks later than one
+period (skipped slots). 2 cores, other helpers' jobs running (load average 4-5), VM steal 0-2 %:
+
+| variant (switch interval 0.5 ms in all) | idle | a pure-Python thread beside it |
+|---|---|---|
+| asyncio task on the daemon's `AuboRpcClient` | 0.80 / 5.5 / 7.6 ms, 48 late | 2.7 / 7.4 / 7.9 ms, 435 late |
+| this thread, SCHED_OTHER | 0.23 / 5.0 / 7.5 ms, 46 late | 2.5 / 7.1 / 7.9 ms, 383 late |
+| this thread, SCHED_FIFO 80 | 0.37 / 2.6 / 5.1 ms, 2 late | 0.48 / 4.1 / 5.7 ms, 1 late |
+
+In the quietest rounds the FIFO thread reached 0.2 / 0.4 / 1.0 ms with none late. An event loop shares
+its turn with every coroutine and epoll rounds its timeouts to milliseconds; the FIFO thread wakes on
+its own deadline and waits at most one switch interval for the GIL, unless the thread holding the
+GIL is itself preempted (on a loaded machine: what remains of its p99 above), so heavy work belongs
+in another process.
 """
 
 from __future__ import annotations
