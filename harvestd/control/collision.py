@@ -82,6 +82,7 @@ class SegmentStemDistances:
     distance: FloatArray  # (..., K) segment to stem axis, >= 0
     segment_point: FloatArray  # (..., K, 3)
     stem_point: FloatArray  # (..., K, 3) on the axis
+    tangent: FloatArray  # (..., K, 3) unit, up: the direction of the 5 mm chord the stem point lies on
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,7 @@ class StemObstacles:
         k = len(self.stems)
         if k == 0:
             empty = np.zeros((*shape, 0, 3))
-            return SegmentStemDistances(np.full((*shape, 0), np.inf), empty, empty)
+            return SegmentStemDistances(np.full((*shape, 0), np.inf), empty, empty, empty)
         a = np.broadcast_to(a, (*shape, 3))[..., None, None, :]  # (..., 1, 1, 3)
         b = np.broadcast_to(b, (*shape, 3))[..., None, None, :]
 
@@ -162,10 +163,12 @@ class StemObstacles:
         q2 = np.concatenate((q2, np.broadcast_to(self._ends[:, :, 1], (*q2.shape[:-2], 2, 3))), axis=-2)
         dist, on_segment, on_stem = closest_points_segments(a, b, p2, q2)  # (..., K, 2f+2)
         best = np.argmin(dist, axis=-1)[..., None]
+        chord = np.take_along_axis(q2 - p2, best[..., None], axis=-2)[..., 0, :]
         return SegmentStemDistances(
             distance=np.take_along_axis(dist, best, axis=-1)[..., 0],
             segment_point=np.take_along_axis(on_segment, best[..., None], axis=-2)[..., 0, :],
             stem_point=np.take_along_axis(on_stem, best[..., None], axis=-2)[..., 0, :],
+            tangent=chord / np.linalg.norm(chord, axis=-1, keepdims=True),
         )
 
     def capsule_clearance(self, a: ArrayLike, b: ArrayLike, radius: ArrayLike) -> FloatArray:
@@ -181,16 +184,16 @@ class StemObstacles:
     def nearest_stem_point(self, point: ArrayLike) -> NearestStemPoint | None:
         """The nearest stem's axis point to `point` (3,), None when there are no stems."""
         p = np.asarray(point, dtype=float)
-        if len(self.stems) == 0:
-            return None
-        result = self.segment_distances(p, p)
+        return self.nearest_of(self.segment_distances(p, p)) if len(self.stems) else None
+
+    def nearest_of(self, result: SegmentStemDistances) -> NearestStemPoint:
+        """The nearest stem (by surface) of one query's distances, with its axis point and tangent there."""
         clearance = result.distance - self.radii
         i = int(np.argmin(clearance))
-        on_axis = result.stem_point[i]
         return NearestStemPoint(
             stem=i,
-            point=on_axis,
-            tangent=self.stems[i].tangent(on_axis[2]),
+            point=result.stem_point[i],
+            tangent=result.tangent[i],
             axis_distance=float(result.distance[i]),
             clearance=float(clearance[i]),
         )

@@ -7,7 +7,7 @@ Steps, each a typed value:
 2. Yaw samples every `planner.yaw_step_deg` in each sub-space.
 3. `W_C`: a sub-space is removed when for none of its yaws the held truss has a way out: lifted by
    the least of 0, `lift_step`, ... `max_lift` (when stems converge below, as in the paper's Fig. 8)
-   and withdrawn `exit_distance` along -a(theta), the truss keeps `d2` from every stem tube (or the
+   and withdrawn to the exit waypoint along -a(theta), the truss keeps `d2` from every stem tube (or the
    clearance it hangs at, if less) and the gripper keeps `arm_clearance` (`subspaces.Sweeps`).
 4. `W_U`: of the yaws left, a sub-space is removed when for none of them the gripper enters along
    the approach axis (keeping `arm_clearance`, and its tip `d1` at the entry waypoint), the
@@ -16,8 +16,9 @@ Steps, each a typed value:
    of the stems.
 5. Eq. 5: every IK solution of every surviving yaw is scored
    `s = mu1 / ||q_init - q|| + mu2 sqrt(det(J J^T))`; the best is q*, `T_d = fk(q*)` (eq. 6).
-6. Waypoints: entry (`entry_distance` back along the approach axis), pick, lift (if any), exit
-   (`exit_distance` back, at the lift height), and the place pose: the TCP at `place_point`, the
+6. Waypoints: entry (at least `entry_distance` back along the approach axis, and back until the
+   line comes within `transfer_radius` of the base's axis), pick, lift (if any), exit (likewise, at
+   the lift height), and the place pose: the TCP at `place_point`, the
    approach axis horizontal at the reachable yaw that scores best against q* (eq. 5 again).
 
 When no sub-space is feasible, the plan says which filter removed each one.
@@ -56,6 +57,11 @@ FloatArray = NDArray[np.float64]
 _PLACE_YAWS = np.radians(np.arange(-180.0, 180.0, 15.0))  # candidate approach yaws at the place point
 _PLACE_TRIED = 3  # reachable place yaws nearest the outward direction that get a full IK
 _ALTERNATIVES = 3  # picks in other sub-spaces kept for the rollout to fall back on
+_BRANCH_STEP = 1.5  # rad: a waypoint's configuration this near the pick's is on its IK branch
+_TRANSFER_STEP = 0.05  # rad: samples of a joint-space move checked against the row's front
+_SINGULAR_AT_ZERO = [2]  # q3 = 0: the stretched elbow (the wrist singularity q5 = 0 is crossed, damped)
+_LINE_STEP = 0.05  # m between the entry (exit) distances tried when the furthest is off the branch
+_MAX_PATH_TRIES = 6  # candidates whose paths are tried before the planner gives up
 
 
 class Phase(StrEnum):
@@ -75,6 +81,7 @@ class Waypoint:
     theta: float
     holding_truss: bool
     stop: bool  # come to rest there (pick, place) rather than pass through
+    joints: tuple[float, ...] | None = None  # reach it in joint space, in this configuration (free-space moves)
 
 
 @dataclass(frozen=True)
@@ -137,6 +144,11 @@ class OpsParams:
     lifts: tuple[float, ...]
     place_point: tuple[float, float, float]
     arm_clearance: float  # wrist and forearm at the pick pose keep this from the stems
+    entry_distance: float  # the least distance of the entry waypoint back from the pick point
+    exit_distance: float  # the least distance of the exit waypoint back from the pick point
+    row_margin: float  # free-space moves keep this in front of the row's modelled front
+    transfer_radius: float  # entry and exit lie this near the base's z axis, if the approach line comes so near
+    max_transfer_distance: float  # ... but no further back than this
     sweep: SweepGeometry
 
     @classmethod
@@ -151,14 +163,17 @@ class OpsParams:
             lifts=tuple(float(h) for h in lifts),
             place_point=(p.place_point[0], p.place_point[1], p.place_point[2]),
             arm_clearance=p.arm_clearance,
+            entry_distance=p.entry_distance,
+            exit_distance=p.exit_distance,
+            row_margin=p.row_margin,
+            transfer_radius=p.transfer_radius,
+            max_transfer_distance=p.max_transfer_distance,
             sweep=SweepGeometry(
                 tool_length=tool.length,
                 gripper_radius=tool.radius,
                 truss_radius=tool.truss_radius,
                 truss_top=tool.truss_top,
                 truss_bottom=tool.truss_bottom,
-                entry_distance=p.entry_distance,
-                exit_distance=p.exit_distance,
                 d1=p.d1,
                 d2=p.d2,
                 gripper_clearance=p.arm_clearance,
@@ -245,11 +260,13 @@ class OpsPlanner:
         yaws = np.concatenate(samples)
         owner = np.concatenate([np.full(len(y), i) for i, y in enumerate(samples)])
         sweeps = Sweeps(stems, pick, p.sweep, p.lifts)
-        exits = sweeps.exits(yaws)
-        entry, entry_tip = sweeps.entry_clearance(yaws)
+        entry_back = self._back_distance(pick, yaws, p.entry_distance)
+        exit_back = self._back_distance(pick, yaws, p.exit_distance)
+        exits = sweeps.exits(yaws, exit_back)
+        entry, entry_tip = sweeps.entry_clearance(yaws, entry_back)
         has_exit = ~np.isnan(exits.lift)
         enters = (entry >= p.sweep.gripper_clearance) & (entry_tip >= p.sweep.d1)
-        reachable = self._reachable_waypoints(pick, yaws, np.nan_to_num(exits.lift))
+        reachable = self._reachable_waypoints(pick, yaws, np.nan_to_num(exits.lift), entry_back, exit_back)
 
         survivors = np.flatnonzero(has_exit & enters & reachable)
         solutions = [self.kinematics.ik(approach_pose(pick, float(yaws[j])), q0) for j in survivors]
@@ -282,44 +299,157 @@ class OpsPlanner:
         if chosen is None:
             return refuse(_no_feasible_reason(sub_spaces_t), sub_spaces_t)
 
-        q_pick = np.array(chosen.q)
-        q_place = self._place_configuration(place, q_pick)
-        if q_place is None:
-            return refuse(
-                f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose", sub_spaces_t
+        failures: dict[tuple[int, float], str] = {}
+        obstacles = StemObstacles(stems)
+        clear = {id(c) for c in best}
+        ranked = [c for c in sorted(candidates, key=lambda c: -c.score) if verdict.get(c.sub_space) is not None]
+        ranked = [c for c in ranked if c.score <= verdict[c.sub_space].score]  # checked, or not yet, by the arm test
+        for rank, candidate in enumerate(ranked):
+            if id(candidate) not in clear and not self._arm_clear(candidate, obstacles):
+                continue
+            path = self.path(pick, candidate, q0, place, stems)
+            if isinstance(path, str):
+                failures.setdefault((candidate.sub_space, round(math.degrees(candidate.theta))), path)
+                if len(failures) >= _MAX_PATH_TRIES:
+                    break
+                continue
+            waypoints, q_place = path
+            best = [candidate, *[c for c in ranked[rank + 1 :] if id(c) in clear]]
+            return OpsPlan(
+                ok=True,
+                reason=None,
+                pick_point=_vec3(pick),
+                q_init=tuple(q0.tolist()),
+                stems=stems,
+                sub_spaces=sub_spaces_t,
+                chosen=candidate,
+                alternatives=tuple(best[1 : 1 + _ALTERNATIVES]),
+                T_pick=self.kinematics.fk(np.array(candidate.q)),
+                q_place=tuple(q_place.tolist()),
+                waypoints=waypoints,
+                plan_time_s=0.0,
             )
-        place_yaw = _yaw_of(self.kinematics.fk(q_place))
-        return OpsPlan(
-            ok=True,
-            reason=None,
-            pick_point=_vec3(pick),
-            q_init=tuple(q0.tolist()),
-            stems=stems,
-            sub_spaces=sub_spaces_t,
-            chosen=chosen,
-            alternatives=tuple(best[1 : 1 + _ALTERNATIVES]),
-            T_pick=self.kinematics.fk(q_pick),
-            q_place=tuple(q_place.tolist()),
-            waypoints=self.waypoints(pick, chosen.theta, chosen.lift, place, place_yaw),
-            plan_time_s=0.0,
-        )
+        described = "; ".join(f"sub-space {i} at {deg} deg: {why}" for (i, deg), why in failures.items())
+        return refuse("no path: " + described, sub_spaces_t)
 
-    def waypoints(
-        self, pick: FloatArray, theta: float, lift: float, place: FloatArray, place_yaw: float
-    ) -> tuple[Waypoint, ...]:
-        """Entry, pick, lift (if any), exit and place for a pick at yaw `theta`."""
-        g = self.params.sweep
+    def path(
+        self,
+        pick: FloatArray,
+        candidate: PickCandidate,
+        q_init: FloatArray,
+        place: FloatArray,
+        stems: Sequence[StemCurve],
+    ) -> tuple[tuple[Waypoint, ...], FloatArray] | str:
+        """The waypoints of a pick candidate and the place configuration, or why there are none.
+
+        Inside the plant the moves are Cartesian: entry -> pick along the approach axis, pick -> lift
+        -> exit; each waypoint's IK solution nearest q_pick must lie on q_pick's branch (no joint more
+        than `_BRANCH_STEP` away), so the controller can follow the straight lines. Outside, the moves
+        are in joint space and keep the arm and the held truss in front of the row (`_row_front`),
+        straight when they do, else split so that the base joint turns while the TCP is near the base:
+        to the entry, first the entry's posture at home's base angle, then the base joint; to the
+        place, first the base joint at the exit's posture, then the place's posture.
+        """
+        theta, q_pick = candidate.theta, np.array(candidate.q)
+        p = self.params
+        yaw = np.array([theta])
+        raised = pick + np.array([0.0, 0.0, candidate.lift])
+        entry = self._on_line(
+            pick, theta, q_pick, p.entry_distance, float(self._back_distance(pick, yaw, p.entry_distance)[0])
+        )
+        q_lift = self._on_branch(raised, theta, q_pick)
+        exit_ = None
+        if q_lift is not None:
+            exit_ = self._on_line(
+                raised, theta, q_lift, p.exit_distance, float(self._back_distance(pick, yaw, p.exit_distance)[0])
+            )
+        if entry is None:
+            return "the entry waypoint is not on the pick configuration's IK branch"
+        if exit_ is None:
+            return "the exit waypoint is not on the pick configuration's IK branch"
+        (entry, q_entry), (exit_point, q_exit) = entry, exit_
+        q_place = self._place_configuration(place, q_exit)
+        if q_place is None:
+            return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
+
+        def joint_waypoint(name: str, phase: Phase, q: FloatArray, held: bool, stop: bool) -> Waypoint:
+            T = self.kinematics.fk(q)
+            return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()))
+
+        wall = self._row_front(stems, pick)
+        approach = self._transfer(q_init, q_entry, False, wall, turn_last=True)
+        carry = self._transfer(q_exit, q_place, True, wall, turn_last=False)
+        if approach is None:
+            return "no way from q_init to the entry in front of the row"
+        if carry is None:
+            return "no way from the exit to the place pose in front of the row"
+        points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
+        points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
+        points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True))
+        if candidate.lift > 0.0:
+            points.append(Waypoint("lift", Phase.RETRACT, _vec3(raised), theta, True, True))  # an exact corner
+        points.append(Waypoint("exit", Phase.RETRACT, _vec3(exit_point), theta, True, False))
+        points.extend(joint_waypoint("transfer", Phase.PLACE, q, True, False) for q in carry)
+        points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
+        return tuple(points), q_place
+
+    def _row_front(self, stems: Sequence[StemCurve], pick: FloatArray) -> float:
+        """The y the free-space moves keep in front of (greater than): the row's front, from the modelled
+        stems (where the camera saw) and the pick point, less `row_margin` for the stems it did not see."""
+        fronts = [pick[1] - self.params.row_margin]
+        z = np.array([pick[2] - self.params.sweep.truss_bottom, pick[2], pick[2] + self.params.sweep.truss_bottom])
+        fronts.extend(float(np.max(s.centre(z)[:, 1])) + s.radius for s in stems)
+        return max(fronts) + self.params.row_margin
+
+    def _transfer(
+        self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, wall: float, turn_last: bool
+    ) -> list[FloatArray] | None:
+        """Via configurations (possibly none) of a joint-space move from q_a to q_b that keeps every capsule
+        in front of the row (y above `wall`): straight if it does, else with the base joint turned last
+        (first the posture at q_a's base angle; `turn_last`) or first, None if neither does."""
+        if self._in_front(q_a, q_b, holding_truss, wall):
+            return []
+        via = np.concatenate(([q_a[0]], q_b[1:]) if turn_last else ([q_b[0]], q_a[1:]))
+        if self._in_front(q_a, via, holding_truss, wall) and self._in_front(via, q_b, holding_truss, wall):
+            return [via]
+        return None
+
+    def _in_front(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, wall: float) -> bool:
+        """Every capsule keeps y above `wall` on the straight joint-space move (sampled every `_TRANSFER_STEP`)."""
+        count = max(2, math.ceil(float(np.max(np.abs(q_b - q_a))) / _TRANSFER_STEP) + 1)
+        q = q_a + np.linspace(0.0, 1.0, count)[:, None] * (q_b - q_a)
+        a, b = self.capsules.segments(self.kinematics.frame_poses_batch(q), holding_truss)
+        low = np.minimum(a[..., 1], b[..., 1]) - self.capsules.radii(holding_truss)
+        return bool(low.min() > wall)
+
+    def _on_line(
+        self, start: FloatArray, theta: float, q_ref: FloatArray, shortest: float, longest: float
+    ) -> tuple[FloatArray, FloatArray] | None:
+        """The point furthest back along b(theta) from `start`, between `shortest` and `longest`, whose
+        configuration is on q_ref's branch, with that configuration (tried in steps of `_LINE_STEP`)."""
         back = body_direction(theta)
-        raised = pick + np.array([0.0, 0.0, lift])
-        points = [
-            Waypoint("entry", Phase.APPROACH, _vec3(pick + g.entry_distance * back), theta, False, False),
-            Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True),
-        ]
-        if lift > 0.0:
-            points.append(Waypoint("lift", Phase.RETRACT, _vec3(raised), theta, True, False))
-        points.append(Waypoint("exit", Phase.RETRACT, _vec3(raised + g.exit_distance * back), theta, True, False))
-        points.append(Waypoint("place", Phase.PLACE, _vec3(place), place_yaw, True, True))
-        return tuple(points)
+        count = max(1, math.ceil((longest - shortest) / _LINE_STEP))
+        for distance in np.linspace(longest, shortest, count + 1):
+            point = start + float(distance) * back
+            q = self._on_branch(point, theta, q_ref)
+            if q is not None:
+                return point, q
+        return None
+
+    def _on_branch(self, point: FloatArray, theta: float, q_ref: FloatArray) -> FloatArray | None:
+        """The IK solution at the horizontal pose at `point` nearest `q_ref`, if it is on q_ref's branch: no
+        joint more than `_BRANCH_STEP` away, and the elbow (q3) on the same side of its singularity at
+        zero. The wrist singularity (q5 = 0) lies across many horizontal approaches of this arm; the
+        controller's damped least squares crosses it, slower."""
+        solutions = self.kinematics.ik(approach_pose(point, theta), q_ref)
+        if not len(solutions):
+            return None
+        q = solutions[0]
+        if float(np.max(np.abs(q - q_ref))) > _BRANCH_STEP or np.any(
+            np.sign(q[_SINGULAR_AT_ZERO]) != np.sign(q_ref[_SINGULAR_AT_ZERO])
+        ):
+            return None
+        return q
 
     def _scores(self, q_init: FloatArray, q: FloatArray) -> FloatArray:
         """Eq. 5 for configurations (n, 6): short joint motion and good manipulability."""
@@ -327,24 +457,43 @@ class OpsPlanner:
         frames = self.kinematics.frame_poses_batch(q.reshape(-1, 6))
         return self.params.mu1 / distance + self.params.mu2 * manipulability(frames, self.kinematics.tool_length)
 
-    def _reachable_waypoints(self, pick: FloatArray, yaws: FloatArray, lifts: FloatArray) -> NDArray[np.bool_]:
+    def _back_distance(self, pick: FloatArray, yaws: FloatArray, minimum: float) -> FloatArray:
+        """How far back along b(theta) (n,) the entry or exit waypoint lies: at least `minimum`, and further
+        until the approach line comes within `transfer_radius` of the base's z axis (or as near as it
+        comes), up to `max_transfer_distance`. The free-space moves in joint space then begin and end
+        well in front of the row, where the camera's crop knows nothing of the stems."""
+        p = self.params
+        b = body_direction(yaws)[:, :2]
+        along = b @ pick[:2]  # s at which the line is nearest the axis is -along
+        across2 = float(pick[:2] @ pick[:2]) - along**2
+        reach = np.sqrt(np.maximum(p.transfer_radius**2 - across2, 0.0))
+        nearest = np.maximum(-along, 0.0)
+        s = np.where(across2 <= p.transfer_radius**2, np.maximum(nearest - reach, 0.0), nearest)
+        return np.clip(s, minimum, max(minimum, p.max_transfer_distance))
+
+    def _reachable_waypoints(
+        self, pick: FloatArray, yaws: FloatArray, lifts: FloatArray, entry_back: FloatArray, exit_back: FloatArray
+    ) -> NDArray[np.bool_]:
         """Per yaw: IK solutions exist at the pick pose, the entry, the lift point and the exit."""
         if not len(yaws):
             return np.zeros(0, dtype=bool)
-        g = self.params.sweep
         back = body_direction(yaws)  # (n, 3)
         raised = pick + lifts[:, None] * np.array([0.0, 0.0, 1.0])
         points = np.stack(
             (
                 np.broadcast_to(pick, back.shape),
-                pick + g.entry_distance * back,
+                pick + entry_back[:, None] * back,
                 raised,
-                raised + g.exit_distance * back,
+                raised + exit_back[:, None] * back,
             ),
             1,
         )
         poses = approach_poses(points, np.broadcast_to(yaws[:, None], points.shape[:2]))
         return self.kinematics.reachable(poses).all(axis=1)
+
+    def _arm_clear(self, candidate: PickCandidate, obstacles: StemObstacles) -> bool:
+        frames = self.kinematics.frame_poses(np.array(candidate.q))
+        return bool(self.capsules.clearances(frames, obstacles, holding_truss=False).min() >= self.params.arm_clearance)
 
     def _clear_per_sub_space(
         self, candidates: list[PickCandidate], obstacles: StemObstacles

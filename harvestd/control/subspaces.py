@@ -123,8 +123,6 @@ class SweepGeometry:
     truss_radius: float
     truss_top: float
     truss_bottom: float
-    entry_distance: float
-    exit_distance: float
     d1: float  # the tool tip's clearance at the entry waypoint
     d2: float  # the held truss's clearance on the way out
     gripper_clearance: float  # the gripper's clearance along its straight moves
@@ -151,12 +149,12 @@ class Sweeps:
         z = self.pick[2]
         self.samples = StemSamples(stems, z - geometry.truss_bottom - reach, z + float(self.lifts.max()) + reach)
 
-    def entry_clearance(self, theta: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Per yaw (n,): the gripper surface's clearance over its straight way in (from the entry waypoint
-        to the pick pose), and the tool tip's at the entry waypoint."""
+    def entry_clearance(self, theta: ArrayLike, distance: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Per yaw (n,): the gripper surface's clearance over its straight way in from the entry waypoint
+        `distance` back along the approach axis to the pick pose, and the tool tip's at the entry waypoint."""
         g, p = self.g, self.pick
         b = body_direction(theta)[..., :2]
-        entry = p[:2] + g.entry_distance * b
+        entry = p[:2] + np.asarray(distance, dtype=float)[..., None] * b
         sweep = self.samples.strip_clearance(p[:2], entry + g.tool_length * b, p[2], p[2]) - g.gripper_radius
         tip = self.samples.strip_clearance(entry, entry, p[2], p[2]) - g.gripper_radius
         return sweep, tip
@@ -167,8 +165,8 @@ class Sweeps:
             g.truss_radius
         )
 
-    def exits(self, theta: ArrayLike) -> ExitCheck:
-        """W_C per yaw: lift the truss by the least lift that frees it, then withdraw it along b(theta).
+    def exits(self, theta: ArrayLike, distance: ArrayLike) -> ExitCheck:
+        """W_C per yaw: lift the truss by the least lift that frees it, then withdraw it `distance` along b(theta).
 
         The truss must keep `min(d2, c0 / 2)` from every stem surface, c0 being its clearance as it hangs
         at the cut: where it hangs nearer than 2 d2 to a stem it may use up half of that gap on its way
@@ -178,6 +176,7 @@ class Sweeps:
         g, p = self.g, self.pick
         thetas = np.atleast_1d(np.asarray(theta, dtype=float))
         b = body_direction(thetas)[:, :2]  # (n, 2)
+        withdraw = np.broadcast_to(np.asarray(distance, dtype=float), thetas.shape)[:, None]
         start = self.truss_start_clearance()
         required = min(g.d2, 0.5 * start)
         gripper_required = np.minimum(
@@ -193,15 +192,13 @@ class Sweeps:
             if not open_.any():
                 break
             top = p + np.array([0.0, 0.0, h])
-            bb = b[open_]
+            bb, out = b[open_], withdraw[open_]
             truss_up = self.samples.strip_clearance(p[:2], p[:2], p[2] - g.truss_bottom, top[2] - g.truss_top)
             truss_out = self.samples.strip_clearance(
-                top[:2], top[:2] + g.exit_distance * bb, top[2] - g.truss_bottom, top[2] - g.truss_top
+                top[:2], top[:2] + out * bb, top[2] - g.truss_bottom, top[2] - g.truss_top
             )
             gripper_up = self.samples.strip_clearance(top[:2], top[:2] + g.tool_length * bb, p[2], top[2])
-            gripper_out = self.samples.strip_clearance(
-                top[:2], top[:2] + (g.exit_distance + g.tool_length) * bb, top[2], top[2]
-            )
+            gripper_out = self.samples.strip_clearance(top[:2], top[:2] + (out + g.tool_length) * bb, top[2], top[2])
             truss = np.minimum(truss_up, truss_out) - g.truss_radius
             gripper = np.minimum(gripper_up, gripper_out) - g.gripper_radius
             free = (truss >= required) & (gripper >= gripper_required[open_])

@@ -1,0 +1,364 @@
+"""The real-time controller of the paper's section 2 (eq. 7-15): one pure function per 8 ms tick.
+
+`control_tick(q, target, obstacles, kinematics, params)` returns the joint velocity command and a
+status code, like moveit_servo's core: no I/O, no state, no threads.
+
+Main task (eq. 10-12). The pick needs five degrees of freedom: the TCP position and the two tilts
+that keep the approach axis horizontal and the blades level; the yaw about the vertical is free.
+With the TCP Jacobian `J` (rows [linear; angular], base axes), `J_d` is its first five rows and the
+task velocity is `y_d = [v; w_x; w_y]`, `v = -k_p e_p` shaped to the speed and deceleration limits
+(`e_p = p_c - p_d`, eq. 12) and `w = k_o e_o` with the orientation error of eq. 12,
+`e_o = (n_c × n_d + o_c × o_d + a_c × a_d) / 2`, the rotation (base frame, to first order) that turns
+the current tool axes n, o, a into the target's. Then `qd = J_d^+ y_d + (I - J_d^+ J_d) qd_h`, with a
+damped least-squares inverse where `sqrt(det(J_d J_d^T))` drops below `singular_threshold`
+(damping growing to `damping` at the singularity).
+
+Null space (eq. 13-15). `qd_h = lambda qd_1 + (1 - lambda) qd_2`. For a 6-joint arm the null space
+of the 5-DOF task is one-dimensional (turning the gripper about the vertical through its tip), so the
+two sub-tasks are mapped through their null-space-restricted Jacobians `J N` (N = I - J_d^+ J_d),
+the usual form of task priority: what they command is then what the arm does, rather than a fraction
+of it after projection:
+- `qd_1 = (J_Y N)^+ k_yaw delta_z` turns the yaw toward the target's theta (J_Y: the angular-z row of
+  J, delta_z: the z component of e_o);
+- `qd_2 = (J_ob N)^+ v_ob` moves the execution point (the origin of DH frame 6, on joint 6's axis) with
+  the avoidance velocity of eq. 7: `v_ob = alpha / (1 + exp(gamma (2 d / sigma - 1))) A u`, where
+  `d` is the clearance of the gripper's surface at the sensing point (on the approach axis `d3`
+  behind the tip) from the nearest stem's surface, `u = (p_d - p_c) × t / |...|` with `t` the stem's
+  tangent at its nearest point p_ob (sideways to both the stem and the way to the target), and
+  A = ±1 (eq. 8) so that `v_ob` points away from the stem (`A u . (p_r - p_ob) >= 0`). The paper writes
+  the exponent as `(2 d / sigma - 1) gamma / sigma`; dividing once more by sigma would give it units
+  of 1/m, so it is read as the dimensionless `gamma (2 d / sigma - 1)`: full speed at contact, half at
+  d = sigma / 2, nothing beyond sigma. `p_p` of eq. 7 is read as the TCP position p_c.
+- `lambda = alpha2 / (1 + exp(gamma2 (|e_p| / sigma2 - 1))) + h` (eq. 15, with gamma2 where the
+  typesetting repeats alpha2), clipped to [0, 1]: avoidance first far from the target, attitude first
+  near it.
+
+Safety stages, in this order: tool speed cap (in the task velocity), joint speed scaling (the whole
+command scaled so no joint exceeds its limit: the direction is kept), joint-limit halt (a joint within
+`limit_margin` of a limit may not move further toward it), collision halt (no motion while a capsule
+of the robot or the held truss touches a modelled stem).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from harvestd.config import Config
+from harvestd.control.collision import NearestStemPoint, RobotCapsules, SegmentStemDistances, StemObstacles
+from harvestd.control.kinematics import ArmKinematics
+
+FloatArray = NDArray[np.float64]
+
+EXECUTION_FRAME = 6  # the execution point: the origin of DH frame 6 (on joint 6's axis)
+
+
+class StatusCode(IntEnum):
+    """Why the controller commanded what it did this tick (most severe first when several apply)."""
+
+    CONVERGED = 0
+    MOVING = 1
+    AVOIDING = 2
+    NEAR_SINGULARITY = 3
+    JOINT_LIMIT = 4
+    COLLISION_RISK = 5
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+
+_MESSAGES = {
+    StatusCode.CONVERGED: "at the target: position and approach axis within tolerance",
+    StatusCode.MOVING: "moving to the target",
+    StatusCode.AVOIDING: "turning the gripper away from a nearby stem",
+    StatusCode.NEAR_SINGULARITY: "near a singularity: damped, slower motion",
+    StatusCode.JOINT_LIMIT: "a joint is at its limit: motion toward it halted",
+    StatusCode.COLLISION_RISK: "the arm or the held truss touches a modelled stem: halted",
+}
+
+
+@dataclass(frozen=True)
+class ControlTarget:
+    """Where the TCP should go: position, approach yaw (tool z = a(theta) horizontal, tool y down).
+
+    With `joints`, the target is that configuration (of the same pose) and is approached in joint space:
+    the free-space transfers from home to the entry waypoint and from the exit to the place pose, so the
+    arm arrives in the posture the planner chose (eq. 5) rather than wherever Cartesian motion leads.
+    """
+
+    position: tuple[float, float, float]
+    theta: float
+    holding_truss: bool = False
+    arrival_speed: float = 0.0  # m/s (rad/s in joint space) allowed on arrival: 0 to stop there
+    joints: tuple[float, ...] | None = None
+
+    def rotation(self) -> FloatArray:
+        s, c = math.sin(self.theta), math.cos(self.theta)
+        return np.array([[-c, 0.0, s], [-s, 0.0, -c], [0.0, -1.0, 0.0]])  # columns: y × z, down, a(theta)
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """The controller's parameters, with the paper's names (see the module docstring)."""
+
+    alpha: float  # eq. 7 alpha_1: peak avoidance speed, m/s
+    gamma: float  # eq. 7 gamma_1: steepness of the avoidance sigmoid
+    sigma: float  # eq. 7 sigma_1: clearance within which avoidance acts, m
+    alpha2: float  # eq. 15: peak of lambda before the bias
+    gamma2: float  # eq. 15: steepness of lambda
+    sigma2: float  # eq. 15: position error at which lambda switches, m
+    h: float  # eq. 15: bias of lambda
+    d3: float  # sensing point: this far behind the tip on the approach axis, m
+    position_gain: float  # 1/s
+    orientation_gain: float  # 1/s
+    yaw_gain: float  # 1/s
+    max_tcp_speed: float  # m/s
+    max_tcp_acceleration: float  # m/s^2: the deceleration planned into the approach of a target
+    max_angular_speed: float  # rad/s
+    damping: float
+    singular_threshold: float
+    position_tolerance: float  # m
+    angle_tolerance: float  # rad
+    limit_margin: float  # rad
+    joint_tolerance: float  # rad: a joint-space target is reached when every joint is this near
+    joint_gain: float  # 1/s on the joint error at the end of a joint-space approach
+    joint_acceleration: float  # rad/s^2: the deceleration planned into a joint-space approach
+    tool_length: float
+    gripper_radius: float
+    max_joint_speed: tuple[float, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    @classmethod
+    def from_config(cls, config: Config) -> ControllerParams:
+        c, arm = config.controller, config.arm
+        return cls(
+            alpha=c.alpha,
+            gamma=c.gamma,
+            sigma=c.sigma,
+            alpha2=c.alpha2,
+            gamma2=c.gamma2,
+            sigma2=c.sigma2,
+            h=c.h,
+            d3=c.d3,
+            position_gain=c.position_gain,
+            orientation_gain=c.orientation_gain,
+            yaw_gain=c.yaw_gain,
+            max_tcp_speed=c.max_tcp_speed,
+            max_tcp_acceleration=c.max_tcp_acceleration,
+            max_angular_speed=c.max_angular_speed,
+            damping=c.damping,
+            singular_threshold=c.singular_threshold,
+            position_tolerance=c.position_tolerance,
+            angle_tolerance=math.radians(c.angle_tolerance_deg),
+            limit_margin=math.radians(c.limit_margin_deg),
+            joint_tolerance=math.radians(c.joint_tolerance_deg),
+            joint_gain=c.joint_gain,
+            joint_acceleration=c.joint_deceleration_share * min(arm.joint_max_acceleration),
+            tool_length=config.tool.length,
+            gripper_radius=config.tool.radius,
+            max_joint_speed=tuple(arm.joint_max_speed),
+            lower=tuple(math.radians(v) for v in arm.joint_lower_limit_deg),
+            upper=tuple(math.radians(v) for v in arm.joint_upper_limit_deg),
+        )
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    qd: FloatArray  # (6,) joint velocity command, rad/s
+    status: StatusCode
+    position_error: float  # |e_p|, m
+    joint_error: float  # max |q_target - q|, rad, for a joint-space target (else nan)
+    tilt_error: float  # |(e_o)_x,y|, rad
+    yaw_error: float  # |(e_o)_z|, rad
+    blend: float  # lambda of eq. 15
+    avoidance_speed: float  # |v_ob|, m/s
+    sensing_clearance: float  # gripper surface at the sensing point to the nearest stem surface, m (inf: none)
+    manipulability: float  # sqrt(det(J_d J_d^T))
+
+
+def control_tick(
+    q: ArrayLike,
+    target: ControlTarget,
+    obstacles: StemObstacles,
+    kinematics: ArmKinematics,
+    params: ControllerParams,
+    capsules: RobotCapsules | None = None,
+) -> ControlOutput:
+    """One tick: joint velocities toward `target` with the null-space yaw and obstacle tasks.
+
+    `capsules` enables the collision halt (the robot's and, when held, the truss's clearance).
+    """
+    q = np.asarray(q, dtype=float)
+    T = kinematics.fk(q)
+    p_c, R_c = T[:3, 3], T[:3, :3]
+    p_d = np.asarray(target.position, dtype=float)
+    R_d = target.rotation()
+
+    # Eq. 12: position and orientation errors.
+    e_p = p_c - p_d
+    e_o = 0.5 * (_cross(R_c[:, 0], R_d[:, 0]) + _cross(R_c[:, 1], R_d[:, 1]) + _cross(R_c[:, 2], R_d[:, 2]))
+    distance = float(np.linalg.norm(e_p))
+    tilt = float(np.linalg.norm(e_o[:2]))
+    yaw = abs(float(e_o[2]))
+
+    # One collision query a tick: the robot's capsules and the sensing point.
+    p_r = p_c - params.d3 * R_c[:, 2]
+    nearest, touching = _collision_query(q, p_r, target.holding_truss, obstacles, kinematics, capsules)
+
+    blend, avoidance_speed, clearance, manipulability, near_singular = 1.0, 0.0, math.inf, math.nan, False
+    if target.joints is not None:
+        qd = _joint_space_velocity(q, np.asarray(target.joints, dtype=float), target.arrival_speed, params)
+        if nearest is not None:
+            clearance = nearest.clearance - params.gripper_radius
+    else:
+        # Eq. 11: the 5-DOF task velocity.
+        speed = _approach_speed(distance, target.arrival_speed, params)
+        v = -e_p / distance * speed if distance > 1e-12 else np.zeros(3)
+        w = params.orientation_gain * e_o[:2]
+        w_norm = float(np.linalg.norm(w))
+        if w_norm > params.max_angular_speed:
+            w *= params.max_angular_speed / w_norm
+        y_d = np.concatenate((v, w))
+
+        # Eq. 10 with damped least squares near singularities.
+        J = kinematics.jacobian(q)
+        J_d = J[:5]
+        JJt = J_d @ J_d.T
+        manipulability = math.sqrt(max(float(np.linalg.det(JJt)), 0.0))
+        near_singular = manipulability < params.singular_threshold
+        damping2 = (
+            params.damping**2 * (1.0 - (manipulability / params.singular_threshold) ** 2) if near_singular else 0.0
+        )
+        J_d_pinv = J_d.T @ np.linalg.inv(JJt + damping2 * np.eye(5))
+        null = np.eye(6) - J_d_pinv @ J_d
+
+        # Eq. 13: the yaw toward theta, through the null-space-restricted row J_Y N.
+        J_yaw = J[5] @ null
+        qd_yaw = J_yaw * (params.yaw_gain * e_o[2] / max(float(J_yaw @ J_yaw), 1e-12))
+
+        # Eq. 7-9, 14: obstacle avoidance at the execution point.
+        qd_avoid = np.zeros(6)
+        if nearest is not None:
+            clearance = nearest.clearance - params.gripper_radius
+            gain = params.alpha / (1.0 + math.exp(min(params.gamma * (2.0 * clearance / params.sigma - 1.0), 50.0)))
+            if gain > 1e-6:
+                v_ob = gain * _avoidance_direction(p_d - p_c, nearest.tangent, p_r - nearest.point)
+                avoidance_speed = float(np.linalg.norm(v_ob))
+                J_ob = kinematics.point_jacobian(q, EXECUTION_FRAME, np.zeros(3)) @ null
+                qd_avoid = np.linalg.lstsq(J_ob, v_ob, rcond=1e-6)[0]
+
+        # Eq. 15: the blend.
+        blend = params.alpha2 / (1.0 + math.exp(min(params.gamma2 * (distance / params.sigma2 - 1.0), 50.0))) + params.h
+        blend = min(max(blend, 0.0), 1.0)
+        qd = J_d_pinv @ y_d + blend * qd_yaw + (1.0 - blend) * qd_avoid
+
+    # Safety stages: joint speed scaling, joint-limit halt, collision halt.
+    peak = float(np.max(np.abs(qd) / np.asarray(params.max_joint_speed)))
+    if peak > 1.0:
+        qd = qd / peak
+    lower, upper = np.asarray(params.lower), np.asarray(params.upper)
+    at_limit = ((q <= lower + params.limit_margin) & (qd < 0.0)) | ((q >= upper - params.limit_margin) & (qd > 0.0))
+    qd = np.where(at_limit, 0.0, qd)
+    if touching:
+        qd = np.zeros(6)
+
+    if target.joints is not None:
+        converged = float(np.max(np.abs(np.asarray(target.joints) - q))) <= params.joint_tolerance
+    else:
+        converged = (
+            distance <= params.position_tolerance and tilt <= params.angle_tolerance and yaw <= params.angle_tolerance
+        )
+    if touching:
+        status = StatusCode.COLLISION_RISK
+    elif at_limit.any():
+        status = StatusCode.JOINT_LIMIT
+    elif converged:
+        status = StatusCode.CONVERGED
+    elif near_singular:
+        status = StatusCode.NEAR_SINGULARITY
+    elif (1.0 - blend) * avoidance_speed > 0.1 * params.alpha:
+        status = StatusCode.AVOIDING
+    else:
+        status = StatusCode.MOVING
+    return ControlOutput(
+        qd=qd,
+        status=status,
+        position_error=distance,
+        joint_error=float(np.max(np.abs(np.asarray(target.joints) - q))) if target.joints is not None else math.nan,
+        tilt_error=tilt,
+        yaw_error=yaw,
+        blend=blend,
+        avoidance_speed=avoidance_speed,
+        sensing_clearance=clearance,
+        manipulability=manipulability,
+    )
+
+
+def _collision_query(
+    q: FloatArray,
+    sensing_point: FloatArray,
+    holding_truss: bool,
+    obstacles: StemObstacles,
+    kinematics: ArmKinematics,
+    capsules: RobotCapsules | None,
+) -> tuple[NearestStemPoint | None, bool]:
+    """The stem nearest the sensing point, and whether any capsule touches a stem (with `capsules`)."""
+    if not len(obstacles):
+        return None, False
+    if capsules is None:
+        return obstacles.nearest_stem_point(sensing_point), False
+    a, b = capsules.segments(kinematics.frame_poses(q), holding_truss)
+    result = obstacles.segment_distances(np.vstack((a, sensing_point)), np.vstack((b, sensing_point)))
+    surface = result.distance[:-1] - obstacles.radii - capsules.radii(holding_truss)[:, None]
+    point = SegmentStemDistances(
+        result.distance[-1], result.segment_point[-1], result.stem_point[-1], result.tangent[-1]
+    )
+    return obstacles.nearest_of(point), bool(surface.min() <= 0.0)
+
+
+def _joint_space_velocity(
+    q: FloatArray, goal: FloatArray, arrival_speed: float, params: ControllerParams
+) -> FloatArray:
+    """Toward `goal` along the straight joint-space line: proportional at the end, decelerating at the
+    joint acceleration limit, no joint faster than its limit (the safety stage scales the rest)."""
+    error = goal - q
+    size = float(np.max(np.abs(error)))
+    if size < 1e-12:
+        return np.zeros(6)
+    braking = math.sqrt(arrival_speed**2 + 2.0 * params.joint_acceleration * size)
+    speed = min(braking, params.joint_gain * size) if arrival_speed <= 0.0 else braking
+    return error / size * speed
+
+
+def _approach_speed(distance: float, arrival_speed: float, params: ControllerParams) -> float:
+    """TCP speed toward a target `distance` away: capped, decelerating at max_tcp_acceleration to arrive at
+    `arrival_speed`, and, for a target to stop at, proportional to the error at the end."""
+    braking = math.sqrt(arrival_speed**2 + 2.0 * params.max_tcp_acceleration * distance)
+    speed = min(params.max_tcp_speed, braking)
+    if arrival_speed <= 0.0:
+        speed = min(speed, params.position_gain * distance)
+    return speed
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a × b for 3-vectors (numpy's cross is slow on tiny arrays)."""
+    return np.array((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
+
+
+def _avoidance_direction(to_target: FloatArray, tangent: FloatArray, away: FloatArray) -> FloatArray:
+    """Eq. 7-8: unit (to_target × tangent), signed to point away from the stem (A); if to_target runs
+    along the stem, straight away from it."""
+    u = _cross(to_target, tangent)
+    norm = float(np.linalg.norm(u))
+    if norm < 1e-9:
+        u = away - (away @ tangent) * tangent
+        norm = float(np.linalg.norm(u))
+        return u / norm if norm > 1e-12 else np.zeros(3)
+    u /= norm
+    return u if float(u @ away) >= 0.0 else -u
