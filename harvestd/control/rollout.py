@@ -47,13 +47,12 @@ class Trajectory:
 
     @property
     def duration(self) -> float:
-        return len(self.q) * self.dt
+        """Sample 0 is the start configuration: (N - 1) dt."""
+        return (len(self.q) - 1) * self.dt
 
     def holding_truss(self) -> NDArray[np.bool_]:
         """Per sample: the truss hangs under the TCP (from the first retract sample on)."""
-        phases = np.array(self.phase)
-        held = np.isin(phases, (Phase.RETRACT.value, Phase.PLACE.value))
-        return held
+        return np.isin(np.array(self.phase), (Phase.RETRACT.value, Phase.PLACE.value))
 
 
 @dataclass(frozen=True)

@@ -202,7 +202,7 @@ def control_tick(
 
     # Eq. 12: position and orientation errors.
     e_p = p_c - p_d
-    e_o = 0.5 * (_cross(R_c[:, 0], R_d[:, 0]) + _cross(R_c[:, 1], R_d[:, 1]) + _cross(R_c[:, 2], R_d[:, 2]))
+    e_o = orientation_error(R_c, R_d)
     distance = float(np.linalg.norm(e_p))
     tilt = float(np.linalg.norm(e_o[:2]))
     yaw = abs(float(e_o[2]))
@@ -246,16 +246,15 @@ def control_tick(
         qd_avoid = np.zeros(6)
         if nearest is not None:
             clearance = nearest.clearance - params.gripper_radius
-            gain = params.alpha / (1.0 + math.exp(min(params.gamma * (2.0 * clearance / params.sigma - 1.0), 50.0)))
+            gain = avoidance_gain(clearance, params)
             if gain > 1e-6:
-                v_ob = gain * _avoidance_direction(p_d - p_c, nearest.tangent, p_r - nearest.point)
+                v_ob = gain * avoidance_direction(p_d - p_c, nearest.tangent, p_r - nearest.point)
                 avoidance_speed = float(np.linalg.norm(v_ob))
                 J_ob = kinematics.point_jacobian(q, EXECUTION_FRAME, np.zeros(3)) @ null
                 qd_avoid = np.linalg.lstsq(J_ob, v_ob, rcond=1e-6)[0]
 
         # Eq. 15: the blend.
-        blend = params.alpha2 / (1.0 + math.exp(min(params.gamma2 * (distance / params.sigma2 - 1.0), 50.0))) + params.h
-        blend = min(max(blend, 0.0), 1.0)
+        blend = blend_weight(distance, params)
         qd = J_d_pinv @ y_d + blend * qd_yaw + (1.0 - blend) * qd_avoid
 
     # Safety stages: joint speed scaling, joint-limit halt, collision halt.
@@ -346,12 +345,29 @@ def _approach_speed(distance: float, arrival_speed: float, params: ControllerPar
     return speed
 
 
+def orientation_error(R_current: FloatArray, R_target: FloatArray) -> FloatArray:
+    """Eq. 12: (n_c × n_d + o_c × o_d + a_c × a_d) / 2, the rotation (base frame, to first order) from the
+    current tool axes (columns of R_current) to the target's."""
+    return 0.5 * sum(_cross(R_current[:, i], R_target[:, i]) for i in range(3))
+
+
+def avoidance_gain(clearance: float, params: ControllerParams) -> float:
+    """Eq. 7's speed: alpha / (1 + exp(gamma (2 d / sigma - 1))) at clearance d."""
+    return params.alpha / (1.0 + math.exp(min(params.gamma * (2.0 * clearance / params.sigma - 1.0), 50.0)))
+
+
+def blend_weight(position_error: float, params: ControllerParams) -> float:
+    """Eq. 15's lambda: alpha2 / (1 + exp(gamma2 (|e_p| / sigma2 - 1))) + h, clipped to [0, 1]."""
+    weight = params.alpha2 / (1.0 + math.exp(min(params.gamma2 * (position_error / params.sigma2 - 1.0), 50.0)))
+    return min(max(weight + params.h, 0.0), 1.0)
+
+
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
     """a × b for 3-vectors (numpy's cross is slow on tiny arrays)."""
     return np.array((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
 
 
-def _avoidance_direction(to_target: FloatArray, tangent: FloatArray, away: FloatArray) -> FloatArray:
+def avoidance_direction(to_target: FloatArray, tangent: FloatArray, away: FloatArray) -> FloatArray:
     """Eq. 7-8: unit (to_target × tangent), signed to point away from the stem (A); if to_target runs
     along the stem, straight away from it."""
     u = _cross(to_target, tangent)

@@ -1,0 +1,56 @@
+"""`harvestd plan SCENE.json [-o PLAN.json] [--planner ops|rrtconnect|aorrtc|prmstar]`: one pick, offline.
+
+The scene file's robot model and place point (when given) override the configuration's. `ops` plans
+with OPS and rolls the task-priority controller out through its waypoints; the other planners are
+OMPL's, over OPS's stem model and goal configurations (`harvestd.control.baselines`). A pick OPS
+refuses (no feasible sub-space, a pick point out of reach) is still a plan: `ok` false with the
+reason, exit status 0. The plan goes to `-o` or standard output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+
+from harvestd.config import Config
+from harvestd.control.pick_plan import PickPlan, plan_pick_ops, subspace_of
+from harvestd.errors import HarvestdError
+from harvestd.plan_file import Scene, read_scene, write_plan
+
+
+def main(args: argparse.Namespace, config: Config) -> int:
+    scene = read_scene(args.scene)
+    if scene.robot is not None:
+        config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, model=scene.robot))
+    plan = plan_ops(scene, config) if args.planner == "ops" else plan_baseline(args.planner, scene, config)
+    text = write_plan(plan, args.output)
+    if args.output is None:
+        print(text, end="")
+    return 0
+
+
+def plan_ops(scene: Scene, config: Config) -> PickPlan:
+    plan, _, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config)
+    return plan
+
+
+def plan_baseline(planner: str, scene: Scene, config: Config) -> PickPlan:
+    """An OMPL baseline through `harvestd.control.baselines.plan_with_ompl`, when that module is installed."""
+    if importlib.util.find_spec("harvestd.control.baselines") is None:
+        raise HarvestdError(f"planner {planner!r} is not available: harvestd.control.baselines is not installed")
+    from harvestd.control.baselines import plan_with_ompl
+
+    ops, baseline = plan_with_ompl(planner, scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config)  # type: ignore[arg-type]
+    chosen = ops.chosen if ops.ok else None
+    return PickPlan(
+        ok=baseline.ok,
+        reason=baseline.reason,
+        planner=planner,
+        plan_time_s=baseline.plan_time_s,
+        stems=ops.stems,
+        subspace=None if chosen is None else subspace_of(ops, chosen.sub_space, chosen.theta),
+        q_pick=None if chosen is None or not baseline.ok else chosen.q,
+        nodes=baseline.nodes if baseline.ok else 0,
+        trajectory=baseline.trajectory if baseline.ok else None,
+    )

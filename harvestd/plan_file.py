@@ -1,0 +1,162 @@
+"""The scene file (input of `harvestd plan`) and the plan file (its output), exactly as SPEC section 3.
+
+Scene: `{"version": 1, "robot": "aubo_i3", "q_init": [6], "pick_point": [3], "place_point": [3],
+"cloud": [[x, y, z], ...]}`; `robot` and `place_point` may be left out (the configuration's), other
+keys are ignored. Anything else wrong (not JSON, a missing key, a wrong shape, a non-finite number,
+an unknown robot model, an unsupported version) is a `SceneError` whose one-line message names the
+problem.
+
+Plan: `{"ok", "reason", "planner", "plan_time_s", "stems", "subspace", "q_pick", "nodes",
+"trajectory", "cycle_time_s"}` plus `rollout_time_s` (the controller's closed-loop rollout, reported
+apart from the plan time). A refusal has `ok` false, its `reason`, and null `subspace`, `q_pick`,
+`trajectory` and `cycle_time_s`.
+"""
+
+from __future__ import annotations
+
+import json
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from harvestd.config import ArmConfig
+from harvestd.control.pick_plan import PickPlan
+from harvestd.errors import HarvestdError, SceneError
+
+FloatArray = NDArray[np.float64]
+
+SCENE_VERSION = 1
+ROBOT_MODELS: tuple[str, ...] = typing.get_args(typing.get_type_hints(ArmConfig)["model"])
+
+
+@dataclass(frozen=True)
+class Scene:
+    robot: str | None  # None: the configuration's arm.model
+    q_init: FloatArray  # (6,)
+    pick_point: FloatArray  # (3,)
+    place_point: FloatArray | None  # (3,), None: the configuration's planner.place_point
+    cloud: FloatArray  # (n, 3)
+
+
+def read_scene(path: str | Path) -> Scene:
+    """Parse a scene file; every problem is a one-line `SceneError` naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SceneError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise SceneError(f"{path}: not a JSON scene file (not UTF-8 text)") from None
+    return parse_scene(text, source=str(path))
+
+
+def parse_scene(text: str, source: str = "scene") -> Scene:
+    try:
+        data = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"{source}: not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
+    except ValueError as exc:
+        raise SceneError(f"{source}: {exc}") from None
+    if not isinstance(data, dict):
+        raise SceneError(f"{source}: expected a JSON object, got {type(data).__name__}")
+    version = data.get("version", SCENE_VERSION)
+    if version != SCENE_VERSION or isinstance(version, bool):
+        raise SceneError(f"{source}: version: expected {SCENE_VERSION}, got {json.dumps(version)}")
+    for key in ("q_init", "pick_point", "cloud"):
+        if key not in data:
+            raise SceneError(f"{source}: missing key {key!r}")
+    robot = data.get("robot")
+    if robot is not None and robot not in ROBOT_MODELS:
+        raise SceneError(
+            f"{source}: robot: unknown model {json.dumps(robot)}; expected one of {', '.join(ROBOT_MODELS)}"
+        )
+    place = data.get("place_point")
+    return Scene(
+        robot=robot,
+        q_init=_array(data["q_init"], (6,), "q_init", source),
+        pick_point=_array(data["pick_point"], (3,), "pick_point", source),
+        place_point=None if place is None else _array(place, (3,), "place_point", source),
+        cloud=_cloud(data["cloud"], source),
+    )
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a number a scene may hold")
+
+
+def _array(value: Any, shape: tuple[int, ...], key: str, source: str) -> FloatArray:
+    what = f"{shape[0]} finite numbers"
+    if not isinstance(value, list) or len(value) != shape[0] or not all(_is_number(v) for v in value):
+        raise SceneError(f"{source}: {key}: expected a list of {what}, got {_show(value)}")
+    array = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(array)):
+        raise SceneError(f"{source}: {key}: expected a list of {what}, got {_show(value)}")
+    return array
+
+
+def _cloud(value: Any, source: str) -> FloatArray:
+    if not isinstance(value, list):
+        raise SceneError(f"{source}: cloud: expected a list of [x, y, z] points, got {_show(value)}")
+    for i, point in enumerate(value):
+        if not isinstance(point, list) or len(point) != 3 or not all(_is_number(v) for v in point):
+            raise SceneError(f"{source}: cloud[{i}]: expected [x, y, z] (3 numbers), got {_show(point)}")
+    cloud = np.asarray(value, dtype=float).reshape(-1, 3)
+    bad = np.flatnonzero(~np.all(np.isfinite(cloud), axis=1))
+    if len(bad):
+        raise SceneError(f"{source}: cloud[{bad[0]}]: not finite: {cloud[bad[0]].tolist()}")
+    return cloud
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _show(value: Any) -> str:
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def plan_to_json(plan: PickPlan) -> dict[str, Any]:
+    """The plan file's object."""
+    trajectory = None
+    if plan.trajectory is not None:
+        trajectory = {
+            "dt": plan.trajectory.dt,
+            "q": np.asarray(plan.trajectory.q, dtype=float).tolist(),
+            "phase": list(plan.trajectory.phase),
+        }
+    subspace = None
+    if plan.subspace is not None:
+        subspace = {
+            "index": plan.subspace.index,
+            "theta_range": list(plan.subspace.theta_range),
+            "theta": plan.subspace.theta,
+        }
+    return {
+        "ok": plan.ok,
+        "reason": plan.reason,
+        "planner": plan.planner,
+        "plan_time_s": plan.plan_time_s,
+        "stems": [s.to_json() for s in plan.stems],
+        "subspace": subspace,
+        "q_pick": None if plan.q_pick is None else list(plan.q_pick),
+        "nodes": plan.nodes,
+        "trajectory": trajectory,
+        "cycle_time_s": plan.cycle_time_s,
+        "rollout_time_s": plan.rollout_time_s,
+    }
+
+
+def write_plan(plan: PickPlan, path: str | Path | None) -> str:
+    """The plan file's text, written to `path` (a HarvestdError if it cannot be) and returned."""
+    text = json.dumps(plan_to_json(plan), allow_nan=False, separators=(",", ":")) + "\n"
+    if path is not None:
+        try:
+            Path(path).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise HarvestdError(f"{path}: cannot write the plan: {exc.strerror or exc}") from None
+    return text
