@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, Trajectory
+from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
 
 FloatArray = NDArray[np.float64]
 
@@ -65,6 +65,7 @@ class JointLimiter:
         self._upper = np.asarray(limits.upper, dtype=float)
         self._vmax = np.asarray(limits.max_velocity, dtype=float)
         self._amax = np.asarray(limits.max_acceleration, dtype=float)
+        self._jmax = np.asarray(limits.max_jerk, dtype=float)
         self._otg = Ruckig(6, dt)
         self._inp = InputParameter(6)
         self._out = OutputParameter(6)
@@ -123,35 +124,56 @@ class JointLimiter:
         qdd_target = np.zeros(6) if qdd_target is None else _finite(qdd_target, "acceleration target")
         self._inp.control_interface = ControlInterface.Position
         self._inp.target_position = [float(x) for x in q_target]
-        self._inp.target_velocity = [float(x) for x in np.clip(qd_target, -self._vmax, self._vmax)]
-        self._inp.target_acceleration = [float(x) for x in np.clip(qdd_target, -self._amax, self._amax)]
+        qd_target = np.clip(qd_target, -self._vmax, self._vmax)
+        self._inp.target_velocity = [float(x) for x in qd_target]
+        self._inp.target_acceleration = [float(x) for x in self._admissible_acceleration(qd_target, qdd_target)]
         self._inp.minimum_duration = self.dt
         return self._update()
+
+    def _admissible_acceleration(self, qd: FloatArray, qdd: FloatArray) -> FloatArray:
+        """Cap a target acceleration so that the state can be arrived at without leaving the speed limit.
+
+        Building up acceleration qdd at the jerk limit passes through velocity qd - qdd |qdd| / 2j just
+        before the target; ruckig refuses (raises) a target whose approach must exceed vmax, which a
+        stream sampled at full speed can ask for.
+        """
+        qdd = np.clip(qdd, -self._amax, self._amax)
+        room_up = np.maximum(self._vmax - qd, 0.0) * 0.999
+        room_down = np.maximum(self._vmax + qd, 0.0) * 0.999
+        return np.clip(qdd, -np.sqrt(2.0 * self._jmax * room_up), np.sqrt(2.0 * self._jmax * room_down))
 
     def step_stop(self) -> FloatArray:
         """The next joint position while braking to rest."""
         return self.step_velocity(np.zeros(6))
 
     def _update(self) -> FloatArray:
-        result = self._otg.update(self._inp, self._out)
-        if result not in (Result.Working, Result.Finished):
-            raise LimiterError(f"ruckig: {result}")
-        if not self._can_brake_within_range(self._out.new_position, self._out.new_velocity, self._out.new_acceleration):
+        """One ruckig step toward the wish; a wish it cannot reach safely becomes a brake step."""
+        if not self._try_update() or not self._can_brake_within_range(
+            self._out.new_position, self._out.new_velocity, self._out.new_acceleration
+        ):
             self._inp.control_interface = ControlInterface.Velocity
             self._inp.target_velocity = [0.0] * 6
             self._inp.target_acceleration = [0.0] * 6
             self._inp.minimum_duration = None
-            result = self._otg.update(self._inp, self._out)
-            if result not in (Result.Working, Result.Finished):
-                raise LimiterError(f"ruckig: {result}")
+            if not self._try_update():
+                raise LimiterError("ruckig cannot even brake from the current state")
         self._out.pass_to_input(self._inp)
         return np.array(self._out.new_position)
+
+    def _try_update(self) -> bool:
+        try:
+            return self._otg.update(self._inp, self._out) in (Result.Working, Result.Finished)
+        except RuckigError:
+            return False
 
     def _can_brake_within_range(self, q: list[float], qd: list[float], qdd: list[float]) -> bool:
         self._brake.current_position = q
         self._brake.current_velocity = qd
         self._brake.current_acceleration = qdd
-        if self._brake_otg.calculate(self._brake, self._brake_trajectory) not in (Result.Working, Result.Finished):
+        try:
+            if self._brake_otg.calculate(self._brake, self._brake_trajectory) not in (Result.Working, Result.Finished):
+                return False
+        except RuckigError:
             return False
         extrema = self._brake_trajectory.position_extrema
         return all(lo <= b.min and b.max <= hi for b, lo, hi in zip(extrema, self._lower, self._upper, strict=True))
