@@ -38,6 +38,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import enum
+import logging
 import math
 import queue
 import threading
@@ -66,6 +67,8 @@ from harvestd.drivers.aubo_types import (
     ServoMode,
 )
 from harvestd.realtime import RealtimeStatus, configure_interpreter, make_current_thread_realtime, name_current_thread
+
+log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
@@ -238,6 +241,7 @@ class FaultReason(enum.StrEnum):
     SAFETY_MODE = "safety_mode"  # safety left Normal / ReducedMode
     ROBOT_MODE = "robot_mode"  # the robot left Running
     LIMITER = "limiter"  # ruckig refused a sample (a bug upstream)
+    INTERNAL_ERROR = "internal_error"  # an unexpected exception in a tick (a bug): the arm is stopped
 
 
 class ServoFault(Exception):
@@ -550,6 +554,9 @@ class ServoLoop:
         self._started.set_result(self._realtime)
         try:
             self._tick_until_shutdown()
+        except Exception as exc:  # a bug must stop the arm and say why, not kill the thread silently
+            log.exception("servo loop: unexpected error in a tick")
+            self._enter_fault(ServoFault(FaultReason.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}", time.monotonic()))
         finally:
             self._shut_down()
 

@@ -340,3 +340,29 @@ def test_motion_finished_is_reported_once_per_motion(loop, events):
     time.sleep(0.05)
     finished = [e for e in events.seen + _drain(events) if isinstance(e, MotionFinished)]
     assert [f.motion_id for f in finished] == [1, 2] and all(f.completed for f in finished)
+
+
+class BrokenSink:
+    """A sample consumer with a bug: its exception inside the tick must stop the arm, not the process."""
+
+    def offer(self, sample: ServoSample) -> None:
+        raise RuntimeError("bug in a sink")
+
+
+def test_an_unexpected_error_in_a_tick_stops_the_arm_and_reports_why(controller, loop, events):
+    loop.arm().result(WAIT_S)
+    motion = loop.execute(minimum_jerk(HOME, HOME + OFFSET, 2.0, {"approach": 0.0}))
+    events.wait_for(PhaseEntered)
+    loop.add_sink(BrokenSink())
+
+    fault = events.wait_for(ServoFault)
+
+    assert fault.reason is FaultReason.INTERNAL_ERROR and "bug in a sink" in fault.detail
+    with pytest.raises(ServoFault):
+        motion.result(WAIT_S)
+    events.wait_for(ArmStopped)
+    _wait_for(lambda: not loop.alive)
+    count = len(controller.servo_log())
+    time.sleep(0.1)
+    assert len(controller.servo_log()) == count  # nothing streamed after the fault
+    assert controller.control.call("rob1.MotionControl.getServoModeSelect") == 0
