@@ -171,6 +171,7 @@ class ControllerConfig:
     joint_gain: float = _opt(8.0, POSITIVE, 1000.0)
     joint_deceleration_share: float = _opt(0.75, POSITIVE, 1.0)
     via_joint_tolerance_deg: float = _opt(3.0, POSITIVE, 90.0)
+    settle_speed: float = _opt(0.05, POSITIVE, 10.0)
     via_tolerance: float = _opt(0.01, POSITIVE, 1.0)
     via_angle_tolerance_deg: float = _opt(5.0, POSITIVE, 90.0)
     via_speed: float = _opt(0.15, 0.0, 10.0)

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from harvestd.config import Config
 from harvestd.vision.stems import StemCurve
 
-CAMERA = np.array([0.30, 0.05, 0.40])  # the default base_from_camera_xyz
+CAMERA = np.array(Config().camera.base_from_camera_xyz)
 
 
 def stem(

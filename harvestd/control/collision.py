@@ -75,6 +75,27 @@ def closest_points_segments(
     return np.sqrt(np.einsum("...i,...i->...", diff, diff)), on1, on2
 
 
+def axis_points(stems: Sequence[StemCurve], z: ArrayLike) -> FloatArray:
+    """`StemCurve.centre` of every stem at heights `z` (n,) at once: (K, n, 3), by Horner's rule.
+
+    Beyond a stem's fitted range its axis goes on along the end tangent, as in `StemCurve`.
+    """
+    heights = np.asarray(z, dtype=float).reshape(-1)
+    if not stems:
+        return np.zeros((0, len(heights), 3))
+    coef = np.array([(s.coef_x, s.coef_y) for s in stems])  # (K, 2, 5)
+    lo = np.array([s.z_range[0] for s in stems])[:, None]
+    hi = np.array([s.z_range[1] for s in stems])[:, None]
+    inside = np.clip(heights[None, :], lo, hi)  # (K, n)
+    value = np.broadcast_to(coef[:, :, 4:5], (len(stems), 2, len(heights))).copy()
+    slope = np.zeros_like(value)
+    for k in range(3, -1, -1):
+        slope = slope * inside[:, None, :] + value
+        value = value * inside[:, None, :] + coef[:, :, k : k + 1]
+    xy = value + (heights[None, :] - inside)[:, None, :] * slope
+    return np.concatenate((xy.transpose(0, 2, 1), np.broadcast_to(heights, inside.shape)[..., None]), axis=-1)
+
+
 @dataclass(frozen=True)
 class SegmentStemDistances:
     """Per query segment and stem: axis distance, closest points and the stem's z there."""
@@ -121,11 +142,12 @@ class StemObstacles:
             z0, z1 = stem.z_range
             z = np.linspace(z0, z1, f * (n - 1) + 1)
             # Pad with the top vertex: repeated vertices make zero-length chords that never win over a neighbour.
-            z = np.concatenate((z, np.full(self._fine.shape[1] - len(z), z1)))
-            self._fine[i] = stem.centre(z)
-            self._ends[i] = stem.centre(np.array([[z0 - _EXTENSION, z0], [z1, z1 + _EXTENSION]]).reshape(-1)).reshape(
-                2, 2, 3
+            z = np.concatenate(
+                (z, np.full(self._fine.shape[1] - len(z), z1), [z0 - _EXTENSION, z0, z1, z1 + _EXTENSION])
             )
+            points = axis_points([stem], z)[0]
+            self._fine[i] = points[:-4]
+            self._ends[i] = points[-4:].reshape(2, 2, 3)
         self._coarse = self._fine[:, ::f]  # (K, C, 3)
         self._window = np.arange(-f, f)  # fine chords [j-f, j+f) around fine vertex j
 
@@ -212,7 +234,7 @@ class StemSamples:
     def __init__(self, stems: Sequence[StemCurve], z_lo: float, z_hi: float, step: float = 0.004) -> None:
         self.stems = tuple(stems)
         self.z = np.arange(z_lo, z_hi + step, step)
-        axes = np.stack([s.centre(self.z) for s in self.stems]) if self.stems else np.zeros((0, len(self.z), 3))
+        axes = axis_points(self.stems, self.z)
         self.xy = axes[..., :2]  # (K, Z, 2)
         spacing = np.linalg.norm(np.diff(axes, axis=1), axis=-1).max(axis=1) if len(self.z) > 1 else np.zeros(len(axes))
         self.radii = np.array([s.radius for s in self.stems], dtype=float)

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from harvestd.config import Config
-from harvestd.control.collision import RobotCapsules, StemObstacles
+from harvestd.control.collision import RobotCapsules, StemObstacles, axis_points
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.subspaces import (
     ExitCheck,
@@ -266,7 +266,10 @@ class OpsPlanner:
         entry, entry_tip = sweeps.entry_clearance(yaws, entry_back)
         has_exit = ~np.isnan(exits.lift)
         enters = (entry >= p.sweep.gripper_clearance) & (entry_tip >= p.sweep.d1)
-        reachable = self._reachable_waypoints(pick, yaws, np.nan_to_num(exits.lift), entry_back, exit_back)
+        shortest = np.ones(len(yaws))  # path() may bring the entry and exit this far in, to keep them on the branch
+        reachable = self._reachable_waypoints(
+            pick, yaws, np.nan_to_num(exits.lift), p.entry_distance * shortest, p.exit_distance * shortest
+        )
 
         survivors = np.flatnonzero(has_exit & enters & reachable)
         solutions = [self.kinematics.ik(approach_pose(pick, float(yaws[j])), q0) for j in survivors]
@@ -398,7 +401,9 @@ class OpsPlanner:
         stems (where the camera saw) and the pick point, less `row_margin` for the stems it did not see."""
         fronts = [pick[1] - self.params.row_margin]
         z = np.array([pick[2] - self.params.sweep.truss_bottom, pick[2], pick[2] + self.params.sweep.truss_bottom])
-        fronts.extend(float(np.max(s.centre(z)[:, 1])) + s.radius for s in stems)
+        fronts.extend(
+            float(np.max(axis[:, 1])) + s.radius for s, axis in zip(stems, axis_points(stems, z), strict=True)
+        )
         return max(fronts) + self.params.row_margin
 
     def _transfer(

@@ -108,7 +108,11 @@ def rollout(
         for tick in range(timeout + 1):
             out = control_tick(q, target, stems, kinematics, params, capsules)
             statuses[out.status.name] += 1
-            if waypoint.stop and out.status == StatusCode.CONVERGED:
+            if (
+                waypoint.stop
+                and out.status == StatusCode.CONVERGED
+                and float(np.max(np.abs(limiter.qd))) <= c.settle_speed
+            ):
                 break
             if not waypoint.stop and (
                 out.joint_error <= via_joint

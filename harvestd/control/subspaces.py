@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from harvestd.control.collision import StemSamples
+from harvestd.control.collision import StemSamples, axis_points
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
@@ -70,8 +70,7 @@ def stem_bearings(stems: Sequence[StemCurve], pick: ArrayLike, gripper_radius: f
     """Eq. 4's ingredients for every stem: P_h at the pick height, bearing, distance and blocked half-width."""
     p = np.asarray(pick, dtype=float)
     bearings = []
-    for i, s in enumerate(stems):
-        h = s.centre(p[2])
+    for i, (s, h) in enumerate(zip(stems, axis_points(stems, p[2:3])[:, 0], strict=True)):
         v = h[:2] - p[:2]
         distance = float(math.hypot(v[0], v[1]))
         r = s.radius + gripper_radius

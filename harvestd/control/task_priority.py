@@ -128,6 +128,7 @@ class ControllerParams:
     joint_tolerance: float  # rad: a joint-space target is reached when every joint is this near
     joint_gain: float  # 1/s on the joint error at the end of a joint-space approach
     joint_acceleration: float  # rad/s^2: the deceleration planned into a joint-space approach
+    jerk_time: float  # s: how long the limiter takes to reach full deceleration (acceleration / jerk)
     tool_length: float
     gripper_radius: float
     max_joint_speed: tuple[float, ...]
@@ -160,6 +161,7 @@ class ControllerParams:
             joint_tolerance=math.radians(c.joint_tolerance_deg),
             joint_gain=c.joint_gain,
             joint_acceleration=c.joint_deceleration_share * min(arm.joint_max_acceleration),
+            jerk_time=max(a / j for a, j in zip(arm.joint_max_acceleration, arm.joint_max_jerk, strict=True)),
             tool_length=config.tool.length,
             gripper_radius=config.tool.radius,
             max_joint_speed=tuple(arm.joint_max_speed),
@@ -330,15 +332,27 @@ def _joint_space_velocity(
     size = float(np.max(np.abs(error)))
     if size < 1e-12:
         return np.zeros(6)
-    braking = math.sqrt(arrival_speed**2 + 2.0 * params.joint_acceleration * size)
+    braking = braking_speed(size, arrival_speed, params.joint_acceleration, params.jerk_time)
     speed = min(braking, params.joint_gain * size) if arrival_speed <= 0.0 else braking
     return error / size * speed
+
+
+def braking_speed(distance: float, arrival_speed: float, acceleration: float, jerk_time: float) -> float:
+    """The speed from which a jerk-limited stop (deceleration `acceleration`, reached after `jerk_time`)
+    ends `distance` further at `arrival_speed`: v solves v^2 / 2a + v tau / 2 = d + v_end^2 / 2a.
+
+    Planning the approach with plain v = sqrt(2 a d) overshoots by about v tau / 2 under the limiter's jerk
+    limit; this keeps the arrival on target.
+    """
+    a, tau = acceleration, jerk_time
+    budget = distance + arrival_speed**2 / (2.0 * a)
+    return a * (-0.5 * tau + math.sqrt(0.25 * tau * tau + 2.0 * budget / a))
 
 
 def _approach_speed(distance: float, arrival_speed: float, params: ControllerParams) -> float:
     """TCP speed toward a target `distance` away: capped, decelerating at max_tcp_acceleration to arrive at
     `arrival_speed`, and, for a target to stop at, proportional to the error at the end."""
-    braking = math.sqrt(arrival_speed**2 + 2.0 * params.max_tcp_acceleration * distance)
+    braking = braking_speed(distance, arrival_speed, params.max_tcp_acceleration, params.jerk_time)
     speed = min(params.max_tcp_speed, braking)
     if arrival_speed <= 0.0:
         speed = min(speed, params.position_gain * distance)

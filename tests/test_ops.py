@@ -1,0 +1,184 @@
+"""The OPS planner on hand-made scenes: sub-spaces (eq. 4), W_C and W_U, eq. 5-6, waypoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from stem_scenes import stem
+
+from harvestd.config import Config
+from harvestd.control.ops import OpsPlanner, approach_poses, manipulability
+from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
+from harvestd.control.transforms import approach_pose
+
+CONFIG = Config()
+PICK = np.array([0.0, -0.55, 0.25])
+Q_INIT = np.radians(CONFIG.arm.home_deg)
+R = 0.008 + CONFIG.tool.radius  # eq. 4's r: stem plus gripper radius
+YAW_RANGE = tuple(math.radians(v) for v in CONFIG.planner.yaw_range_deg)
+
+
+@pytest.fixture(scope="module")
+def planner() -> OpsPlanner:
+    return OpsPlanner(CONFIG)
+
+
+def at_bearing(pick: np.ndarray, bearing_deg: float, distance: float, **kwargs: object):
+    """A stem whose axis crosses the pick height `distance` from the pick point, at `bearing_deg` (eq. 4's phi)."""
+    phi = math.radians(bearing_deg)
+    return stem(pick[0] - distance * math.sin(phi), pick[1] + distance * math.cos(phi), z=pick[2], **kwargs)
+
+
+def test_eq4_one_stem_in_front_splits_the_yaws_in_two():
+    s = at_bearing(PICK, 0.0, 0.12)
+    [b] = stem_bearings([s], PICK, CONFIG.tool.radius)
+    assert b.bearing == pytest.approx(0.0, abs=1e-12)
+    assert b.distance == pytest.approx(0.12)
+    assert b.half_width == pytest.approx(math.asin(R / 0.12))
+    sectors = divide([b], YAW_RANGE)
+    assert [(x.lo, x.hi) for x in sectors] == [
+        pytest.approx((YAW_RANGE[0], -math.asin(R / 0.12))),
+        pytest.approx((math.asin(R / 0.12), YAW_RANGE[1])),
+    ]
+    assert [(x.left_stem, x.right_stem) for x in sectors] == [(None, 0), (0, None)]
+
+
+def test_eq4_two_stems_give_three_sub_spaces_between_their_bearings():
+    stems = [at_bearing(PICK, -30.0, 0.12), at_bearing(PICK, 30.0, 0.15, radius=0.005)]
+    sectors = divide(stem_bearings(stems, PICK, CONFIG.tool.radius), YAW_RANGE)
+    w0, w1 = math.asin(R / 0.12), math.asin((0.005 + CONFIG.tool.radius) / 0.15)
+    expected = [
+        (YAW_RANGE[0], math.radians(-30) - w0),
+        (math.radians(-30) + w0, math.radians(30) - w1),
+        (math.radians(30) + w1, YAW_RANGE[1]),
+    ]
+    assert [(x.lo, x.hi) for x in sectors] == [pytest.approx(e) for e in expected]
+    assert [(x.left_stem, x.right_stem) for x in sectors] == [(None, 0), (0, 1), (1, None)]
+    middle = yaw_samples(sectors[1], math.radians(5.0))
+    assert np.allclose(np.diff(middle), math.radians(5.0)) and middle.min() > sectors[1].lo
+    assert np.allclose(np.round(np.degrees(middle) / 5.0), np.degrees(middle) / 5.0)  # on the 5 degree grid
+
+
+def test_a_stem_nearer_than_the_gripper_blocks_everything(planner):
+    plan = planner.plan_with_stems([at_bearing(PICK, 40.0, 0.03)], PICK, Q_INIT)
+    assert not plan.ok and "no sub-space" in plan.reason and plan.sub_spaces == ()
+
+
+def test_a_stem_straight_ahead_behind_the_pick_point_blocks_no_yaw(planner):
+    plan = planner.plan_with_stems([at_bearing(PICK, 180.0, 0.09)], PICK, Q_INIT)
+    assert plan.ok, plan.reason
+    assert len(plan.sub_spaces) == 1 and plan.sub_spaces[0].theta_range == pytest.approx(YAW_RANGE)
+
+
+def test_a_stem_straight_ahead_in_front_of_the_pick_point_turns_the_approach_aside(planner):
+    plan = planner.plan_with_stems([at_bearing(PICK, 0.0, 0.12)], PICK, Q_INIT)
+    assert plan.ok, plan.reason
+    assert [s.bounding_stems for s in plan.sub_spaces] == [(None, 0), (0, None)]
+    assert abs(plan.chosen.theta) > math.asin(R / 0.12)
+    # eq. 6: T_d = fk(q*) is the pick pose: at the pick point, approach axis horizontal along a(theta)
+    T = plan.T_pick
+    assert np.allclose(T[:3, 3], PICK, atol=1e-9)
+    assert np.allclose(T[:3, :3], approach_pose(PICK, plan.chosen.theta)[:3, :3], atol=1e-9)
+
+
+def test_a_narrow_gap_the_truss_cannot_leave_through_is_refused_by_w_c(planner):
+    # The gripper (60 mm) fits between the two stems, the truss (120 mm) does not.
+    stems = [stem(-0.06, -0.50, z=0.25), stem(0.06, -0.50, z=0.25)]
+    plan = planner.plan_with_stems(stems, PICK, Q_INIT)
+    assert not plan.ok
+    assert [s.bounding_stems for s in plan.sub_spaces] == [(1, 0)]
+    assert plan.sub_spaces[0].rejection.startswith("W_C: no way out for the truss")
+    assert "W_C" in plan.reason
+
+
+def converging(lean: float) -> list:
+    """Two stems in front of the pick point, 220 mm apart at its height, closing in below by `lean` per metre."""
+    pick = np.array([0.12, -0.52, 0.25])
+    return [
+        stem(pick[0] - 0.11, pick[1] + 0.08, z=0.25, lean=(-lean, 0.0)),
+        stem(pick[0] + 0.11, pick[1] + 0.08, z=0.25, lean=(lean, 0.0)),
+        stem(pick[0] - 0.2, pick[1] + 0.03),
+        stem(pick[0] + 0.2, pick[1] + 0.03),
+    ]
+
+
+def test_converging_stems_need_the_lift_parallel_ones_do_not():
+    config = dataclasses.replace(CONFIG, planner=dataclasses.replace(CONFIG.planner, row_margin=0.0))
+    planner = OpsPlanner(config)
+    pick = np.array([0.12, -0.52, 0.25])
+    lifted = planner.plan_with_stems(converging(0.4), pick, Q_INIT)
+    assert lifted.ok, lifted.reason
+    assert lifted.chosen.lift > 0.0
+    names = [w.name for w in lifted.waypoints]
+    assert names[names.index("pick") + 1] == "lift"
+    lift = lifted.waypoints[names.index("lift")]
+    assert lift.position == pytest.approx(tuple(pick + np.array([0.0, 0.0, lifted.chosen.lift])))
+    exit_ = lifted.waypoints[names.index("exit")]
+    assert exit_.position[2] == pytest.approx(pick[2] + lifted.chosen.lift) and exit_.holding_truss
+    # Straight through the gap at yaw 0: no lift frees it below 0.15 m, where the stems are apart enough.
+    sweeps = Sweeps(converging(0.4), pick, planner.params.sweep, planner.params.lifts)
+    check = sweeps.exits(np.array([0.0]), np.array([0.3]))
+    assert check.lift[0] == pytest.approx(0.15)
+    parallel = planner.plan_with_stems(converging(0.0), pick, Q_INIT)
+    assert parallel.ok and parallel.chosen.lift == 0.0
+    assert "lift" not in [w.name for w in parallel.waypoints]
+
+
+def test_an_unreachable_pick_point_is_refused_by_w_u(planner):
+    far = np.array([0.0, -1.5, 0.3])
+    plan = planner.plan_with_stems([], far, Q_INIT)
+    assert not plan.ok
+    assert "W_U: no IK solution" in plan.reason
+    assert all(s.rejection.startswith("W_U") for s in plan.sub_spaces)
+
+
+def test_eq5_picks_the_best_scoring_configuration(planner):
+    plan = planner.plan_with_stems([], PICK, Q_INIT)
+    assert plan.ok
+    kin = planner.kinematics
+    q_star = np.array(plan.chosen.q)
+    expected = CONFIG.planner.mu1 / np.linalg.norm(Q_INIT - q_star) + CONFIG.planner.mu2 * kin.manipulability(q_star)
+    assert plan.chosen.score == pytest.approx(expected)
+    place = np.array(CONFIG.planner.place_point)
+    better = []
+    for theta in plan.sub_spaces[0].yaws:
+        for q in kin.ik(approach_pose(PICK, theta), Q_INIT):
+            score = CONFIG.planner.mu1 / np.linalg.norm(Q_INIT - q) + CONFIG.planner.mu2 * kin.manipulability(q)
+            if score > plan.chosen.score + 1e-9:
+                better.append((theta, q))
+    # Every better-scoring pick fails the later checks (a reachable, same-branch path to it).
+    for theta, q in better:
+        candidate = dataclasses.replace(plan.chosen, theta=theta, q=tuple(q), lift=0.0)
+        assert isinstance(planner.path(PICK, candidate, Q_INIT, place, []), str)
+
+
+def test_batch_helpers_match_the_kinematics(planner):
+    kin = planner.kinematics
+    q = np.random.default_rng(0).normal(0.0, 1.0, (6, 6))
+    assert np.allclose(manipulability(kin.frame_poses_batch(q), kin.tool_length), [kin.manipulability(x) for x in q])
+    points = np.random.default_rng(1).normal(0.0, 0.3, (5, 3))
+    thetas = np.linspace(-1.0, 1.0, 5)
+    poses = approach_poses(points, thetas)
+    assert all(np.allclose(poses[i], approach_pose(points[i], thetas[i])) for i in range(5))
+
+
+def test_waypoints_lie_on_the_approach_line_and_at_the_place_point(planner):
+    plan = planner.plan_with_stems([at_bearing(PICK, 180.0, 0.09)], PICK, Q_INIT)
+    names = [w.name for w in plan.waypoints]
+    assert names[-1] == "place" and "entry" in names and "exit" in names
+    assert plan.nodes == 1 + len(plan.waypoints)
+    entry = plan.waypoints[names.index("entry")]
+    back = body_direction(plan.chosen.theta)
+    offset = np.array(entry.position) - PICK
+    assert np.allclose(np.cross(offset, back), 0.0, atol=1e-6)  # on the line, behind the tip
+    assert offset @ back >= CONFIG.planner.entry_distance - 1e-9
+    assert entry.joints is not None and np.allclose(planner.kinematics.fk(entry.joints)[:3, 3], entry.position)
+    place = plan.waypoints[-1]
+    assert place.stop and place.holding_truss
+    assert np.allclose(planner.kinematics.fk(place.joints)[:3, 3], CONFIG.planner.place_point, atol=1e-9)
+    pick = plan.waypoints[names.index("pick")]
+    assert pick.stop and not pick.holding_truss and pick.joints is None
+    assert all(w.holding_truss for w in plan.waypoints[names.index("pick") + 1 :])
