@@ -230,41 +230,35 @@ class _WorkerState:
             self.camera.render()
 
     def plan(self, request: PlanRequest) -> PlanResult:
+        """OPS and the controller's rollout (`plan_pick_ops`, as `harvestd plan` runs them) for one target."""
+        from harvestd.control.pick_plan import plan_pick_ops
+
         if request.perception != self.perceptions or not 0 <= request.target < len(self.targets):
             raise WorkerError(f"plan request for target {request.target} of perception {request.perception}: stale")
         target = self.targets[request.target]
         started = time.perf_counter()
-        ops = self.planner.plan(target.cloud, target.point, np.asarray(request.q_init))
+        pick, ops, _ = plan_pick_ops(
+            target.cloud, target.point, np.asarray(request.q_init), None, self.config, self.planner
+        )
+        elapsed = time.perf_counter() - started  # the daemon waits for all of it: OPS and the rollout
         environment = ops.environment
         cloud = np.zeros((0, 3), np.float32) if environment is None else environment.points.astype(np.float32)
         context = PlanContext(target.point, tuple(ops.stems), cloud)
-        if not ops.ok:
-            rejections = [s.rejection for s in ops.sub_spaces if s.rejection]
-            return Refusal(
-                context,
-                refusal_outcome(ops.reason, rejections),
-                refusal_reason(ops.reason, rejections),
-                time.perf_counter() - started,
-            )
-        return self._roll_out(ops, context, started)
-
-    def _roll_out(self, ops: Any, context: PlanContext, started: float) -> PlanResult:
-        """The task-priority controller run closed-loop through OPS's waypoints: the stream the arm gets."""
-        from harvestd.control.collision import StemObstacles
-        from harvestd.control.rollout import rollout
-
-        result = rollout(ops.waypoints, ops.q_init, StemObstacles(ops.stems), self.kinematics, self.config)
-        elapsed = time.perf_counter() - started
-        if not result.ok:
-            return Refusal(context, Outcome.UNREACHABLE, f"rollout: {result.reason}", elapsed)
-        trajectory = result.trajectory
+        if not pick.ok or pick.trajectory is None:
+            if not ops.ok:
+                rejections = [s.rejection for s in ops.sub_spaces if s.rejection]
+                outcome, reason = refusal_outcome(ops.reason, rejections), refusal_reason(ops.reason, rejections)
+            else:  # OPS found poses, the controller could not complete any of them on the stem model
+                outcome, reason = Outcome.UNREACHABLE, pick.reason or "the rollout failed"
+            return Refusal(context, outcome, reason, elapsed)
+        trajectory = pick.trajectory
         return PlannedPick(
             context=context,
-            q=trajectory.q,
-            phase=trajectory.phase,
+            q=np.asarray(trajectory.q),
+            phase=tuple(trajectory.phase),
             dt=trajectory.dt,
-            theta=ops.chosen.theta,
-            nodes=ops.nodes,
+            theta=pick.subspace.theta if pick.subspace is not None else float("nan"),
+            nodes=pick.nodes,
             plan_time_s=elapsed,
         )
 

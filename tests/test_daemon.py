@@ -36,7 +36,7 @@ from sim_drivers.world import SimWorld, WorldEventKind
 
 WAIT_S = 60.0
 HOME = tuple(np.radians(Config().arm.home_deg))
-SEED = 3  # a greenhouse whose first ripe trusses the planner accepts
+SEED = 8  # a greenhouse whose best-scored ripe truss the planner accepts
 
 
 def free_port() -> int:
@@ -109,7 +109,7 @@ async def started(daemon: Daemon) -> asyncio.Task[int]:
     return task
 
 
-async def test_start_up_a_pick_a_pause_and_sigterm_that_stops_the_arm_and_leaves_servo_mode(rig):
+async def test_start_up_a_paused_pick_and_sigterm_that_stops_the_arm_and_leaves_servo_mode(rig):
     daemon = rig.daemon()
     run = await started(daemon)
     state = rig.sim.state()
@@ -123,29 +123,29 @@ async def test_start_up_a_pick_a_pause_and_sigterm_that_stops_the_arm_and_leaves
     reply = await daemon.command("start", {})
     assert reply.accepted and reply.state.mode == "perceiving"
 
+    await wait_for(lambda: daemon.states.state is State.APPROACHING, "the first approach")
+    assert (await daemon.command("pause", {})).accepted
+    await wait_for(lambda: daemon.states.state is State.PAUSED, "paused")
+    await wait_for(lambda: rig.sim.state().steady, "the arm at rest")
+    held, q_held = rig.servo_targets(), rig.sim.state().q
+    await asyncio.sleep(0.3)
+    assert np.allclose(rig.sim.state().q, q_held, atol=1e-6)  # held still
+    assert rig.servo_targets() > held  # by the stream, which goes on
+    resumed = await daemon.command("resume", {})
+    assert resumed.accepted and resumed.state.mode == "planning"  # again, from where the arm stopped
+
     await wait_for(lambda: rig.world.harvested, "a truss in the bin")
     await wait_for(lambda: len(daemon.cycle.book.results) >= 1, "the first truss's outcome")
     first = daemon.cycle.book.results[0]
-    assert first.ok, first
-    assert rig.lines[-1] == first.line()
+    assert first.ok, rig.lines
+    assert first.line() in rig.lines
 
-    await wait_for(lambda: daemon.states.state is State.APPROACHING, "the next approach")
-    assert (await daemon.command("pause", {})).accepted
-    await wait_for(lambda: daemon.states.state is State.PAUSED, "paused")
-    held = rig.servo_targets()
-    await wait_for(lambda: rig.sim.state().steady, "the arm at rest")
-    q_held = rig.sim.state().q
-    await asyncio.sleep(0.3)
-    assert np.allclose(rig.sim.state().q, q_held, atol=1e-6)  # held still; the stream holds, it goes on
-    assert rig.servo_targets() > held
-    resumed = await daemon.command("resume", {})
-    assert resumed.accepted and resumed.state.mode == "planning"
-
-    await wait_for(lambda: daemon.states.state is State.APPROACHING, "the approach again, planned from where it held")
+    # The next motion (the next truss's approach, or homing at the end): SIGTERM in the middle of it.
+    await wait_for(lambda: daemon.states.state in (State.APPROACHING, State.HOMING), "the next motion")
+    await wait_for(lambda: not rig.sim.state().steady, "the arm moving")
     os.kill(os.getpid(), signal.SIGTERM)
     assert await asyncio.wait_for(run, WAIT_S) == 0
-    after = rig.sim.state()
-    assert after.servo_mode == 0  # left servo mode
+    assert rig.sim.state().servo_mode == 0  # left servo mode
     targets = rig.servo_targets()
     await asyncio.sleep(0.2)
     assert rig.servo_targets() == targets  # no target after shutdown

@@ -31,7 +31,7 @@ from harvestd.telemetry import open_session
 
 ROBOT = "sim-harvester"
 BUNCHES = 3
-SEED = 2  # a greenhouse with at least three ripe trusses in view
+SEED = 8  # a greenhouse with three ripe trusses in view, the best-scored of which the planner accepts
 RUN_TIMEOUT_S = 150.0  # an upper bound on the whole run, never a timing assertion
 
 
