@@ -106,8 +106,7 @@ def converging(lean: float) -> list:
 
 
 def test_converging_stems_need_the_lift_parallel_ones_do_not():
-    config = dataclasses.replace(CONFIG, planner=dataclasses.replace(CONFIG.planner, row_margin=0.0))
-    planner = OpsPlanner(config)
+    planner = OpsPlanner(CONFIG)
     pick = np.array([0.12, -0.52, 0.25])
     lifted = planner.plan_with_stems(converging(0.4), pick, Q_INIT)
     assert lifted.ok, lifted.reason

@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from harvestd.config import Config
-from harvestd.control.collision import RobotCapsules, StemObstacles, axis_points
+from harvestd.control.collision import RobotCapsules, StemObstacles
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.subspaces import (
     ExitCheck,
@@ -144,9 +144,10 @@ class OpsParams:
     lifts: tuple[float, ...]
     place_point: tuple[float, float, float]
     arm_clearance: float  # wrist and forearm at the pick pose keep this from the stems
+    joint_margin: float  # rad: planned configurations keep this inside the joint limits
     entry_distance: float  # the least distance of the entry waypoint back from the pick point
     exit_distance: float  # the least distance of the exit waypoint back from the pick point
-    row_margin: float  # free-space moves keep this in front of the row's modelled front
+    row_clearance: float  # outside the camera's crop, free-space moves keep this far in front of the pick point
     transfer_radius: float  # entry and exit lie this near the base's z axis, if the approach line comes so near
     max_transfer_distance: float  # ... but no further back than this
     sweep: SweepGeometry
@@ -163,9 +164,10 @@ class OpsParams:
             lifts=tuple(float(h) for h in lifts),
             place_point=(p.place_point[0], p.place_point[1], p.place_point[2]),
             arm_clearance=p.arm_clearance,
+            joint_margin=math.radians(p.joint_margin_deg),
             entry_distance=p.entry_distance,
             exit_distance=p.exit_distance,
-            row_margin=p.row_margin,
+            row_clearance=p.row_clearance,
             transfer_radius=p.transfer_radius,
             max_transfer_distance=p.max_transfer_distance,
             sweep=SweepGeometry(
@@ -272,7 +274,9 @@ class OpsPlanner:
         )
 
         survivors = np.flatnonzero(has_exit & enters & reachable)
-        solutions = [self.kinematics.ik(approach_pose(pick, float(yaws[j])), q0) for j in survivors]
+        solutions = [
+            self._within_margin(self.kinematics.ik(approach_pose(pick, float(yaws[j])), q0)) for j in survivors
+        ]
         which = np.concatenate([np.full(len(q), j) for j, q in zip(survivors, solutions, strict=True)] + [[]])
         q_all = np.concatenate([*solutions, np.zeros((0, 6))])
         scores = self._scores(q0, q_all)
@@ -348,8 +352,9 @@ class OpsPlanner:
         Inside the plant the moves are Cartesian: entry -> pick along the approach axis, pick -> lift
         -> exit; each waypoint's IK solution nearest q_pick must lie on q_pick's branch (no joint more
         than `_BRANCH_STEP` away), so the controller can follow the straight lines. Outside, the moves
-        are in joint space and keep the arm and the held truss in front of the row (`_row_front`),
-        straight when they do, else split so that the base joint turns while the TCP is near the base:
+        are in joint space and free (`_free`: clear of the modelled stems where the camera looked, in front
+        of the row elsewhere), straight when they are, else split so that the base joint turns while the
+        TCP is near the base:
         to the entry, first the entry's posture at home's base angle, then the base joint; to the
         place, first the base joint at the exit's posture, then the place's posture.
         """
@@ -379,13 +384,21 @@ class OpsPlanner:
             T = self.kinematics.fk(q)
             return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()))
 
-        wall = self._row_front(stems, pick)
-        approach = self._transfer(q_init, q_entry, False, wall, turn_last=True)
-        carry = self._transfer(q_exit, q_place, True, wall, turn_last=False)
+        obstacles = StemObstacles(stems)
+        frames = self.kinematics.frame_poses_batch(np.stack((q_entry, q_exit)))
+        entry_clear = self.capsules.clearances(frames[0], obstacles, holding_truss=False).min()
+        exit_clear = self.capsules.clearances(frames[1], obstacles, holding_truss=True)[:4].min()
+        if min(entry_clear, exit_clear) < self.params.arm_clearance:
+            return "the arm would touch a stem at the entry or the exit waypoint"
+        scene = _Surroundings(
+            obstacles, self._row_front(pick), pick, np.asarray(self.config.environment.crop_half_extent)
+        )
+        approach = self._transfer(q_init, q_entry, False, scene, turn_last=True)
+        carry = self._transfer(q_exit, q_place, True, scene, turn_last=False)
         if approach is None:
-            return "no way from q_init to the entry in front of the row"
+            return "no free way from q_init to the entry"
         if carry is None:
-            return "no way from the exit to the place pose in front of the row"
+            return "no free way from the exit to the place pose"
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True))
@@ -396,36 +409,51 @@ class OpsPlanner:
         points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
         return tuple(points), q_place
 
-    def _row_front(self, stems: Sequence[StemCurve], pick: FloatArray) -> float:
-        """The y the free-space moves keep in front of (greater than): the row's front, from the modelled
-        stems (where the camera saw) and the pick point, less `row_margin` for the stems it did not see."""
-        fronts = [pick[1] - self.params.row_margin]
-        z = np.array([pick[2] - self.params.sweep.truss_bottom, pick[2], pick[2] + self.params.sweep.truss_bottom])
-        fronts.extend(
-            float(np.max(axis[:, 1])) + s.radius for s, axis in zip(stems, axis_points(stems, z), strict=True)
-        )
-        return max(fronts) + self.params.row_margin
+    def _row_front(self, pick: FloatArray) -> float:
+        """The y that free-space moves keep in front of (above) where the camera did not look: the row's
+        stems, which stand around the pick point's, are taken to come no nearer the base than
+        `row_clearance` in front of the pick point."""
+        return float(pick[1]) + self.params.row_clearance
 
     def _transfer(
-        self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, wall: float, turn_last: bool
+        self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings, turn_last: bool
     ) -> list[FloatArray] | None:
-        """Via configurations (possibly none) of a joint-space move from q_a to q_b that keeps every capsule
-        in front of the row (y above `wall`): straight if it does, else with the base joint turned last
-        (first the posture at q_a's base angle; `turn_last`) or first, None if neither does."""
-        if self._in_front(q_a, q_b, holding_truss, wall):
+        """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`): straight
+        if it is free, else with the base joint turned last (first the posture at q_a's base angle;
+        `turn_last`) or first, None if neither is."""
+        if self._free(q_a, q_b, holding_truss, scene):
             return []
         via = np.concatenate(([q_a[0]], q_b[1:]) if turn_last else ([q_b[0]], q_a[1:]))
-        if self._in_front(q_a, via, holding_truss, wall) and self._in_front(via, q_b, holding_truss, wall):
+        if self._free(q_a, via, holding_truss, scene) and self._free(via, q_b, holding_truss, scene):
             return [via]
         return None
 
-    def _in_front(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, wall: float) -> bool:
-        """Every capsule keeps y above `wall` on the straight joint-space move (sampled every `_TRANSFER_STEP`)."""
+    def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:
+        """The straight joint-space move, sampled every `_TRANSFER_STEP`, is free: where a capsule end lies
+        inside the camera's crop box the arm keeps `arm_clearance` from the modelled stems; outside it,
+        where the model knows nothing, every capsule end stays in front of the row (y above `scene.wall`)."""
         count = max(2, math.ceil(float(np.max(np.abs(q_b - q_a))) / _TRANSFER_STEP) + 1)
         q = q_a + np.linspace(0.0, 1.0, count)[:, None] * (q_b - q_a)
-        a, b = self.capsules.segments(self.kinematics.frame_poses_batch(q), holding_truss)
-        low = np.minimum(a[..., 1], b[..., 1]) - self.capsules.radii(holding_truss)
-        return bool(low.min() > wall)
+        frames = self.kinematics.frame_poses_batch(q)
+        a, b = self.capsules.segments(frames, holding_truss)
+        radii = self.capsules.radii(holding_truss)
+        ends = np.concatenate((a, b), axis=1)  # (n, 2M, 3)
+        inside = np.all(np.abs(ends[..., :2] - scene.centre[:2]) <= scene.half_extent[:2], axis=-1)
+        low = ends[..., 1] - np.concatenate((radii, radii))
+        if np.any(low[~inside] <= scene.wall):
+            return False
+        near = inside.any(axis=1)
+        if not near.any() or not len(scene.obstacles):
+            return True
+        clear = self.capsules.clearances(frames[near], scene.obstacles, holding_truss)
+        return bool(clear.min() >= self.params.arm_clearance)
+
+    def _within_margin(self, q: FloatArray) -> FloatArray:
+        """The configurations (n, 6) at least `joint_margin` inside every joint limit (the controller may
+        not drive a joint further toward a limit it is near)."""
+        m = self.params.joint_margin
+        inside = np.all((q >= self.kinematics.lower + m) & (q <= self.kinematics.upper - m), axis=1)
+        return q[inside]
 
     def _on_line(
         self, start: FloatArray, theta: float, q_ref: FloatArray, shortest: float, longest: float
@@ -446,7 +474,7 @@ class OpsPlanner:
         joint more than `_BRANCH_STEP` away, and the elbow (q3) on the same side of its singularity at
         zero. The wrist singularity (q5 = 0) lies across many horizontal approaches of this arm; the
         controller's damped least squares crosses it, slower."""
-        solutions = self.kinematics.ik(approach_pose(point, theta), q_ref)
+        solutions = self._within_margin(self.kinematics.ik(approach_pose(point, theta), q_ref))
         if not len(solutions):
             return None
         q = solutions[0]
@@ -609,6 +637,17 @@ def manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:
     linear = np.cross(z, tcp[..., None, :] - origin)
     J = np.concatenate((linear, z), axis=-1)  # (..., 6 columns, 6 rows)
     return np.abs(np.linalg.det(J))
+
+
+@dataclass(frozen=True)
+class _Surroundings:
+    """What the free-space moves keep clear of: the modelled stems inside the camera's crop box, the row's
+    front outside it."""
+
+    obstacles: StemObstacles
+    wall: float
+    centre: FloatArray
+    half_extent: FloatArray
 
 
 def _no_feasible_reason(sub_spaces: tuple[SubSpace, ...]) -> str:

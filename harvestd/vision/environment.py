@@ -333,25 +333,34 @@ def _fit_tube(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> _Tu
     xy = sample[:, :2]
     nominal = limits.nominal_radius
     bounds = (_RADIUS_RANGE[0] * nominal, _RADIUS_RANGE[1] * nominal)
-    # Start: the points' own curve (the surface the camera saw) moved the nominal radius away from the camera.
+    # The points' own curve is the surface the camera saw: laterally on the axis, so it gives the
+    # silhouette radius; the axis lies behind it, pi/4 R on average for depth pixels spread evenly
+    # across the silhouette, which starts the fit of the axis at that radius.
     surface = basis @ np.linalg.lstsq(basis, xy, rcond=None)[0]
-    away = surface - eye_xy
-    away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
-    coef = np.linalg.lstsq(basis, surface + nominal * away, rcond=None)[0]
-    coef, arc_radius = _tube_gauss_newton(xy, basis, coef, nominal, bounds)
-    silhouette = _silhouette_radius(xy, basis @ coef, u, eye_xy)
-    radius = arc_radius if silhouette is None else float(np.clip(silhouette, *bounds))
-    coef, _ = _tube_gauss_newton(xy, basis, coef, radius, None)
+    silhouette = _silhouette_radius(xy, surface, u, eye_xy)
+    if silhouette is None:
+        coef, radius = _tube_gauss_newton(xy, basis, _behind(basis, surface, eye_xy, nominal), nominal, bounds)
+        thick = radius >= bounds[1] - 1e-9
+    else:
+        radius = float(np.clip(silhouette, *bounds))
+        thick = silhouette >= bounds[1]  # a tube this thick is likely two stems in one
+        coef, _ = _tube_gauss_newton(xy, basis, _behind(basis, surface, eye_xy, 0.25 * math.pi * radius), radius, None)
     stem = StemCurve(
         coef_x=_absolute_z(coef[:, 0], mid, half),
         coef_y=_absolute_z(coef[:, 1], mid, half),
         z_range=(z0, z1),
         radius=radius,
     )
-    thick = max(arc_radius, radius) >= bounds[1] - 1e-9  # a tube this thick is likely two stems in one
     fit = _TubeFit(stem, math.inf, points, _ScaledAxis(coef, mid, half), thick)
     residual = float(np.sqrt(np.mean(fit.surface_distance(sample) ** 2)))
     return dataclasses.replace(fit, residual=residual)
+
+
+def _behind(basis: FloatArray, surface: FloatArray, eye_xy: FloatArray, depth: float) -> FloatArray:
+    """Axis coefficients of the curve `depth` behind the seen surface, away from the camera."""
+    away = surface - eye_xy
+    away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
+    return np.linalg.lstsq(basis, surface + depth * away, rcond=None)[0]
 
 
 def _tube_gauss_newton(
@@ -395,12 +404,14 @@ def _silhouette_radius(xy: FloatArray, axis: FloatArray, u: FloatArray, eye_xy: 
     offset = xy - axis
     lateral = np.abs(offset[:, 0] * towards[:, 1] - offset[:, 1] * towards[:, 0])
     slab = np.minimum(((u + 1.0) * 0.5 * _RADIUS_SLABS).astype(int), _RADIUS_SLABS - 1)
-    estimates = [
-        np.quantile(lateral[slab == i], 0.9) / 0.9
-        for i in range(_RADIUS_SLABS)
-        if np.count_nonzero(slab == i) >= _RADIUS_SLAB_POINTS
-    ]
-    return float(np.median(estimates)) if estimates else None
+    order = np.lexsort((lateral, slab))  # by slab, then by |lateral| within it
+    counts = np.bincount(slab, minlength=_RADIUS_SLABS)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    used = counts >= _RADIUS_SLAB_POINTS
+    if not used.any():
+        return None
+    ninetieth = lateral[order[starts[used] + (0.9 * (counts[used] - 1)).astype(int)]]
+    return float(np.median(ninetieth)) / 0.9
 
 
 def _split_into_tubes(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> list[_TubeFit]:
