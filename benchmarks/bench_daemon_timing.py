@@ -13,6 +13,9 @@ in-process through `SimArcsThread.servo_log` every few seconds so the ring never
 - grid slots with no arrival while streaming (deadlines the loop skipped after a late wake);
 - the per-truss cycle time (perceiving to release) median, and what the world says was harvested.
 
+A fault (the controller refusing a target, say) is answered as an operator would: `resume`, so the run
+goes on; faults are counted in the report.
+
     .venv/bin/python benchmarks/bench_daemon_timing.py [--minutes 10] [--seed 1] [--no-record]
         [--worker process|thread] [--simulator fifo|other]
 
@@ -42,6 +45,7 @@ from harvestd.commands.run import SIMULATOR_PRIORITY, start_realtime
 from harvestd.config import Config, HarvestConfig, RecordConfig, ZenohConfig
 from harvestd.daemon import Daemon
 from harvestd.outcomes import Outcome
+from harvestd.states import State
 from harvestd.worker import SimScene
 from sim_drivers.arcs import SimArcsThread
 from sim_drivers.greenhouse import generate_greenhouse
@@ -190,7 +194,21 @@ async def _run(daemon: Daemon, log: ArrivalLog, scenes: RotatingScene, seconds: 
     log.start()
     scenes.until(time.monotonic() + seconds)
     asyncio.get_running_loop().call_later(seconds, daemon.request_shutdown)
-    await task
+    operator = asyncio.create_task(_resume_after_faults(daemon))
+    try:
+        await task
+    finally:
+        operator.cancel()
+
+
+async def _resume_after_faults(daemon: Daemon) -> None:
+    """What an operator would do: after a fault, `resume` (once the controller is back), so the run goes on."""
+    while True:
+        await asyncio.sleep(0.5)
+        if daemon.states.state is State.FAULT:
+            print(f"fault: {daemon.states.snapshot.fault}; resuming", flush=True)
+            while not (await daemon.command("resume", {})).accepted:
+                await asyncio.sleep(0.5)
 
 
 def report(
