@@ -26,13 +26,22 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from ruckig import InputParameter, Result, Ruckig
+from ruckig import Trajectory as Trajectory1D
 
-from harvestd.config import Config
+from harvestd.config import Config, ControllerConfig
 from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.control.ops import Phase, Waypoint
-from harvestd.control.task_priority import ControllerParams, ControlTarget, StatusCode, control_tick
+from harvestd.control.task_priority import (
+    ControllerParams,
+    ControlOutput,
+    ControlTarget,
+    StatusCode,
+    control_tick,
+    joint_rates,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -88,8 +97,6 @@ def rollout(
     segments: list[tuple[str, float]] = []
     pick_error, pick_tilt = math.inf, math.inf
     timeout = math.ceil(c.segment_timeout_s / dt)
-    via_angle = math.radians(c.via_angle_tolerance_deg)
-    via_joint = math.radians(c.via_joint_tolerance_deg)
 
     def finish(ok: bool, reason: str | None) -> RolloutResult:
         trajectory = Trajectory(dt, np.array(samples), tuple(phases))
@@ -97,30 +104,17 @@ def rollout(
             ok, reason, trajectory, dict(statuses), tuple(segments), pick_error, pick_tilt, time.perf_counter() - start
         )
 
-    for waypoint in waypoints:
-        target = ControlTarget(
-            waypoint.position,
-            waypoint.theta,
-            waypoint.holding_truss,
-            0.0 if waypoint.stop else c.via_speed,
-            waypoint.joints,
-        )
+    for index, waypoint in enumerate(waypoints):
+        onto_line = index + 1 < len(waypoints) and waypoints[index + 1].joints is None
+        profile = None if waypoint.joints is not None else _LineProfile.start_at(kinematics, limiter, waypoint, c)
         for tick in range(timeout + 1):
+            target = _target(waypoint, profile, tick * dt, c.via_speed)
             out = control_tick(q, target, stems, kinematics, params, capsules)
             statuses[out.status.name] += 1
-            if (
-                waypoint.stop
-                and out.status == StatusCode.CONVERGED
-                and float(np.max(np.abs(limiter.qd))) <= c.settle_speed
-            ):
+            done = profile is None or tick * dt >= profile.duration
+            if done and waypoint.stop and out.status == StatusCode.CONVERGED and _speed(limiter) <= c.settle_speed:
                 break
-            if not waypoint.stop and (
-                out.joint_error <= via_joint
-                if waypoint.joints is not None
-                else out.position_error <= c.via_tolerance
-                and out.tilt_error <= via_angle
-                and out.yaw_error <= via_angle
-            ):
+            if done and not waypoint.stop and _passed(out, waypoint, onto_line, c):
                 break
             if out.status == StatusCode.COLLISION_RISK:
                 return finish(False, f"{waypoint.name}: {out.status.message}")
@@ -149,6 +143,94 @@ def rollout(
                 samples.append(q)
                 phases.append(Phase.PLACE.value)
     return finish(True, None)
+
+
+@dataclass(frozen=True)
+class _LineProfile:
+    """A jerk-limited motion along the straight line from where the TCP is to a Cartesian waypoint.
+
+    The controller tracks a reference moving along it (position and velocity): the command is then
+    smooth enough for the joints to follow in step, and the TCP keeps to the line the planner checked,
+    which chasing a fixed target does not do (the joints lag the commands by their acceleration and
+    jerk limits, and a via point is passed with some speed in the old direction).
+    """
+
+    start: FloatArray
+    direction: FloatArray  # unit
+    trajectory: Trajectory1D
+    duration: float
+
+    @classmethod
+    def start_at(
+        cls, kinematics: ArmKinematics, limiter: JointLimiter, waypoint: Waypoint, c: ControllerConfig
+    ) -> _LineProfile:
+        q, qd, limits = limiter.q, limiter.qd, limiter.limits
+        p0 = kinematics.fk(q)[:3, 3]
+        goal = np.asarray(waypoint.position, dtype=float)
+        length = float(np.linalg.norm(goal - p0))
+        direction = (goal - p0) / length if length > 1e-9 else np.zeros(3)
+        speed = float(direction @ (kinematics.jacobian(q)[:3] @ qd))
+        # The joints must keep up: the line's speed, acceleration and jerk so that no joint needs more than
+        # `line_limit_share` of its own, judged at both ends of the line.
+        rates = np.maximum(joint_rates(q, direction, kinematics), _end_rates(kinematics, waypoint, q, direction))
+        rates = np.maximum(rates, 1e-9)
+        share = c.line_limit_share
+        v_max = min(c.max_tcp_speed, share * float(np.min(np.asarray(limits.max_velocity) / rates)))
+        a_max = min(c.max_tcp_acceleration, share * float(np.min(np.asarray(limits.max_acceleration) / rates)))
+        j_max = min(c.max_tcp_jerk, share * float(np.min(np.asarray(limits.max_jerk) / rates)))
+        otg, inp, trajectory = Ruckig(1), InputParameter(1), Trajectory1D(1)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = (
+            [0.0],
+            [min(max(speed, 0.0), v_max)],
+            [0.0],
+        )
+        inp.target_position = [length]
+        inp.target_velocity = [0.0 if waypoint.stop else min(c.via_speed, v_max)]
+        inp.target_acceleration = [0.0]
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v_max], [a_max], [j_max]
+        if otg.calculate(inp, trajectory) not in (Result.Working, Result.Finished):
+            raise RuntimeError(f"ruckig refused the line profile to {waypoint.name}")  # a bug: the input is finite
+        return cls(p0, direction, trajectory, float(trajectory.duration))
+
+    def at(self, t: float) -> tuple[FloatArray, FloatArray]:
+        """Reference position and velocity at time t (held at the end after the duration)."""
+        position, velocity, _ = self.trajectory.at_time(min(t, self.duration))
+        return self.start + position[0] * self.direction, (velocity[0] if t < self.duration else 0.0) * self.direction
+
+
+def _end_rates(kinematics: ArmKinematics, waypoint: Waypoint, q: FloatArray, direction: FloatArray) -> FloatArray:
+    """`joint_rates` at the line's far end, in the IK solution there nearest q (zeros if none)."""
+    T = kinematics.fk(q)
+    T[:3, 3] = waypoint.position
+    solutions = kinematics.ik(T, q)
+    return joint_rates(solutions[0], direction, kinematics) if len(solutions) else np.zeros(6)
+
+
+def _target(waypoint: Waypoint, profile: _LineProfile | None, t: float, via_speed: float) -> ControlTarget:
+    if profile is None:
+        arrival = 0.0 if waypoint.stop else via_speed
+        return ControlTarget(waypoint.position, waypoint.theta, waypoint.holding_truss, arrival, waypoint.joints)
+    position, velocity = profile.at(t)
+    return ControlTarget(
+        (float(position[0]), float(position[1]), float(position[2])),
+        waypoint.theta,
+        waypoint.holding_truss,
+        feedforward=(float(velocity[0]), float(velocity[1]), float(velocity[2])),
+        goal=waypoint.position,
+    )
+
+
+def _speed(limiter: JointLimiter) -> float:
+    return float(np.max(np.abs(limiter.qd)))
+
+
+def _passed(out: ControlOutput, waypoint: Waypoint, onto_line: bool, c: ControllerConfig) -> bool:
+    """A via waypoint counts as reached: in joint space, every joint near, unless a straight Cartesian move
+    starts there (the entry): then, like a Cartesian via, position and angles near."""
+    if waypoint.joints is not None and not onto_line:
+        return out.joint_error <= math.radians(c.via_joint_tolerance_deg)
+    angle = math.radians(c.via_angle_tolerance_deg)
+    return out.position_error <= c.via_tolerance and out.tilt_error <= angle and out.yaw_error <= angle
 
 
 def trajectory_clearance(

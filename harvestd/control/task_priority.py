@@ -14,13 +14,16 @@ damped least-squares inverse where `sqrt(det(J_d J_d^T))` drops below `singular_
 (damping growing to `damping` at the singularity).
 
 Null space (eq. 13-15). `qd_h = lambda qd_1 + (1 - lambda) qd_2`. For a 6-joint arm the null space
-of the 5-DOF task is one-dimensional (turning the gripper about the vertical through its tip), so the
-two sub-tasks are mapped through their null-space-restricted Jacobians `J N` (N = I - J_d^+ J_d),
-the usual form of task priority: what they command is then what the arm does, rather than a fraction
-of it after projection:
-- `qd_1 = (J_Y N)^+ k_yaw delta_z` turns the yaw toward the target's theta (J_Y: the angular-z row of
-  J, delta_z: the z component of e_o);
-- `qd_2 = (J_ob N)^+ v_ob` moves the execution point (the origin of DH frame 6, on joint 6's axis) with
+of the 5-DOF task is one-dimensional (turning the gripper about the vertical through its tip), so both
+sub-tasks are yaw rates of that one motion, and they are blended as such: the yaw turns at
+`lambda r_1 + (1 - lambda) r_2`. The main task's least-norm solution `J_d^+ y_d` turns the yaw as well
+(it does not know the yaw is free: at 0.35 m/s that drifts ~15 degrees, swinging the gripper's body
+sideways by several centimetres); that share is cancelled through the null-space-restricted row
+`J_Y N` (N = I - J_d^+ J_d), the usual form of task priority:
+- `r_1 = k_yaw delta_z` (eq. 13) turns the yaw toward the target's theta (delta_z: the z component of
+  e_o; J_Y: the angular-z row of J);
+- `r_2`, the yaw rate of `(J_ob N)^+ v_ob` (eq. 9, 14), moves the execution point (the origin of DH
+  frame 6, on joint 6's axis) with
   the avoidance velocity of eq. 7: `v_ob = alpha / (1 + exp(gamma (2 d / sigma - 1))) A u`, where
   `d` is the clearance of the gripper's surface at the sensing point (on the approach axis `d3`
   behind the tip) from the nearest stem's surface, `u = (p_d - p_c) × t / |...|` with `t` the stem's
@@ -55,6 +58,7 @@ from harvestd.control.kinematics import ArmKinematics
 FloatArray = NDArray[np.float64]
 
 EXECUTION_FRAME = 6  # the execution point: the origin of DH frame 6 (on joint 6's axis)
+_FEEDBACK_HEADROOM = 1.2  # a tracked reference may be commanded this much above max_tcp_speed to catch up
 
 
 class StatusCode(IntEnum):
@@ -96,6 +100,8 @@ class ControlTarget:
     holding_truss: bool = False
     arrival_speed: float = 0.0  # m/s (rad/s in joint space) allowed on arrival: 0 to stop there
     joints: tuple[float, ...] | None = None
+    feedforward: tuple[float, float, float] | None = None  # m/s: the velocity of a moving reference (position)
+    goal: tuple[float, float, float] | None = None  # where a moving reference ends (eq. 7's p_d, eq. 15's e_p)
 
     def rotation(self) -> FloatArray:
         s, c = math.sin(self.theta), math.cos(self.theta)
@@ -209,19 +215,22 @@ def control_tick(
     tilt = float(np.linalg.norm(e_o[:2]))
     yaw = abs(float(e_o[2]))
 
+    # A moving reference ends at the goal: eq. 7's p_d and eq. 15's e_p refer to it.
+    p_goal = p_d if target.goal is None else np.asarray(target.goal, dtype=float)
+    to_goal = float(np.linalg.norm(p_goal - p_c))
+
     # One collision query a tick: the robot's capsules and the sensing point.
     p_r = p_c - params.d3 * R_c[:, 2]
     nearest, touching = _collision_query(q, p_r, target.holding_truss, obstacles, kinematics, capsules)
 
     blend, avoidance_speed, clearance, manipulability, near_singular = 1.0, 0.0, math.inf, math.nan, False
     if target.joints is not None:
-        qd = _joint_space_velocity(q, np.asarray(target.joints, dtype=float), target.arrival_speed, params)
+        command = _joint_space_velocity(q, np.asarray(target.joints, dtype=float), target.arrival_speed, params)
         if nearest is not None:
             clearance = nearest.clearance - params.gripper_radius
     else:
         # Eq. 11: the 5-DOF task velocity.
-        speed = _approach_speed(distance, target.arrival_speed, params)
-        v = -e_p / distance * speed if distance > 1e-12 else np.zeros(3)
+        v = _linear_velocity(p_c, p_d, target, params)
         w = params.orientation_gain * e_o[:2]
         w_norm = float(np.linalg.norm(w))
         if w_norm > params.max_angular_speed:
@@ -240,9 +249,8 @@ def control_tick(
         J_d_pinv = J_d.T @ np.linalg.inv(JJt + damping2 * np.eye(5))
         null = np.eye(6) - J_d_pinv @ J_d
 
-        # Eq. 13: the yaw toward theta, through the null-space-restricted row J_Y N.
-        J_yaw = J[5] @ null
-        qd_yaw = J_yaw * (params.yaw_gain * e_o[2] / max(float(J_yaw @ J_yaw), 1e-12))
+        # Eq. 13: the yaw rate toward theta.
+        yaw_rate = params.yaw_gain * e_o[2]
 
         # Eq. 7-9, 14: obstacle avoidance at the execution point.
         qd_avoid = np.zeros(6)
@@ -250,24 +258,32 @@ def control_tick(
             clearance = nearest.clearance - params.gripper_radius
             gain = avoidance_gain(clearance, params)
             if gain > 1e-6:
-                v_ob = gain * avoidance_direction(p_d - p_c, nearest.tangent, p_r - nearest.point)
+                v_ob = gain * avoidance_direction(p_goal - p_c, nearest.tangent, p_r - nearest.point)
                 avoidance_speed = float(np.linalg.norm(v_ob))
                 J_ob = kinematics.point_jacobian(q, EXECUTION_FRAME, np.zeros(3)) @ null
                 qd_avoid = np.linalg.lstsq(J_ob, v_ob, rcond=1e-6)[0]
 
-        # Eq. 15: the blend.
-        blend = blend_weight(distance, params)
-        qd = J_d_pinv @ y_d + blend * qd_yaw + (1.0 - blend) * qd_avoid
+        # Eq. 15: the blend, as the yaw rate of the whole motion. The main task's own least-norm solution
+        # turns the yaw too (it does not know the yaw is free); that share is cancelled through the
+        # null-space-restricted row J_Y N, so the yaw turns at the blended rate and no faster.
+        blend = blend_weight(to_goal, params)
+        wanted = blend * yaw_rate + (1.0 - blend) * float(J[5] @ qd_avoid)
+        wanted = min(max(wanted, -params.max_angular_speed), params.max_angular_speed)
+        primary = J_d_pinv @ y_d
+        J_yaw = J[5] @ null
+        command = primary + J_yaw * ((wanted - float(J[5] @ primary)) / max(float(J_yaw @ J_yaw), 1e-12))
 
     # Safety stages: joint speed scaling, joint-limit halt, collision halt.
-    peak = float(np.max(np.abs(qd) / np.asarray(params.max_joint_speed)))
+    peak = float(np.max(np.abs(command) / np.asarray(params.max_joint_speed)))
     if peak > 1.0:
-        qd = qd / peak
+        command = command / peak
     lower, upper = np.asarray(params.lower), np.asarray(params.upper)
-    at_limit = ((q <= lower + params.limit_margin) & (qd < 0.0)) | ((q >= upper - params.limit_margin) & (qd > 0.0))
-    qd = np.where(at_limit, 0.0, qd)
+    at_limit = ((q <= lower + params.limit_margin) & (command < 0.0)) | (
+        (q >= upper - params.limit_margin) & (command > 0.0)
+    )
+    command = np.where(at_limit, 0.0, command)
     if touching:
-        qd = np.zeros(6)
+        command = np.zeros(6)
 
     if target.joints is not None:
         converged = float(np.max(np.abs(np.asarray(target.joints) - q))) <= params.joint_tolerance
@@ -288,7 +304,7 @@ def control_tick(
     else:
         status = StatusCode.MOVING
     return ControlOutput(
-        qd=qd,
+        qd=command,
         status=status,
         position_error=distance,
         joint_error=float(np.max(np.abs(np.asarray(target.joints) - q))) if target.joints is not None else math.nan,
@@ -299,6 +315,19 @@ def control_tick(
         sensing_clearance=clearance,
         manipulability=manipulability,
     )
+
+
+def joint_rates(q: ArrayLike, direction: ArrayLike, kinematics: ArmKinematics) -> FloatArray:
+    """|qd| (6,) per m/s of TCP speed along `direction` with the tilts and the yaw held: what a straight
+    Cartesian move asks of each joint here (its speed, acceleration and jerk limits divided by these
+    bound the move's)."""
+    J = kinematics.jacobian(np.asarray(q, dtype=float))
+    J_d = J[:5]
+    J_d_pinv = J_d.T @ np.linalg.inv(J_d @ J_d.T + 1e-9 * np.eye(5))
+    primary = J_d_pinv @ np.concatenate((np.asarray(direction, dtype=float), np.zeros(2)))
+    J_yaw = J[5] @ (np.eye(6) - J_d_pinv @ J_d)
+    rates = primary - J_yaw * (float(J[5] @ primary) / max(float(J_yaw @ J_yaw), 1e-12))
+    return np.abs(rates)
 
 
 def _collision_query(
@@ -347,6 +376,21 @@ def braking_speed(distance: float, arrival_speed: float, acceleration: float, je
     a, tau = acceleration, jerk_time
     budget = distance + arrival_speed**2 / (2.0 * a)
     return a * (-0.5 * tau + math.sqrt(0.25 * tau * tau + 2.0 * budget / a))
+
+
+def _linear_velocity(p_c: FloatArray, p_d: FloatArray, target: ControlTarget, params: ControllerParams) -> FloatArray:
+    """The TCP velocity: with `target.feedforward` (a reference moving along a planned profile), that
+    velocity plus the position error fed back; else straight at the target, capped and braking."""
+    error = p_d - p_c
+    if target.feedforward is not None:
+        v = np.asarray(target.feedforward, dtype=float) + params.position_gain * error
+        speed = float(np.linalg.norm(v))
+        limit = params.max_tcp_speed * _FEEDBACK_HEADROOM
+        return v * (limit / speed) if speed > limit else v
+    distance = float(np.linalg.norm(error))
+    if distance < 1e-12:
+        return np.zeros(3)
+    return error / distance * _approach_speed(distance, target.arrival_speed, params)
 
 
 def _approach_speed(distance: float, arrival_speed: float, params: ControllerParams) -> float:
