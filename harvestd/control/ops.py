@@ -147,7 +147,7 @@ class OpsParams:
     joint_margin: float  # rad: planned configurations keep this inside the joint limits
     entry_distance: float  # the least distance of the entry waypoint back from the pick point
     exit_distance: float  # the least distance of the exit waypoint back from the pick point
-    row_clearance: float  # outside the camera's crop, free-space moves keep this far in front of the pick point
+    row_front_y: float  # outside the camera's crop, free-space moves keep the arm in front of (above) this y
     transfer_radius: float  # entry and exit lie this near the base's z axis, if the approach line comes so near
     max_transfer_distance: float  # ... but no further back than this
     sweep: SweepGeometry
@@ -167,7 +167,7 @@ class OpsParams:
             joint_margin=math.radians(p.joint_margin_deg),
             entry_distance=p.entry_distance,
             exit_distance=p.exit_distance,
-            row_clearance=p.row_clearance,
+            row_front_y=p.row_front_y,
             transfer_radius=p.transfer_radius,
             max_transfer_distance=p.max_transfer_distance,
             sweep=SweepGeometry(
@@ -411,21 +411,22 @@ class OpsPlanner:
 
     def _row_front(self, pick: FloatArray) -> float:
         """The y that free-space moves keep in front of (above) where the camera did not look: the row's
-        stems, which stand around the pick point's, are taken to come no nearer the base than
-        `row_clearance` in front of the pick point."""
-        return float(pick[1]) + self.params.row_clearance
+        front line, `row_front_y`, a fact of the cart's place beside the row (the camera's crop box sees
+        only the stems around the pick point)."""
+        return self.params.row_front_y
 
     def _transfer(
         self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings, turn_last: bool
     ) -> list[FloatArray] | None:
         """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`): straight
-        if it is free, else with the base joint turned last (first the posture at q_a's base angle;
-        `turn_last`) or first, None if neither is."""
+        if it is free, else in two moves, the base joint turned on its own last (first q_b's posture at
+        q_a's base angle; `turn_last`) or first, the preferred order tried first; None if none is free."""
         if self._free(q_a, q_b, holding_truss, scene):
             return []
-        via = np.concatenate(([q_a[0]], q_b[1:]) if turn_last else ([q_b[0]], q_a[1:]))
-        if self._free(q_a, via, holding_truss, scene) and self._free(via, q_b, holding_truss, scene):
-            return [via]
+        for last in (turn_last, not turn_last):
+            via = np.concatenate(([q_a[0]], q_b[1:]) if last else ([q_b[0]], q_a[1:]))
+            if self._free(q_a, via, holding_truss, scene) and self._free(via, q_b, holding_truss, scene):
+                return [via]
         return None
 
     def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:
