@@ -460,15 +460,22 @@ class OpsPlanner:
         self, start: FloatArray, theta: float, q_ref: FloatArray, shortest: float, longest: float
     ) -> tuple[FloatArray, FloatArray] | None:
         """The point furthest back along b(theta) from `start`, between `shortest` and `longest`, whose
-        configuration is on q_ref's branch, with that configuration (tried in steps of `_LINE_STEP`)."""
+        configuration is on q_ref's branch and well conditioned, with that configuration (tried in steps
+        of `_LINE_STEP`)."""
         back = body_direction(theta)
         count = max(1, math.ceil((longest - shortest) / _LINE_STEP))
         for distance in np.linspace(longest, shortest, count + 1):
             point = start + float(distance) * back
             q = self._on_branch(point, theta, q_ref)
-            if q is not None:
+            if q is not None and self._conditioned(q):
                 return point, q
         return None
+
+    def _conditioned(self, q: FloatArray) -> bool:
+        """Far enough from singularities for the controller's straight moves: the 5-DOF task's
+        manipulability at least the controller's `singular_threshold` (no damping needed)."""
+        J = self.kinematics.jacobian(q)[:5]
+        return math.sqrt(max(float(np.linalg.det(J @ J.T)), 0.0)) >= self.config.controller.singular_threshold
 
     def _on_branch(self, point: FloatArray, theta: float, q_ref: FloatArray) -> FloatArray | None:
         """The IK solution at the horizontal pose at `point` nearest `q_ref`, if it is on q_ref's branch: no

@@ -58,6 +58,7 @@ from harvestd.control.kinematics import ArmKinematics
 FloatArray = NDArray[np.float64]
 
 EXECUTION_FRAME = 6  # the execution point: the origin of DH frame 6 (on joint 6's axis)
+_YAW_DAMPING = 0.1  # damped inverse of J_Y N: rad/s of yaw per rad/s of joint motion below which it fades
 _FEEDBACK_HEADROOM = 1.2  # a tracked reference may be commanded this much above max_tcp_speed to catch up
 
 
@@ -271,7 +272,8 @@ def control_tick(
         wanted = min(max(wanted, -params.max_angular_speed), params.max_angular_speed)
         primary = J_d_pinv @ y_d
         J_yaw = J[5] @ null
-        command = primary + J_yaw * ((wanted - float(J[5] @ primary)) / max(float(J_yaw @ J_yaw), 1e-12))
+        # Damped: where the yaw is nearly out of the null space (the wrist singularity), J_Y N -> 0.
+        command = primary + J_yaw * ((wanted - float(J[5] @ primary)) / (float(J_yaw @ J_yaw) + _YAW_DAMPING**2))
 
     # Safety stages: joint speed scaling, joint-limit halt, collision halt.
     peak = float(np.max(np.abs(command) / np.asarray(params.max_joint_speed)))
@@ -326,7 +328,7 @@ def joint_rates(q: ArrayLike, direction: ArrayLike, kinematics: ArmKinematics) -
     J_d_pinv = J_d.T @ np.linalg.inv(J_d @ J_d.T + 1e-9 * np.eye(5))
     primary = J_d_pinv @ np.concatenate((np.asarray(direction, dtype=float), np.zeros(2)))
     J_yaw = J[5] @ (np.eye(6) - J_d_pinv @ J_d)
-    rates = primary - J_yaw * (float(J[5] @ primary) / max(float(J_yaw @ J_yaw), 1e-12))
+    rates = primary - J_yaw * (float(J[5] @ primary) / (float(J_yaw @ J_yaw) + _YAW_DAMPING**2))
     return np.abs(rates)
 
 
