@@ -150,6 +150,11 @@ class StemObstacles:
             self._ends[i] = points[-4:].reshape(2, 2, 3)
         self._coarse = self._fine[:, ::f]  # (K, C, 3)
         self._window = np.arange(-f, f)  # fine chords [j-f, j+f) around fine vertex j
+        # All chords (fine ones, then the two end chords) as start points and vectors, for point queries.
+        starts = np.concatenate((self._fine[:, :-1], self._ends[:, :, 0]), axis=1)
+        vectors = np.concatenate((np.diff(self._fine, axis=1), self._ends[:, :, 1] - self._ends[:, :, 0]), axis=1)
+        self._chord_start, self._chord_vector = starts, vectors
+        self._chord_length2 = np.maximum(np.einsum("kci,kci->kc", vectors, vectors), _TINY)
 
     def __len__(self) -> int:
         return len(self.stems)
@@ -204,9 +209,35 @@ class StemObstacles:
         return np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
 
     def nearest_stem_point(self, point: ArrayLike) -> NearestStemPoint | None:
-        """The nearest stem's axis point to `point` (3,), None when there are no stems."""
+        """The nearest stem's axis point to `point` (3,), None when there are no stems.
+
+        The same coarse-to-fine search as `segment_distances`, specialised to a point (the controller
+        asks this every tick): the nearest coarse vertex, then the exact feet on the fine chords around
+        it and on the end chords.
+        """
+        if not len(self.stems):
+            return None
         p = np.asarray(point, dtype=float)
-        return self.nearest_of(self.segment_distances(p, p)) if len(self.stems) else None
+        f = self.FINE_PER_COARSE
+        k = np.arange(len(self.stems))[:, None]
+        rel = self._coarse - p
+        nearest = np.argmin(np.einsum("kci,kci->kc", rel, rel), axis=1)
+        fine_chords = self._fine.shape[1] - 1
+        window = np.clip(nearest[:, None] * f + self._window, 0, fine_chords - 1)
+        chords = np.concatenate((window, np.broadcast_to([fine_chords, fine_chords + 1], (len(self.stems), 2))), axis=1)
+        start, vector = self._chord_start[k, chords], self._chord_vector[k, chords]  # (K, 2f + 2, 3)
+        t = np.clip(np.einsum("kci,kci->kc", p - start, vector) / self._chord_length2[k, chords], 0.0, 1.0)
+        feet = start + t[..., None] * vector
+        gap = p - feet
+        distance2 = np.einsum("kci,kci->kc", gap, gap)
+        best = np.argmin(distance2, axis=1)
+        rows = np.arange(len(self.stems))
+        distance = np.sqrt(distance2[rows, best])
+        tangent = vector[rows, best]
+        tangent = tangent / np.linalg.norm(tangent, axis=1, keepdims=True)
+        return self.nearest_of(
+            SegmentStemDistances(distance, np.broadcast_to(p, feet[:, 0].shape), feet[rows, best], tangent)
+        )
 
     def nearest_of(self, result: SegmentStemDistances) -> NearestStemPoint:
         """The nearest stem (by surface) of one query's distances, with its axis point and tangent there."""

@@ -3,23 +3,28 @@
 Steps, each a typed value:
 
 1. Sub-spaces (eq. 4, `subspaces.divide`): the free approach yaws at the pick height between the
-   stems' blocked intervals, within `planner.yaw_range_deg`.
+   stems' blocked intervals, within `planner.yaw_range_deg` (beyond +-60 degrees the way out would run
+   along the row).
 2. Yaw samples every `planner.yaw_step_deg` in each sub-space.
 3. `W_C`: a sub-space is removed when for none of its yaws the held truss has a way out: lifted by
    the least of 0, `lift_step`, ... `max_lift` (when stems converge below, as in the paper's Fig. 8)
-   and withdrawn to the exit waypoint along -a(theta), the truss keeps `d2` from every stem tube (or the
-   clearance it hangs at, if less) and the gripper keeps `arm_clearance` (`subspaces.Sweeps`).
+   and withdrawn to the exit waypoint along -a(theta), the truss keeps `d2` from every stem tube (or
+   half the clearance it hangs at, if less) and the gripper keeps `arm_clearance` (`subspaces.Sweeps`).
 4. `W_U`: of the yaws left, a sub-space is removed when for none of them the gripper enters along
    the approach axis (keeping `arm_clearance`, and its tip `d1` at the entry waypoint), the
-   closed-form IK has a solution within the joint limits at
-   the pick pose and at every waypoint, and the arm at the pick pose (gripper, wrist, forearm) is clear
-   of the stems.
+   closed-form IK has a solution within the joint limits (less `joint_margin_deg`) at the pick pose
+   and the waypoints, and the arm at the pick pose (gripper, wrist, forearm) is clear of the stems.
 5. Eq. 5: every IK solution of every surviving yaw is scored
    `s = mu1 / ||q_init - q|| + mu2 sqrt(det(J J^T))`; the best is q*, `T_d = fk(q*)` (eq. 6).
-6. Waypoints: entry (at least `entry_distance` back along the approach axis, and back until the
-   line comes within `transfer_radius` of the base's axis), pick, lift (if any), exit (likewise, at
-   the lift height), and the place pose: the TCP at `place_point`, the
-   approach axis horizontal at the reachable yaw that scores best against q* (eq. 5 again).
+6. Waypoints (`path`): the entry on the approach line, back from the pick point until the line comes
+   within `transfer_radius` of the base's axis (at least `entry_distance`), reached in joint space in
+   the configuration on q*'s IK branch; the pick (Cartesian, along the approach axis); the lift, if
+   any; the exit on the line at the lift height (likewise); the place pose, the TCP at `place_point`
+   with the approach axis horizontal at the reachable yaw that scores best against the exit (eq. 5
+   again), reached in joint space. The joint-space moves are checked free: clear of the modelled stems
+   inside the camera's crop box, in front of the row (`row_front_y`) outside it; split in two (the
+   base joint turned on its own) when the straight move is not. A candidate without such a path gives
+   way to the next best.
 
 When no sub-space is feasible, the plan says which filter removed each one.
 """
@@ -59,9 +64,9 @@ _PLACE_TRIED = 3  # reachable place yaws nearest the outward direction that get 
 _ALTERNATIVES = 3  # picks in other sub-spaces kept for the rollout to fall back on
 _BRANCH_STEP = 1.5  # rad: a waypoint's configuration this near the pick's is on its IK branch
 _TRANSFER_STEP = 0.05  # rad: samples of a joint-space move checked against the row's front
-_SINGULAR_AT_ZERO = [2]  # q3 = 0: the stretched elbow (the wrist singularity q5 = 0 is crossed, damped)
+_SINGULAR_AT_ZERO = [2, 4]  # q3 = 0: the stretched elbow; q5 = 0: the wrist singularity
 _LINE_STEP = 0.05  # m between the entry (exit) distances tried when the furthest is off the branch
-_MAX_PATH_TRIES = 6  # candidates whose paths are tried before the planner gives up
+_MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
 
 
 class Phase(StrEnum):
@@ -274,9 +279,7 @@ class OpsPlanner:
         )
 
         survivors = np.flatnonzero(has_exit & enters & reachable)
-        solutions = [
-            self._within_margin(self.kinematics.ik(approach_pose(pick, float(yaws[j])), q0)) for j in survivors
-        ]
+        solutions = [self._well_placed(self.kinematics.ik(approach_pose(pick, float(yaws[j])), q0)) for j in survivors]
         which = np.concatenate([np.full(len(q), j) for j, q in zip(survivors, solutions, strict=True)] + [[]])
         q_all = np.concatenate([*solutions, np.zeros((0, 6))])
         scores = self._scores(q0, q_all)
@@ -449,6 +452,11 @@ class OpsPlanner:
         clear = self.capsules.clearances(frames[near], scene.obstacles, holding_truss)
         return bool(clear.min() >= self.params.arm_clearance)
 
+    def _well_placed(self, q: FloatArray) -> FloatArray:
+        """The configurations (n, 6) within the joint margins and well conditioned (`_conditioned`)."""
+        q = self._within_margin(q)
+        return q[[self._conditioned(x) for x in q]] if len(q) else q
+
     def _within_margin(self, q: FloatArray) -> FloatArray:
         """The configurations (n, 6) at least `joint_margin` inside every joint limit (the controller may
         not drive a joint further toward a limit it is near)."""
@@ -479,9 +487,10 @@ class OpsPlanner:
 
     def _on_branch(self, point: FloatArray, theta: float, q_ref: FloatArray) -> FloatArray | None:
         """The IK solution at the horizontal pose at `point` nearest `q_ref`, if it is on q_ref's branch: no
-        joint more than `_BRANCH_STEP` away, and the elbow (q3) on the same side of its singularity at
-        zero. The wrist singularity (q5 = 0) lies across many horizontal approaches of this arm; the
-        controller's damped least squares crosses it, slower."""
+        joint more than `_BRANCH_STEP` away, and the elbow (q3) and the wrist (q5) on the same side of
+        their singularities at zero: a straight move across the wrist singularity (which lies across
+        many horizontal approaches of this arm, where q1 - theta changes sign) leaves the line by
+        centimetres under the damped least squares."""
         solutions = self._within_margin(self.kinematics.ik(approach_pose(point, theta), q_ref))
         if not len(solutions):
             return None

@@ -6,14 +6,21 @@ acceleration, jerk and position limits (the servo loop uses the same class), and
 where the limiter says. Phases, as the plan file labels them:
 
 - approach: q_init -> entry (in joint space, to the configuration the planner chose; passed
-  through) -> pick (Cartesian, converged within the position and angle tolerances);
+  through on the approach line) -> pick (Cartesian, converged within the position and angle
+  tolerances and settled);
 - cut: braking to rest and holding for `tool.cut_dwell_s` at the pick pose;
-- retract: holding the truss, -> lift (if any) -> exit, passed through;
+- retract: holding the truss, -> lift (if any, an exact corner) -> exit, Cartesian;
 - place: -> the place pose (in joint space), converged, then braking to rest.
 
+Cartesian moves follow a reference moving along the straight line from where the TCP is to the
+waypoint, on a jerk-limited profile (ruckig, one degree of freedom) whose speed, acceleration and jerk
+ask no joint for more than `line_limit_share` of its limits: chasing a fixed target instead lets the
+joints lag their commands and the TCP leave the line the planner checked by centimetres.
+
 A waypoint not reached within `controller.segment_timeout_s`, or a tick where the arm or the held
-truss touches a modelled stem (the controller halts), ends the rollout unsuccessfully; the samples so
-far are kept for diagnosis.
+truss touches a modelled stem (where the controller's collision halt stops the arm; checked for each
+segment's samples at once, which is the same and faster), ends the rollout unsuccessfully; the samples
+up to there are kept for diagnosis.
 """
 
 from __future__ import annotations
@@ -107,17 +114,17 @@ def rollout(
     for index, waypoint in enumerate(waypoints):
         onto_line = index + 1 < len(waypoints) and waypoints[index + 1].joints is None
         profile = None if waypoint.joints is not None else _LineProfile.start_at(kinematics, limiter, waypoint, c)
+        first = len(samples)
         for tick in range(timeout + 1):
             target = _target(waypoint, profile, tick * dt, c.via_speed)
-            out = control_tick(q, target, stems, kinematics, params, capsules)
+            # The collision halt is checked for the segment's samples at once below (the same ticks).
+            out = control_tick(q, target, stems, kinematics, params)
             statuses[out.status.name] += 1
             done = profile is None or tick * dt >= profile.duration
             if done and waypoint.stop and out.status == StatusCode.CONVERGED and _speed(limiter) <= c.settle_speed:
                 break
             if done and not waypoint.stop and _passed(out, waypoint, onto_line, c):
                 break
-            if out.status == StatusCode.COLLISION_RISK:
-                return finish(False, f"{waypoint.name}: {out.status.message}")
             if tick == timeout:
                 return finish(
                     False,
@@ -128,6 +135,11 @@ def rollout(
             q = limiter.step_velocity(out.qd)
             samples.append(q)
             phases.append(waypoint.phase.value)
+        touching = _first_touching(np.array(samples[first:]), waypoint.holding_truss, stems, kinematics, capsules)
+        if touching is not None:
+            del samples[first + touching :], phases[first + touching :]
+            statuses[StatusCode.COLLISION_RISK.name] += 1
+            return finish(False, f"{waypoint.name}: {StatusCode.COLLISION_RISK.message}")
         segments.append((waypoint.name, tick * dt))
         if waypoint.name == "pick":
             T = kinematics.fk(q)
@@ -218,6 +230,17 @@ def _target(waypoint: Waypoint, profile: _LineProfile | None, t: float, via_spee
         feedforward=(float(velocity[0]), float(velocity[1]), float(velocity[2])),
         goal=waypoint.position,
     )
+
+
+def _first_touching(
+    q: FloatArray, holding_truss: bool, stems: StemObstacles, kinematics: ArmKinematics, capsules: RobotCapsules
+) -> int | None:
+    """Index of the first configuration (n, 6) where the arm or the held truss touches a stem (the tick at
+    which the controller's collision halt would stop the arm), None if none does."""
+    if not len(q) or not len(stems):
+        return None
+    touching = np.flatnonzero(clearance(kinematics, q, stems, capsules, holding_truss) <= 0.0)
+    return int(touching[0]) if len(touching) else None
 
 
 def _speed(limiter: JointLimiter) -> float:

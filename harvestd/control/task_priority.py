@@ -6,8 +6,10 @@ status code, like moveit_servo's core: no I/O, no state, no threads.
 Main task (eq. 10-12). The pick needs five degrees of freedom: the TCP position and the two tilts
 that keep the approach axis horizontal and the blades level; the yaw about the vertical is free.
 With the TCP Jacobian `J` (rows [linear; angular], base axes), `J_d` is its first five rows and the
-task velocity is `y_d = [v; w_x; w_y]`, `v = -k_p e_p` shaped to the speed and deceleration limits
-(`e_p = p_c - p_d`, eq. 12) and `w = k_o e_o` with the orientation error of eq. 12,
+task velocity is `y_d = [v; w_x; w_y]` with `e_p = p_c - p_d` (eq. 12): `v = -k_p e_p` shaped to the
+speed and (jerk-aware) deceleration limits for a fixed target, or `v = v_ref - k_p e_p` for a target
+moving along a planned line with velocity `v_ref` (the rollout's straight moves); `w = k_o e_o` with
+the orientation error of eq. 12,
 `e_o = (n_c × n_d + o_c × o_d + a_c × a_d) / 2`, the rotation (base frame, to first order) that turns
 the current tool axes n, o, a into the target's. Then `qd = J_d^+ y_d + (I - J_d^+ J_d) qd_h`, with a
 damped least-squares inverse where `sqrt(det(J_d J_d^T))` drops below `singular_threshold`
