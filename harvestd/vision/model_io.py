@@ -10,7 +10,6 @@ reads, the same as a user's YOLOv5-style export.
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import warnings
 import zipfile
 from collections.abc import Iterator
@@ -121,7 +120,7 @@ def export_onnx(net: YoloNet, path: str | Path, input_size: int) -> None:
     """Export through torch's TorchScript-based ONNX exporter (OpenCV's DNN reads opset 13)."""
     module = YoloExport(net.eval(), input_size).eval()
     example = torch.zeros(1, 3, input_size, input_size)
-    with _without_onnx_package(), torch.no_grad():
+    with torch.no_grad():
         torch.onnx.export(
             module,
             (example,),
@@ -139,26 +138,6 @@ def _quiet_torchscript_deprecation() -> Iterator[None]:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r".*torch\.jit.* is deprecated", category=DeprecationWarning)
         yield
-
-
-@contextlib.contextmanager
-def _without_onnx_package() -> Iterator[None]:
-    """Let torch's exporter run without the `onnx` Python package.
-
-    The C++ exporter writes the whole model; the package is needed only to splice in custom onnxscript
-    functions, which this network has none of. Without the package installed, that step is skipped.
-    """
-    if importlib.util.find_spec("onnx") is not None:
-        yield
-        return
-    from torch.onnx._internal.torchscript_exporter import onnx_proto_utils
-
-    original = onnx_proto_utils._add_onnxscript_fn
-    onnx_proto_utils._add_onnxscript_fn = lambda model_bytes, custom_opsets: model_bytes
-    try:
-        yield
-    finally:
-        onnx_proto_utils._add_onnxscript_fn = original
 
 
 def _require_file(path: Path) -> None:
