@@ -127,3 +127,14 @@ def test_clearance_of_configurations_is_the_minimum_over_capsules_and_is_vectori
         brute = min(brute_segment_to_points(a[m], b[m], curve) - r for m, r in enumerate(radii)) - 0.008
         assert batch[i] == pytest.approx(brute, abs=1e-4)
     assert batch[0] < 0.0  # the gripper tip is 5 cm from the stem axis: inside the gripper capsule + stem
+
+
+def test_the_point_query_matches_the_segment_query():
+    obstacles = StemObstacles(STEMS)
+    rng = np.random.default_rng(5)
+    for p in rng.uniform([-0.4, -0.8, -0.6], [0.4, -0.2, 1.6], (200, 3)):
+        fast = obstacles.nearest_stem_point(p)
+        general = obstacles.nearest_of(obstacles.segment_distances(p, p))
+        assert fast.stem == general.stem
+        assert fast.axis_distance == pytest.approx(general.axis_distance, abs=1e-12)
+        assert np.allclose(fast.point, general.point) and np.allclose(fast.tangent, general.tangent)

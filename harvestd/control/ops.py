@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -53,7 +53,6 @@ from harvestd.control.subspaces import (
     stem_bearings,
     yaw_samples,
 )
-from harvestd.control.transforms import approach_pose
 from harvestd.vision.environment import EnvironmentModel, build_environment_model
 from harvestd.vision.stems import StemCurve
 
@@ -65,7 +64,7 @@ _ALTERNATIVES = 3  # picks in other sub-spaces kept for the rollout to fall back
 _BRANCH_STEP = 1.5  # rad: a waypoint's configuration this near the pick's is on its IK branch
 _TRANSFER_STEP = 0.05  # rad: samples of a joint-space move checked against the row's front
 _SINGULAR_AT_ZERO = [2, 4]  # q3 = 0: the stretched elbow; q5 = 0: the wrist singularity
-_LINE_STEP = 0.05  # m between the entry (exit) distances tried when the furthest is off the branch
+_LINE_STEP = 0.1  # m between the entry (exit) distances tried when the furthest is off the branch
 _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
 
 
@@ -279,7 +278,7 @@ class OpsPlanner:
         )
 
         survivors = np.flatnonzero(has_exit & enters & reachable)
-        solutions = [self._well_placed(self.kinematics.ik(approach_pose(pick, float(yaws[j])), q0)) for j in survivors]
+        solutions = [self._well_placed(self.kinematics.ik(approach_poses(pick, float(yaws[j])), q0)) for j in survivors]
         which = np.concatenate([np.full(len(q), j) for j, q in zip(survivors, solutions, strict=True)] + [[]])
         q_all = np.concatenate([*solutions, np.zeros((0, 6))])
         scores = self._scores(q0, q_all)
@@ -353,55 +352,69 @@ class OpsPlanner:
         """The waypoints of a pick candidate and the place configuration, or why there are none.
 
         Inside the plant the moves are Cartesian: entry -> pick along the approach axis, pick -> lift
-        -> exit; each waypoint's IK solution nearest q_pick must lie on q_pick's branch (no joint more
-        than `_BRANCH_STEP` away), so the controller can follow the straight lines. Outside, the moves
-        are in joint space and free (`_free`: clear of the modelled stems where the camera looked, in front
-        of the row elsewhere), straight when they are, else split so that the base joint turns while the
-        TCP is near the base:
-        to the entry, first the entry's posture at home's base angle, then the base joint; to the
-        place, first the base joint at the exit's posture, then the place's posture.
+        -> exit; each waypoint's IK solution nearest q_pick must lie on q_pick's branch (`_on_branch`)
+        and be well conditioned, so the controller can follow the straight lines. Outside, the moves
+        are in joint space and free (`_free`: clear of the modelled stems where the camera looked, in
+        front of the row elsewhere), straight when they are, else split in two with the base joint
+        turned on its own. The entry and the exit are the points on the approach line nearest the pick
+        point (from `entry_distance`, `exit_distance`) whose joint-space moves are free: the shortest
+        Cartesian moves, which are the slow ones.
         """
         theta, q_pick = candidate.theta, np.array(candidate.q)
         p = self.params
         yaw = np.array([theta])
         raised = pick + np.array([0.0, 0.0, candidate.lift])
-        entry = self._on_line(
-            pick, theta, q_pick, p.entry_distance, float(self._back_distance(pick, yaw, p.entry_distance)[0])
+        obstacles = StemObstacles(stems)
+        scene = _Surroundings(
+            obstacles, self._row_front(pick), pick, np.asarray(self.config.environment.crop_half_extent)
         )
-        q_lift = self._on_branch(raised, theta, q_pick)
-        exit_ = None
-        if q_lift is not None:
-            exit_ = self._on_line(
-                raised, theta, q_lift, p.exit_distance, float(self._back_distance(pick, yaw, p.exit_distance)[0])
-            )
-        if entry is None:
-            return "the entry waypoint is not on the pick configuration's IK branch"
-        if exit_ is None:
-            return "the exit waypoint is not on the pick configuration's IK branch"
-        (entry, q_entry), (exit_point, q_exit) = entry, exit_
-        q_place = self._place_configuration(place, q_exit)
-        if q_place is None:
-            return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
 
         def joint_waypoint(name: str, phase: Phase, q: FloatArray, held: bool, stop: bool) -> Waypoint:
             T = self.kinematics.fk(q)
             return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()))
 
-        obstacles = StemObstacles(stems)
-        frames = self.kinematics.frame_poses_batch(np.stack((q_entry, q_exit)))
-        entry_clear = self.capsules.clearances(frames[0], obstacles, holding_truss=False).min()
-        exit_clear = self.capsules.clearances(frames[1], obstacles, holding_truss=True)[:4].min()
-        if min(entry_clear, exit_clear) < self.params.arm_clearance:
-            return "the arm would touch a stem at the entry or the exit waypoint"
-        scene = _Surroundings(
-            obstacles, self._row_front(pick), pick, np.asarray(self.config.environment.crop_half_extent)
-        )
-        approach = self._transfer(q_init, q_entry, False, scene, turn_last=True)
-        carry = self._transfer(q_exit, q_place, True, scene, turn_last=False)
-        if approach is None:
-            return "no free way from q_init to the entry"
-        if carry is None:
-            return "no free way from the exit to the place pose"
+        # The entry: the nearest to the pick point (the shortest straight move) with a free way from q_init.
+        entry, why = None, "the entry waypoint is not on the pick configuration's IK branch"
+        longest = float(self._back_distance(pick, yaw, p.entry_distance)[0])
+        for point, q_entry in self._on_line(pick, theta, q_pick, p.entry_distance, longest):
+            tip = obstacles.nearest_stem_point(point)
+            if tip is not None and tip.clearance - p.sweep.gripper_radius < p.sweep.d1:
+                why = f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm"
+                continue
+            if self.capsules.clearances(self.kinematics.frame_poses(q_entry), obstacles, False).min() < p.arm_clearance:
+                why = "the arm would touch a stem at the entry waypoint"
+                continue
+            approach = self._transfer(q_init, q_entry, False, scene, turn_last=True)
+            if approach is None:
+                why = "no free way from q_init to the entry"
+                continue
+            entry = (q_entry, approach)
+            break
+        if entry is None:
+            return why
+        q_lift = self._on_branch(raised, theta, q_pick)
+        if q_lift is None:
+            return "the lift waypoint is not on the pick configuration's IK branch"
+        # The exit: likewise the nearest to the pick point with a free way to the place pose.
+        exit_, why = None, "the exit waypoint is not on the pick configuration's IK branch"
+        longest = float(self._back_distance(pick, yaw, p.exit_distance)[0])
+        for point, q_exit in self._on_line(raised, theta, q_lift, p.exit_distance, longest):
+            frames = self.kinematics.frame_poses(q_exit)
+            if self.capsules.clearances(frames, obstacles, True)[:4].min() < p.arm_clearance:
+                why = "the arm would touch a stem at the exit waypoint"
+                continue
+            q_place = self._place_configuration(place, q_exit)
+            if q_place is None:
+                return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
+            carry = self._transfer(q_exit, q_place, True, scene, turn_last=False)
+            if carry is None:
+                why = "no free way from the exit to the place pose"
+                continue
+            exit_ = (point, q_exit, q_place, carry)
+            break
+        if exit_ is None:
+            return why
+        (q_entry, approach), (exit_point, q_exit, q_place, carry) = entry, exit_
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True))
@@ -466,18 +479,16 @@ class OpsPlanner:
 
     def _on_line(
         self, start: FloatArray, theta: float, q_ref: FloatArray, shortest: float, longest: float
-    ) -> tuple[FloatArray, FloatArray] | None:
-        """The point furthest back along b(theta) from `start`, between `shortest` and `longest`, whose
-        configuration is on q_ref's branch and well conditioned, with that configuration (tried in steps
-        of `_LINE_STEP`)."""
+    ) -> Iterator[tuple[FloatArray, FloatArray]]:
+        """Points back along b(theta) from `start`, from `shortest` to `longest` in steps of `_LINE_STEP`,
+        whose configuration is on q_ref's branch and well conditioned, with that configuration."""
         back = body_direction(theta)
         count = max(1, math.ceil((longest - shortest) / _LINE_STEP))
-        for distance in np.linspace(longest, shortest, count + 1):
+        for distance in np.linspace(shortest, max(shortest, longest), count + 1):
             point = start + float(distance) * back
             q = self._on_branch(point, theta, q_ref)
             if q is not None and self._conditioned(q):
-                return point, q
-        return None
+                yield point, q
 
     def _conditioned(self, q: FloatArray) -> bool:
         """Far enough from singularities for the controller's straight moves: the 5-DOF task's
@@ -491,7 +502,7 @@ class OpsPlanner:
         their singularities at zero: a straight move across the wrist singularity (which lies across
         many horizontal approaches of this arm, where q1 - theta changes sign) leaves the line by
         centimetres under the damped least squares."""
-        solutions = self._within_margin(self.kinematics.ik(approach_pose(point, theta), q_ref))
+        solutions = self._within_margin(self.kinematics.ik(approach_poses(point, theta), q_ref))
         if not len(solutions):
             return None
         q = solutions[0]
@@ -622,7 +633,7 @@ class OpsPlanner:
         reachable = _PLACE_YAWS[self.kinematics.reachable(poses)]
         outward = math.atan2(point[0], -point[1])
         order = np.argsort(np.abs((reachable - outward + math.pi) % (2 * math.pi) - math.pi))
-        solutions = [self.kinematics.ik(approach_pose(point, float(t))) for t in reachable[order[:_PLACE_TRIED]]]
+        solutions = [self.kinematics.ik(approach_poses(point, float(t))) for t in reachable[order[:_PLACE_TRIED]]]
         self._place_cache[place] = np.concatenate([*solutions, np.zeros((0, 6))])
         return self._place_cache[place]
 
