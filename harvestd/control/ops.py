@@ -63,7 +63,7 @@ _PLACE_TRIED = 3  # reachable place yaws nearest the outward direction that get 
 _ALTERNATIVES = 3  # picks in other sub-spaces kept for the rollout to fall back on
 _BRANCH_STEP = 1.5  # rad: a waypoint's configuration this near the pick's is on its IK branch
 _TRANSFER_STEP = 0.05  # rad: samples of a joint-space move checked against the row's front
-_SINGULAR_AT_ZERO = [2, 4]  # q3 = 0: the stretched elbow; q5 = 0: the wrist singularity
+_SINGULAR_AT_ZERO = [2]  # q3 = 0: the stretched elbow (the wrist's, q5 = 0, is crossed: see _on_branch)
 _LINE_STEP = 0.1  # m between the entry (exit) distances tried when the furthest is off the branch
 _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
 
@@ -498,10 +498,11 @@ class OpsPlanner:
 
     def _on_branch(self, point: FloatArray, theta: float, q_ref: FloatArray) -> FloatArray | None:
         """The IK solution at the horizontal pose at `point` nearest `q_ref`, if it is on q_ref's branch: no
-        joint more than `_BRANCH_STEP` away, and the elbow (q3) and the wrist (q5) on the same side of
-        their singularities at zero: a straight move across the wrist singularity (which lies across
-        many horizontal approaches of this arm, where q1 - theta changes sign) leaves the line by
-        centimetres under the damped least squares."""
+        joint more than `_BRANCH_STEP` away, and the elbow (q3) on the same side of its singularity at
+        zero. The wrist singularity (q5 = 0, where q1 - theta changes sign for these horizontal poses)
+        lies across many approaches of this arm; refusing to cross it refused a fifth of the greenhouse
+        picks, while the damped least squares crosses it slower but without touching a stem (measured
+        on 60 scenes), so the ends' conditioning (`_conditioned`) is what is asked."""
         solutions = self._within_margin(self.kinematics.ik(approach_poses(point, theta), q_ref))
         if not len(solutions):
             return None
