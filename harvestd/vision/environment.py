@@ -51,8 +51,8 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 NOISE = -1  # DBSCAN label of points in no cluster
-_FIT_ITERATIONS = 10
-_FIT_TOLERANCE = 1e-5  # m: a Gauss-Newton step this small has converged
+_FIT_ITERATIONS = 6
+_FIT_TOLERANCE = 5e-5  # m: a Gauss-Newton step this small has converged
 _HUBER = 0.002  # m: residuals beyond this are down-weighted in the axis fit (noise, stray points)
 _MAX_FIT_POINTS = 300  # an evenly strided subset of a cluster this large pins its eleven parameters
 _RADIUS_RANGE = (0.25, 1.25)  # a thin tube's fitted radius stays within these multiples of the nominal
