@@ -10,6 +10,7 @@ import pytest
 from stem_scenes import stem
 
 from harvestd.config import Config
+from harvestd.control.collision import StemObstacles
 from harvestd.control.ops import OpsPlanner, approach_poses, manipulability
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose
@@ -151,7 +152,7 @@ def test_eq5_picks_the_best_scoring_configuration(planner):
     # Every better-scoring pick fails the later checks (a reachable, same-branch path to it).
     for theta, q in better:
         candidate = dataclasses.replace(plan.chosen, theta=theta, q=tuple(q), lift=0.0)
-        assert isinstance(planner.path(PICK, candidate, Q_INIT, place, []), str)
+        assert isinstance(planner.path(PICK, candidate, Q_INIT, place, StemObstacles([])), str)
 
 
 def test_batch_helpers_match_the_kinematics(planner):

@@ -286,7 +286,8 @@ class OpsPlanner:
             PickCandidate(int(owner[j]), float(yaws[j]), float(exits.lift[j]), tuple(q.tolist()), float(score))
             for j, q, score in zip(which.astype(int), q_all, scores, strict=True)
         ]
-        verdict = self._clear_per_sub_space(candidates, StemObstacles(stems))
+        obstacles = StemObstacles(stems)
+        verdict = self._clear_per_sub_space(candidates, obstacles)
         best = sorted((c for c in verdict.values() if c is not None), key=lambda c: -c.score)
         chosen = best[0] if best else None
 
@@ -309,14 +310,13 @@ class OpsPlanner:
             return refuse(_no_feasible_reason(sub_spaces_t), sub_spaces_t)
 
         failures: dict[tuple[int, float], str] = {}
-        obstacles = StemObstacles(stems)
         clear = {id(c) for c in best}
         ranked = [c for c in sorted(candidates, key=lambda c: -c.score) if verdict.get(c.sub_space) is not None]
         ranked = [c for c in ranked if c.score <= verdict[c.sub_space].score]  # checked, or not yet, by the arm test
         for rank, candidate in enumerate(ranked):
             if id(candidate) not in clear and not self._arm_clear(candidate, obstacles):
                 continue
-            path = self.path(pick, candidate, q0, place, stems)
+            path = self.path(pick, candidate, q0, place, obstacles)
             if isinstance(path, str):
                 failures.setdefault((candidate.sub_space, round(math.degrees(candidate.theta))), path)
                 if len(failures) >= _MAX_PATH_TRIES:
@@ -347,7 +347,7 @@ class OpsPlanner:
         candidate: PickCandidate,
         q_init: FloatArray,
         place: FloatArray,
-        stems: Sequence[StemCurve],
+        obstacles: StemObstacles,
     ) -> tuple[tuple[Waypoint, ...], FloatArray] | str:
         """The waypoints of a pick candidate and the place configuration, or why there are none.
 
@@ -364,7 +364,6 @@ class OpsPlanner:
         p = self.params
         yaw = np.array([theta])
         raised = pick + np.array([0.0, 0.0, candidate.lift])
-        obstacles = StemObstacles(stems)
         scene = _Surroundings(
             obstacles, self._row_front(pick), pick, np.asarray(self.config.environment.crop_half_extent)
         )

@@ -107,7 +107,7 @@ def plan_pick_ops(
         if index >= len(attempts):
             started = time.perf_counter()
             candidate = ops.alternatives[index - 1]
-            path = planner.path(pick, candidate, q0, place, stems)
+            path = planner.path(pick, candidate, q0, place, obstacles)
             plan_time += time.perf_counter() - started
             if isinstance(path, str):
                 failures.append(f"sub-space {candidate.sub_space}: {path}")
