@@ -114,7 +114,7 @@ class EnvironmentConfig:
     max_fit_residual: float = _opt(0.004, POSITIVE, 1.0)
     max_stem_radius: float = _opt(0.1, POSITIVE, 1.0)
     stem_radius: float = _opt(0.008, POSITIVE, 0.2)
-    depth_window_px: int = _opt(5, 1, 51)
+    depth_window_px: int = _opt(9, 1, 51)
     cloud_stride_px: int = _opt(2, 1, 16)
 
 
