@@ -32,6 +32,7 @@ When no sub-space is feasible, the plan says which filter removed each one.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Iterator, Sequence
@@ -434,14 +435,22 @@ class OpsPlanner:
         self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings, turn_last: bool
     ) -> list[FloatArray] | None:
         """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`): straight
-        if it is free, else in two moves, the base joint turned on its own last (first q_b's posture at
-        q_a's base angle; `turn_last`) or first, the preferred order tried first; None if none is free."""
+        if it is free, else in pieces that move groups of joints one after the other: the base joint
+        on its own last (q_b's posture first, at q_a's base angle; `turn_last`) or first, then orders
+        of the base, the shoulder and elbow, and the wrist; None if none is free."""
         if self._free(q_a, q_b, holding_truss, scene):
             return []
-        for last in (turn_last, not turn_last):
-            via = np.concatenate(([q_a[0]], q_b[1:]) if last else ([q_b[0]], q_a[1:]))
-            if self._free(q_a, via, holding_truss, scene) and self._free(via, q_b, holding_truss, scene):
-                return [via]
+        base, arm, wrist = (0,), (1, 2), (3, 4, 5)
+        two = [(arm + wrist, base), (base, arm + wrist)] if turn_last else [(base, arm + wrist), (arm + wrist, base)]
+        orders = [*two, (wrist, arm, base), (arm, wrist, base), (base, wrist, arm), (base, arm, wrist)]
+        for order in orders:
+            points, q = [q_a], q_a.copy()
+            for group in order:
+                q = q.copy()
+                q[list(group)] = q_b[list(group)]
+                points.append(q)
+            if all(self._free(x, y, holding_truss, scene) for x, y in itertools.pairwise(points)):
+                return points[1:-1]
         return None
 
     def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:
