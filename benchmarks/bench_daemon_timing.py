@@ -8,9 +8,10 @@ the simulated controller's arrival log of servo targets (the ground truth of `Si
 in-process through `SimArcsThread.servo_log` every few seconds so the ring never wraps):
 
 - lateness of each arrival against the ideal 8 ms grid (phase of the earliest arrivals): median,
-  p99, max, and the ticks later than one period (8 ms), listed: the VM host stalls now and then for
-  10-18 ms, and those ticks are counted here, not hidden;
-- grid slots with no arrival while streaming (deadlines the loop skipped after a late wake);
+  p99, max. A tick later than one period takes the next slot (the loop never carries lateness into
+  the next tick), so its own slot stays empty: the empty slots are the ticks later than 8 ms, counted
+  here, and the gaps of two periods or more between arrivals are listed (the VM host stalls now and
+  then for 10-18 ms: those ticks are counted, not hidden);
 - the per-truss cycle time (perceiving to release) median, and what the world says was harvested.
 
 A fault (the controller refusing a target, say) is answered as an operator would: `resume`, so the run
@@ -20,21 +21,25 @@ goes on; faults are counted in the report.
         [--worker process|thread] [--simulator fifo|other]
 
 Goals: lateness p99 <= 1 ms, no tick later than 8 ms. The machine has 2 cores shared with whatever
-else runs; say so when quoting the figures.
+else runs; say so when quoting the figures. To tell the daemon's lateness from the machine's, a bare
+SCHED_FIFO thread is timed for 10 s before and after the run (the machine baseline).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import os
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -44,7 +49,10 @@ import numpy as np
 from harvestd.commands.run import SIMULATOR_PRIORITY, start_realtime
 from harvestd.config import Config, HarvestConfig, RecordConfig, ZenohConfig
 from harvestd.daemon import Daemon
+from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.outcomes import Outcome
+from harvestd.realtime import make_current_thread_realtime
+from harvestd.servo_loop import LoopStats
 from harvestd.states import State
 from harvestd.worker import SimScene
 from sim_drivers.arcs import SimArcsThread
@@ -52,6 +60,7 @@ from sim_drivers.greenhouse import generate_greenhouse
 from sim_drivers.world import SimWorld, WorldEventKind
 
 LOG_READ_INTERVAL_S = 5.0
+BASELINE_S = 10.0
 STALL_MS = 8.0
 
 
@@ -80,18 +89,40 @@ class RotatingScene:
         return True
 
 
+ServoLogReader = Callable[[int], tuple[int, np.ndarray]]
+
+
+def in_process_log(sim: SimArcsThread) -> ServoLogReader:
+    return sim.servo_log
+
+
+def remote_log(control: AuboSyncClient) -> ServoLogReader:
+    """`Sim.getServoLog` over the wire, page after page."""
+
+    def read(start: int) -> tuple[int, np.ndarray]:
+        rows, index = [], start
+        while True:
+            page = control.call("Sim.getServoLog", [index])
+            rows.extend(page["entries"])
+            if page["next"] == index or not page["entries"]:
+                return index, np.array(rows).reshape(-1, 7)
+            index = page["next"]
+
+    return read
+
+
 class ArrivalLog:
     """Pages the simulator's servo log out as it grows (its ring holds ~13 minutes at 125 Hz)."""
 
-    def __init__(self, sim: SimArcsThread) -> None:
-        self._sim = sim
+    def __init__(self, read: ServoLogReader) -> None:
+        self._read = read
         self._next = 0
         self._rows: list[np.ndarray] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="arrival-log", daemon=True)
 
     def start(self) -> None:
-        self._next, _ = self._sim.servo_log(0)  # from now on: the daemon's start-up homing is no servo stream
+        self._next, _ = self._read(0)  # from now on: the daemon's start-up homing is no servo stream
         self._thread.start()
 
     def _run(self) -> None:
@@ -99,7 +130,7 @@ class ArrivalLog:
             self.read()
 
     def read(self) -> None:
-        self._next, rows = self._sim.servo_log(self._next)
+        self._next, rows = self._read(self._next)
         if len(rows):
             self._rows.append(rows)
 
@@ -123,6 +154,58 @@ def lateness_against_grid(arrivals: np.ndarray, period: float) -> tuple[np.ndarr
     return lateness, skipped
 
 
+SIMULATORS = {
+    "fifo": "a thread of the daemon's process at SCHED_FIFO",
+    "other": "a thread of the daemon's process at SCHED_OTHER",
+    "subprocess": "`harvestd sim-arm`, a process of its own at SCHED_FIFO",
+}
+
+
+@contextlib.contextmanager
+def simulator_process(priority: int) -> Iterator[tuple[str, int]]:
+    port = free_port()
+    command = [sys.executable, "-m", "harvestd", "sim-arm", "--port", str(port)]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout is not None
+        if "listening" not in process.stdout.readline():
+            raise SystemExit("sim-arm did not start")
+        with contextlib.suppress(PermissionError):
+            os.sched_setscheduler(process.pid, os.SCHED_FIFO, os.sched_param(priority))
+        yield "127.0.0.1", port
+    finally:
+        process.terminate()
+        process.wait(10)
+
+
+def machine_baseline(seconds: float, period: float, priority: int) -> str:
+    """A bare SCHED_FIFO thread waking every period in an otherwise idle process: what the machine allows now.
+    When this thread is late, no servo loop can be on time (the VM host stalls its cores)."""
+    lateness: list[float] = []
+
+    def tick() -> None:
+        make_current_thread_realtime(priority)
+        origin = time.monotonic()
+        for k in range(1, round(seconds / period)):
+            deadline = origin + k * period
+            remaining = deadline - time.monotonic() - 2e-4
+            if remaining > 0:
+                time.sleep(remaining)
+            while time.monotonic() < deadline:
+                pass
+            lateness.append(time.monotonic() - deadline)
+
+    thread = threading.Thread(target=tick, name="baseline")
+    thread.start()
+    thread.join()
+    late = np.array(lateness) * 1e3
+    p50, p99 = np.percentile(late, [50, 99])
+    return (
+        f"machine baseline (a bare SCHED_FIFO thread, {seconds:g} s): lateness median {p50:.2f} ms, p99 {p99:.2f} ms, "
+        f"max {late.max():.2f} ms, {int((late > period * 1e3).sum())} of {len(late)} later than one period"
+    )
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -142,12 +225,15 @@ def main() -> None:
     )
     parser.add_argument(
         "--simulator",
-        choices=("fifo", "other"),
+        choices=("fifo", "other", "subprocess"),
         default="fifo",
-        help="the in-process simulator's thread at SCHED_FIFO below the servo thread, or at SCHED_OTHER",
+        help="the simulator in this process at SCHED_FIFO below the servo thread or at SCHED_OTHER, or "
+        "`harvestd sim-arm` in a process of its own at SCHED_FIFO (no world there: every cut misses; timing only)",
     )
     args = parser.parse_args()
     run_seconds = args.minutes * 60.0
+    period = 1.0 / Config().servo.rate_hz
+    before = machine_baseline(BASELINE_S, period, Config().servo.realtime_priority)
 
     with tempfile.TemporaryDirectory() as tmp:
         record = "" if args.no_record else str(Path(tmp) / "bench.mcap")
@@ -160,24 +246,31 @@ def main() -> None:
             record=dataclasses.replace(RecordConfig(), path=record),
         )
         world = SimWorld.from_seed(args.seed, config)
-        sim = SimArcsThread(model=config.arm.model, on_tool_output=world.on_tool_output)
-        host, port = start_realtime(sim, SIMULATOR_PRIORITY) if args.simulator == "fifo" else sim.start()
-        config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, host=host, port=port))
-        try:
+        with contextlib.ExitStack() as stack:
+            if args.simulator == "subprocess":
+                host, port = stack.enter_context(simulator_process(SIMULATOR_PRIORITY))
+                control = stack.enter_context(AuboSyncClient(host, port, timeout=5.0))
+                read = remote_log(control)
+            else:
+                sim = SimArcsThread(model=config.arm.model, on_tool_output=world.on_tool_output)
+                host, port = start_realtime(sim, SIMULATOR_PRIORITY) if args.simulator == "fifo" else sim.start()
+                stack.callback(sim.stop)
+                read = in_process_log(sim)
+            config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, host=host, port=port))
             started = time.monotonic()
             scenes = RotatingScene(world, config)
             daemon = Daemon(config, scene_source=scenes, say=_print, worker_placement=args.worker)
-            log = ArrivalLog(sim)
+            log = ArrivalLog(read)
             asyncio.run(_run(daemon, log, scenes, run_seconds))
             arrivals = log.stop()
             wall = time.monotonic() - started
-        finally:
-            sim.stop()
         recorded = Path(record).stat().st_size if record else 0
 
-    scheduling = "SCHED_FIFO" if args.simulator == "fifo" else "SCHED_OTHER"
-    print(f"\nworker in a {args.worker}, simulator thread at {scheduling}")
-    report(daemon, world, scenes, arrivals, 1.0 / config.servo.rate_hz, wall, recorded)
+    after = machine_baseline(BASELINE_S, period, config.servo.realtime_priority)
+    print(f"\nworker in a {args.worker}, simulator: {SIMULATORS[args.simulator]}")
+    print(f"before the run, {before}")
+    print(f"after the run, {after}")
+    report(daemon, world, scenes, arrivals, period, wall, recorded)
 
 
 def _print(line: str) -> None:
@@ -195,10 +288,24 @@ async def _run(daemon: Daemon, log: ArrivalLog, scenes: RotatingScene, seconds: 
     scenes.until(time.monotonic() + seconds)
     asyncio.get_running_loop().call_later(seconds, daemon.request_shutdown)
     operator = asyncio.create_task(_resume_after_faults(daemon))
+    sampler = asyncio.create_task(_sample_loop_statistics(daemon))
     try:
         await task
     finally:
         operator.cancel()
+        sampler.cancel()
+
+
+LOOP_SECONDS: list[LoopStats] = []
+
+
+async def _sample_loop_statistics(daemon: Daemon) -> None:
+    """The servo loop's own view, one window a second: how late it woke, how long the controller took."""
+    while True:
+        await asyncio.sleep(1.0)
+        stats = daemon.servo_statistics()
+        if stats is not None:
+            LOOP_SECONDS.append(stats)
 
 
 async def _resume_after_faults(daemon: Daemon) -> None:
@@ -228,14 +335,28 @@ def report(
     lateness, skipped = lateness_against_grid(arrivals[:, 0], period)
     late_ms = lateness * 1e3
     p50, p99 = np.percentile(late_ms, [50, 99])
-    stalls = np.sort(late_ms[late_ms > STALL_MS])[::-1]
+    gaps_ms = np.diff(arrivals[:, 0]) * 1e3
+    stalls = np.sort(gaps_ms[gaps_ms > 2 * STALL_MS - 0.5])[::-1]
     print(
-        f"servo targets at the controller: {len(arrivals)} over {arrivals[-1, 0] - arrivals[0, 0]:.0f} s, "
-        f"lateness median {p50:.2f} ms, p99 {p99:.2f} ms, max {late_ms.max():.2f} ms"
+        f"servo targets at the controller: {len(arrivals)} over {arrivals[-1, 0] - arrivals[0, 0]:.0f} s; lateness "
+        f"against the {period * 1e3:g} ms grid: median {p50:.2f} ms, p99 {p99:.2f} ms, max {late_ms.max():.2f} ms"
     )
-    listed = ", ".join(f"{v:.1f}" for v in stalls[:10])
-    print(f"ticks later than one period ({STALL_MS:g} ms): {len(stalls)}" + (f" ({listed} ms ...)" if listed else ""))
-    print(f"grid slots skipped: {skipped}")
+    slots = len(arrivals) + skipped
+    print(
+        f"ticks later than one period (their slot stays empty, the tick takes the next): {skipped} of {slots} "
+        f"({100 * skipped / slots:.2f} %)"
+    )
+    listed = f" (longest: {', '.join(f'{v:.1f}' for v in stalls[:10])} ms)" if len(stalls) else ""
+    print(f"gaps between arrivals of two periods or more: {len(stalls)}{listed}")
+    if LOOP_SECONDS:
+        wake = np.array([s.lateness_p99_ms for s in LOOP_SECONDS])
+        reply = np.array([s.reply_p99_ms for s in LOOP_SECONDS])
+        print(
+            f"the servo loop's own view, per second: wake-up lateness p99 median {np.median(wake):.2f} ms "
+            f"(worst second {wake.max():.2f}), reply time p99 median {np.median(reply):.2f} ms "
+            f"(worst {reply.max():.2f}); deadlines it missed {LOOP_SECONDS[-1].missed}, "
+            f"late replies {LOOP_SECONDS[-1].late_replies}"
+        )
     assert daemon.cycle is not None
     results = daemon.cycle.book.results
     cycles = [r.cycle_time_s for r in results if r.ok and r.cycle_time_s is not None]

@@ -35,6 +35,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import os
 import signal
 import time
 from collections.abc import Awaitable, Callable, Coroutine, Mapping
@@ -60,6 +61,7 @@ from harvestd.recording import Recorder
 from harvestd.sd_notify import Notifier, WatchdogFeeder
 from harvestd.servo_loop import (
     ArmStopped,
+    LoopStats,
     MotionFinished,
     PhaseEntered,
     SampleRing,
@@ -83,7 +85,6 @@ POWER_UP_TIMEOUT_S = 30.0
 UNLOCK_TIMEOUT_S = 5.0
 TF_INTERVAL_S = 0.1  # frame transforms (and the held truss) in the recording
 SERVO_CALL_TIMEOUT_S = 10.0  # arming, holding, disarming: answered within a tick or a brake
-STOP_WAIT_S = 5.0
 SETTLE_TOLERANCE_RAD = 5e-4  # measured joints this close to the last target: the arm is there (~0.3 mm at the TCP)
 REST_STEP_RAD = 1e-6  # successive targets this close: the stream is at rest
 
@@ -168,6 +169,10 @@ class Daemon:
     def request_shutdown(self) -> None:
         self._shutdown.set()
 
+    def servo_statistics(self) -> LoopStats | None:
+        """The servo loop's own timing over the last second (what `loop` publishes), None before it runs."""
+        return None if self._servo is None else self._servo.statistics()
+
     async def wait_started(self) -> None:
         await self._started.wait()
 
@@ -210,10 +215,12 @@ class Daemon:
         worker.start()
         stack.callback(worker.close)
         self.cycle = HarvestCycle(config, worker, self)
+        self.states.enter(State.HOMING, phase="home")
         try:
             seconds = await self._home_by_move_joint()
         except AuboError as exc:
             raise ControllerError(f"arm start-up failed: cannot home: {exc}") from None
+        self.states.enter(State.IDLE)
         self._say(f"homed to {list(config.arm.home_deg)} deg in {seconds:.1f} s")
         await self._start_servo(stack)
         self._telemetry = Telemetry(config, handler=from_asyncio(asyncio.get_running_loop(), self.command))
@@ -234,12 +241,22 @@ class Daemon:
         notifier = Notifier()
         feeder = WatchdogFeeder(notifier, lambda: self._servo is not None and self._servo.alive)
         feeder.start()
+        self._raise_daemon_threads()
         stack.callback(feeder.stop)
         stack.callback(notifier.stopping)
         record = f", recording {config.record.path}" if config.record.path else ""
         realtime = self._servo.realtime.describe()
         notifier.ready(f"homed and idle; servo loop {realtime}")
         self._say(f"ready: servo loop {realtime}, detector {Path(source).name}{record}")
+
+    def _raise_daemon_threads(self) -> None:
+        """Every other thread of this process to SCHED_FIFO below the servo thread (see the module docstring)."""
+        priority = self.config.servo.realtime_priority // 2
+        raised, why = raise_process_threads(priority)
+        if why:
+            log.warning("daemon threads stay SCHED_OTHER: %s", why)
+        else:
+            log.info("%d daemon threads at SCHED_FIFO %d", raised, priority)
 
     async def _controller_kinematics(self, arm: AuboRpcClient) -> DHParams | None:
         if not self.config.arm.use_controller_kinematics:
@@ -393,12 +410,9 @@ class Daemon:
     async def _home_by_move_joint(self) -> float:
         """Home with the controller's own moveJoint (start-up, recovery): the servo loop must be disarmed."""
         assert self._arm is not None
-        self.states.enter(State.HOMING, phase="home")
-        seconds = await self._arm.home(
+        return await self._arm.home(
             self._q_home, speed=self.config.arm.home_speed, acceleration=self.config.arm.home_acceleration
         )
-        self.states.enter(State.IDLE)
-        return seconds
 
     async def _recover(self, then_harvest: bool) -> None:
         """Out of a fault: the controller back and able to move, home, servo mode again, tools open."""
@@ -407,9 +421,7 @@ class Daemon:
         try:
             await self._bring_back_controller()
             await self._servo_call(self._servo.disarm())
-            await self._arm.home(
-                self._q_home, speed=self.config.arm.home_speed, acceleration=self.config.arm.home_acceleration
-            )
+            await self._home_by_move_joint()
             await self._servo_call(self._servo.arm())
             tool = self.config.tool
             await self._arm.set_tool_digital_output(tool.cutter_output, False)
@@ -674,6 +686,26 @@ async def _cancel(task: asyncio.Task[Any]) -> None:
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await task
+
+
+def raise_process_threads(priority: int) -> tuple[int, str]:
+    """Every thread of this process that is still SCHED_OTHER to SCHED_FIFO `priority` (threads started later
+    inherit it from whichever thread starts them). Returns how many were raised, and why none were ("" if
+    they were): priority 0, or no permission (root, CAP_SYS_NICE or systemd's LimitRTPRIO is needed)."""
+    if priority <= 0:
+        return 0, "servo.realtime_priority is 0"
+    raised = 0
+    for name in os.listdir("/proc/self/task"):
+        tid = int(name)
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+                raised += 1
+        except PermissionError:
+            return 0, "SCHED_FIFO not permitted"
+        except ProcessLookupError:
+            continue  # the thread ended meanwhile
+    return raised, ""
 
 
 def _fault_text(exc: Exception) -> str:

@@ -131,13 +131,15 @@ class HarvestCycle:
         self._pending: _Attempt | None = None
         self._preparing: asyncio.Task[None] | None = None
         self._lookahead: Lookahead | None = None
+        self._ended_before = 0  # trusses ended before this harvest (`limit` counts this one's)
 
     @property
     def recording_images(self) -> bool:
         return bool(self._config.record.path)
 
     async def run(self, limit: int = 0) -> None:
-        """Harvest until no target is left or `limit` trusses have ended (0: no limit)."""
+        """Harvest until no target is left or `limit` more trusses have ended (0: no limit)."""
+        self._ended_before = len(self.book.results)
         try:
             await self._run(limit)
         finally:
@@ -163,7 +165,7 @@ class HarvestCycle:
                 return
 
     def _reached(self, limit: int) -> bool:
-        return bool(limit) and len(self.book.results) >= limit
+        return bool(limit) and len(self.book.results) - self._ended_before >= limit
 
     # --- perceiving ----------------------------------------------------------------------------------------
 

@@ -271,6 +271,8 @@ def _initialize(config: Config, dh: DHParams | None) -> None:
     """Load once. A user's mistake (no weights file, no camera) is kept for `_ready` to report in one line:
     raised here, it would break the pool and print a traceback from the child instead."""
     global _state, _load_error
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:  # spawned from a real-time thread of the daemon
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     os.nice(WORKER_NICENESS)
     try:
         _state = _WorkerState(config, dh)
