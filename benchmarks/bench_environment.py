@@ -7,7 +7,7 @@ point of `pick_scene(seed)`, with the depth-pixel pitch chosen so that each hold
 scenes' own clouds hold 2,000-10,000). Reported: the median and p90 time of `build_environment_model`
 (crop, voxel and radius filters, DBSCAN of eq. 2, fits of eq. 3), and the error of the fitted stem
 centres at the pick height against the nearest true stem, over the true stems within 0.2 m of the pick
-point. Timings are wall-clock on a shared machine: quote them with its load.
+point. Timings are wall-clock and this thread's CPU time, on a shared machine: quote them with its load.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def main() -> None:
     config = Config()
     camera = np.array(config.camera.base_from_camera_xyz)
     half = np.array(config.environment.crop_half_extent)
-    times, errors, sizes, found, truths = [], [], [], 0, 0
+    times, cpu, errors, sizes, found, truths = [], [], [], [], 0, 0
     for seed in range(args.scenes):
         scene = pick_scene(seed, config)
         pick = scene.pick_point
@@ -45,9 +45,10 @@ def main() -> None:
         cloud = sample_stem_cloud(scene.greenhouse, pick, half, camera, rng, pixel_pitch=pitch)
         sizes.append(len(cloud))
         for _ in range(args.repeats):
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.thread_time()
             model = build_environment_model(cloud, pick, config.environment, camera)
             times.append(time.perf_counter() - started)
+            cpu.append(time.thread_time() - started_cpu)
         for stem in scene.greenhouse.stems:
             axis = stem.centre(pick[2])
             if np.hypot(*(axis[:2] - pick[:2])) > 0.2:
@@ -59,7 +60,10 @@ def main() -> None:
                 errors.append(min(distances))
     e = 1000 * np.array(errors)
     print(f"environment model on {args.scenes} greenhouse clouds of {np.median(sizes):.0f} points (median)")
-    print(f"  time     median {1000 * np.median(times):6.1f} ms  p90 {1000 * np.percentile(times, 90):6.1f} ms")
+    print(f"  time     median {1000 * np.median(times):6.1f} ms  p90 {1000 * np.percentile(times, 90):6.1f} ms (wall)")
+    print(
+        f"  CPU time median {1000 * np.median(cpu):6.1f} ms  p90 {1000 * np.percentile(cpu, 90):6.1f} ms (this thread)"
+    )
     print(f"  stems within 0.2 m of the pick point: {truths}, fitted (centre within 20 mm): {found}")
     print(
         f"  centre error at the pick height: median {np.median(e):.2f} mm, p90 {np.percentile(e, 90):.2f} mm, ", end=""

@@ -9,7 +9,7 @@ within 2 degrees of horizontal, no sample of which has the arm (or, from the fir
 the held truss) touching a true stem. Every sample's joint position, speed, acceleration and jerk are
 checked against the limits too. Plan time covers cloud -> environment model -> sub-spaces -> pose ->
 waypoints; the rollout's compute time is reported apart (it stands in for real-time execution).
-Timings are wall-clock on a shared machine: quote them with its load.
+Timings are wall-clock and CPU time on a shared machine: quote them with its load.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def main() -> None:
     capsules = RobotCapsules.from_tool_config(config.tool)
     limits = JointLimits.from_arm_config(config.arm)
     outcomes: Counter[str] = Counter()
-    plan_times, rollout_times, durations, cycles, lifts = [], [], [], [], []
+    plan_times, plan_cpu, rollout_times, durations, cycles, lifts = [], [], [], [], [], []
     started = time.perf_counter()
     for seed in range(args.seed, args.seed + args.scenes):
         scene = pick_scene(seed, config)
@@ -72,6 +72,9 @@ def main() -> None:
             scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config, planner
         )
         plan_times.append(ops.plan_time_s)
+        started_cpu = time.thread_time()  # the same plan again, timed in CPU time (less hit by the machine's load)
+        planner.plan(scene.cloud, scene.pick_point, scene.q_init, scene.place_point)
+        plan_cpu.append(time.thread_time() - started_cpu)
         if plan.trajectory is None or result is None:
             outcomes["refused"] += 1
             if args.verbose:
@@ -106,7 +109,9 @@ def main() -> None:
     for name, count in sorted(outcomes.items()):
         print(f"  {name:18s} {count:5d}  {100.0 * count / n:6.2f} %")
     median, p90 = 1000 * np.median(plan_times), 1000 * np.percentile(plan_times, 90)
-    print(f"  plan time      median {median:6.1f} ms  p90 {p90:6.1f} ms")
+    print(f"  plan time      median {median:6.1f} ms  p90 {p90:6.1f} ms (wall)")
+    median, p90 = 1000 * np.median(plan_cpu), 1000 * np.percentile(plan_cpu, 90)
+    print(f"  plan CPU time  median {median:6.1f} ms  p90 {p90:6.1f} ms (this thread)")
     if rollout_times:
         print(f"  rollout time   median {np.median(rollout_times):6.2f} s")
     if durations:
