@@ -24,6 +24,11 @@ Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, fi
   there they cost the servo thread nothing but a share of the second core;
 - threads of the telemetry publisher, the recorder's writer, zenoh and the systemd watchdog, each
   draining bounded buffers the servo thread only appends to;
+- once started, every thread of this process but the servo thread (and the simulator's) runs at
+  SCHED_FIFO `servo.realtime_priority // 2`: the servo thread waits for whichever thread holds the GIL
+  to hand it over, and a holder preempted by some other process (the worker, anything else on the
+  machine) would hand it over only when next scheduled, tens of milliseconds later on a busy machine.
+  The worker process is started before that and stays SCHED_OTHER (nice 5);
 - the simulated controller (`--sim`): `SimArcsThread` in this process, started at SCHED_FIFO just
   below the servo thread, so its replies and its arrival log time the sender, as a real controller's
   real-time core would (see `harvestd.commands.run`).
@@ -241,7 +246,7 @@ class Daemon:
         notifier = Notifier()
         feeder = WatchdogFeeder(notifier, lambda: self._servo is not None and self._servo.alive)
         feeder.start()
-        self._raise_daemon_threads()
+        self._raise_daemon_threads(stack)
         stack.callback(feeder.stop)
         stack.callback(notifier.stopping)
         record = f", recording {config.record.path}" if config.record.path else ""
@@ -249,14 +254,16 @@ class Daemon:
         notifier.ready(f"homed and idle; servo loop {realtime}")
         self._say(f"ready: servo loop {realtime}, detector {Path(source).name}{record}")
 
-    def _raise_daemon_threads(self) -> None:
-        """Every other thread of this process to SCHED_FIFO below the servo thread (see the module docstring)."""
+    def _raise_daemon_threads(self, stack: contextlib.AsyncExitStack) -> None:
+        """Every other thread of this process to SCHED_FIFO below the servo thread (see the module docstring),
+        back to SCHED_OTHER on the way out (the process may go on, as a test's does)."""
         priority = self.config.servo.realtime_priority // 2
-        raised, why = raise_process_threads(priority)
+        raised, why = set_process_threads(os.SCHED_OTHER, os.SCHED_FIFO, priority)
         if why:
             log.warning("daemon threads stay SCHED_OTHER: %s", why)
-        else:
-            log.info("%d daemon threads at SCHED_FIFO %d", raised, priority)
+            return
+        log.info("%d daemon threads at SCHED_FIFO %d", raised, priority)
+        stack.callback(set_process_threads, os.SCHED_FIFO, os.SCHED_OTHER, 0, only_priority=priority)
 
     async def _controller_kinematics(self, arm: AuboRpcClient) -> DHParams | None:
         if not self.config.arm.use_controller_kinematics:
@@ -688,24 +695,30 @@ async def _cancel(task: asyncio.Task[Any]) -> None:
         await task
 
 
-def raise_process_threads(priority: int) -> tuple[int, str]:
-    """Every thread of this process that is still SCHED_OTHER to SCHED_FIFO `priority` (threads started later
-    inherit it from whichever thread starts them). Returns how many were raised, and why none were ("" if
-    they were): priority 0, or no permission (root, CAP_SYS_NICE or systemd's LimitRTPRIO is needed)."""
-    if priority <= 0:
+def set_process_threads(
+    policy_from: int, policy_to: int, priority: int, *, only_priority: int | None = None
+) -> tuple[int, str]:
+    """Every thread of this process scheduled `policy_from` (at `only_priority`, if given) to `policy_to` at
+    `priority`; threads started later inherit the policy of the thread that starts them. Returns how many
+    changed, and why none did ("" when they did): no real-time priority configured, or no permission (root,
+    CAP_SYS_NICE or systemd's LimitRTPRIO is needed)."""
+    if policy_to == os.SCHED_FIFO and priority <= 0:
         return 0, "servo.realtime_priority is 0"
-    raised = 0
+    changed = 0
     for name in os.listdir("/proc/self/task"):
         tid = int(name)
         try:
-            if os.sched_getscheduler(tid) == os.SCHED_OTHER:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-                raised += 1
+            if os.sched_getscheduler(tid) != policy_from:
+                continue
+            if only_priority is not None and os.sched_getparam(tid).sched_priority != only_priority:
+                continue
+            os.sched_setscheduler(tid, policy_to, os.sched_param(priority))
+            changed += 1
         except PermissionError:
             return 0, "SCHED_FIFO not permitted"
         except ProcessLookupError:
             continue  # the thread ended meanwhile
-    return raised, ""
+    return changed, ""
 
 
 def _fault_text(exc: Exception) -> str:

@@ -81,7 +81,12 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp("run_sim")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = tmp / "config.toml"
-    config.write_text(f'robot_id = "{ROBOT}"\n[zenoh]\nlisten = ["{endpoint}"]\n')
+    # The stream tolerates the VM host's stalls of tens of milliseconds (this test is about behaviour).
+    config.write_text(
+        f'robot_id = "{ROBOT}"\n'
+        f'[zenoh]\nlisten = ["{endpoint}"]\n'
+        "[servo]\nreply_timeout_s = 0.25\nmax_missed_replies = 4\n"
+    )
     recording = tmp / "harvest.mcap"
     command = [sys.executable, "-m", "harvestd", "run", "--sim", "--seed", str(SEED), "--bunches", str(BUNCHES)]
     command += ["--record", str(recording), "--config", str(config)]
