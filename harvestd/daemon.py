@@ -302,6 +302,8 @@ class Daemon:
     # --- commands (telemetry's queryables) -------------------------------------------------------------------
 
     async def command(self, verb: str, args: Mapping[str, Any]) -> CommandReply:
+        if not self._started.is_set():  # telemetry is up before the worker has loaded
+            return CommandReply.refuse(f"{verb}: the daemon is starting up")
         decision = decide(Verb(verb), self._command_context())
         if not decision.accepted:
             return CommandReply.refuse(decision.reason or f"{verb}: refused")
