@@ -128,7 +128,8 @@ def test_pick_point_without_depth_says_why(scenes: list[tuple[SimulatedD415, Rgb
     blind = dataclasses.replace(frame, depth=np.zeros_like(frame.depth))
     result = pick_point(blind, (320.0, 240.0), CONFIG.camera, CONFIG.environment)
     assert not result.ok and result.point is None
-    assert result.reason == "no valid depth in the 5x5 window at (320.0, 240.0)"
+    w = CONFIG.environment.depth_window_px
+    assert result.reason == f"no valid depth in the {w}x{w} window at (320.0, 240.0)"
     outside = pick_point(frame, (700.0, 10.0), CONFIG.camera, CONFIG.environment)
     assert not outside.ok and "outside the image" in outside.reason
     camera.inject_zero_depth(1)

@@ -26,13 +26,18 @@ Pipeline (each stage a small function, reusable and tested alone):
    becomes the thicker tube holding all its points. Clusters that are not stem-like (too few points,
    too short, too tilted or too thick, e.g. a leaf or a truss) are rejected with the reason.
 
+The whole model has a budget of a few milliseconds on a 20,000-point cloud, where a numpy call costs
+about as much as the arithmetic on a few thousand numbers. So the stages work on whole columns (a
+comparison or a broadcast against a row of three runs an inner loop of length three, several times
+slower), group points by one sort of integer keys, and fit all clusters of a cloud in one batch:
+their subsets padded into one array, each fitting step one numpy call for all of them.
+
 `build_environment_model` runs the pipeline and never raises on degenerate input: an empty or
 unusable cloud gives a model with zero stems and a `reason`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 from collections.abc import Sequence
@@ -51,8 +56,11 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 NOISE = -1  # DBSCAN label of points in no cluster
+_DEGREE = 4  # eq. 3: quartic x(z), y(z)
+_SHORT_DEGREE = 2  # what a cluster shorter than _SHORT_STEM gets
 _FIT_ITERATIONS = 6
 _FIT_TOLERANCE = 5e-5  # m: a Gauss-Newton step this small has converged
+_REGULARISER = 1e-9  # on the normal equations: a degenerate subset gives a poor fit, never a singular matrix
 _HUBER = 0.002  # m: residuals beyond this are down-weighted in the axis fit (noise, stray points)
 _MAX_FIT_POINTS = 300  # an evenly strided subset of a cluster this large pins its eleven parameters
 _RADIUS_RANGE = (0.25, 1.25)  # a thin tube's fitted radius stays within these multiples of the nominal
@@ -80,8 +88,11 @@ def crop_box(points: FloatArray, centre: FloatArray, half_extent: ArrayLike) -> 
     """The points within the axis-aligned box `centre ± half_extent`."""
     lo = np.asarray(centre, dtype=float) - np.asarray(half_extent, dtype=float)
     hi = np.asarray(centre, dtype=float) + np.asarray(half_extent, dtype=float)
-    inside = (points >= lo) & (points <= hi)
-    return points[inside[:, 0] & inside[:, 1] & inside[:, 2]]
+    inside = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
+    for axis in (1, 2):
+        inside &= points[:, axis] >= lo[axis]
+        inside &= points[:, axis] <= hi[axis]
+    return points.take(np.flatnonzero(inside), axis=0)
 
 
 @dataclass(frozen=True)
@@ -94,16 +105,41 @@ class VoxelGrid:
 
 
 def voxel_filter(points: FloatArray, voxel_size: float) -> VoxelGrid:
-    """One centroid per occupied cube of edge `voxel_size`."""
-    if len(points) == 0:
+    """One centroid per occupied cube of edge `voxel_size`, in the order of the cubes' (x, y, z) cell indices."""
+    n = len(points)
+    if n == 0:
         return VoxelGrid(np.empty((0, 3)), np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))
-    cells = np.floor(points / voxel_size).astype(np.int64)
-    cells -= cells.min(axis=0)
-    size = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2]
-    _, voxel_of_point, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    key = np.zeros(n, dtype=np.int64)
+    for axis in range(3):
+        cell = np.floor(points[:, axis] / voxel_size).astype(np.int64)
+        low = int(cell.min())
+        key = key * (int(cell.max()) - low + 1) + (cell - low)
+    order, starts = _stable_groups(key)
+    counts = np.diff(starts, append=n)
+    voxel_of_point = np.empty(n, dtype=np.int64)
+    voxel_of_point[order] = np.repeat(np.arange(len(starts)), counts)
     centroids = np.stack([np.bincount(voxel_of_point, points[:, j]) / counts for j in range(3)], axis=1)
-    return VoxelGrid(centroids, counts.astype(np.int64), voxel_of_point.astype(np.int64))
+    return VoxelGrid(centroids, counts, voxel_of_point)
+
+
+def _stable_groups(keys: IntArray) -> tuple[IntArray, IntArray]:
+    """The indices that sort non-negative integer `keys` stably, and where each run of equal keys starts among them.
+
+    One sort of the keys with each point's index packed below them beats a stable argsort several times.
+    """
+    n = len(keys)
+    bits = max(1, (n - 1).bit_length())
+    if int(keys.max()) < 1 << (62 - bits):
+        packed = np.sort((keys << bits) | np.arange(n))
+        order = packed & ((1 << bits) - 1)
+        sorted_keys = packed >> bits
+    else:
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
+    first = np.empty(n, dtype=bool)
+    first[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+    return order, np.flatnonzero(first)
 
 
 def radius_outlier_filter(
@@ -119,9 +155,10 @@ def radius_outlier_filter(
         return np.zeros(0, dtype=bool)
     w = np.ones(n, dtype=np.int64) if weights is None else np.asarray(weights, dtype=np.int64)
     pairs = cKDTree(points, balanced_tree=False, compact_nodes=False).query_pairs(radius, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
     neighbours = w - 1
-    neighbours = neighbours + np.bincount(pairs[:, 0], w[pairs[:, 1]], minlength=n).astype(np.int64)
-    neighbours = neighbours + np.bincount(pairs[:, 1], w[pairs[:, 0]], minlength=n).astype(np.int64)
+    neighbours = neighbours + np.bincount(i, w[j], minlength=n).astype(np.int64)
+    neighbours = neighbours + np.bincount(j, w[i], minlength=n).astype(np.int64)
     return neighbours >= min_neighbours
 
 
@@ -130,10 +167,12 @@ def anisotropic_neighbour_pairs(points: FloatArray, eps: float, beta: float) -> 
     scale = np.array([1.0 + beta, 1.0 + beta, 1.0])
     tree = cKDTree(points * scale, balanced_tree=False, compact_nodes=False)
     pairs = tree.query_pairs(eps, output_type="ndarray")
-    d = points[pairs[:, 0]] - points[pairs[:, 1]]
-    dist = np.sqrt(np.einsum("ij,ij->i", d, d)) + beta * (np.abs(d[:, 0]) + np.abs(d[:, 1]))
-    keep = dist <= eps
-    return pairs[keep, 0], pairs[keep, 1], dist[keep]
+    i, j = pairs[:, 0], pairs[:, 1]
+    x, y, z = np.ascontiguousarray(points.T)
+    dx, dy, dz = x[i] - x[j], y[i] - y[j], z[i] - z[j]
+    dist = np.sqrt(dx * dx + dy * dy + dz * dz) + beta * (np.abs(dx) + np.abs(dy))
+    keep = np.flatnonzero(dist <= eps)
+    return i[keep], j[keep], dist[keep]
 
 
 def dbscan_anisotropic(points: FloatArray, eps: float, min_samples: int, beta: float) -> IntArray:
@@ -151,14 +190,15 @@ def dbscan_anisotropic(points: FloatArray, eps: float, min_samples: int, beta: f
     core = np.bincount(i, minlength=n) + np.bincount(j, minlength=n) + 1 >= min_samples
     if not core.any():
         return labels
-    both = core[i] & core[j]
-    graph = sp.coo_matrix((np.ones(np.count_nonzero(both), dtype=np.int8), (i[both], j[both])), shape=(n, n))
+    core_i, core_j = core[i], core[j]
+    both = core_i & core_j
+    graph = sp.csr_matrix((np.ones(np.count_nonzero(both), dtype=np.int8), (i[both], j[both])), shape=(n, n))
     _, component = connected_components(graph, directed=False)
     core_index = np.flatnonzero(core)
     _, labels[core_index] = np.unique(component[core_index], return_inverse=True)
-    one = core[i] != core[j]
-    border = np.where(core[i[one]], j[one], i[one])
-    anchor = np.where(core[i[one]], i[one], j[one])
+    one = core_i != core_j
+    border = np.where(core_i[one], j[one], i[one])
+    anchor = np.where(core_i[one], i[one], j[one])
     order = np.lexsort((dist[one], border))
     border, anchor = border[order], anchor[order]
     first = np.ones(len(border), dtype=bool)
@@ -238,6 +278,27 @@ class ClusterFit:
     members: tuple[FloatArray, ...] = ()  # the points behind each thin stem; empty for a thick tube
 
 
+@dataclass(frozen=True)
+class _PointSet:
+    """A cluster's (or a stem's) raw points, their height range and the evenly strided subset that fits read."""
+
+    points: FloatArray
+    sample: FloatArray
+    z0: float
+    z1: float
+
+    @classmethod
+    def of(cls, points: FloatArray) -> _PointSet:
+        if len(points) == 0:
+            return cls(points, points, 0.0, 0.0)
+        z = points[:, 2]
+        return cls(points, points[:: max(1, -(-len(points) // _MAX_FIT_POINTS))], float(z.min()), float(z.max()))
+
+    @property
+    def span(self) -> float:
+        return self.z1 - self.z0
+
+
 def fit_cluster(points: FloatArray, viewpoint: ArrayLike, limits: StemLimits) -> ClusterFit:
     """Eq. 3 for one DBSCAN cluster: one stem; several where stems cross or converge; else the tube around it all.
 
@@ -247,17 +308,30 @@ def fit_cluster(points: FloatArray, viewpoint: ArrayLike, limits: StemLimits) ->
     `max_radius`: an obstacle is never dropped for being two stems in one.
     """
     eye = np.asarray(viewpoint, dtype=float)[:2]
-    shape = _shape_rejection(points, limits)
-    if shape is not None:
-        return ClusterFit((), shape, None)
-    single = _fit_tube(points, eye, limits)
-    if single.is_thin(limits):
-        return ClusterFit((single.stem,), None, single.residual, (points,))
-    split = _split_into_tubes(points, eye, limits)
-    if split:
-        residual = max(fit.residual for fit in split)
-        return ClusterFit(tuple(fit.stem for fit in split), None, residual, tuple(fit.points for fit in split))
-    return _enclosing_tube(points, limits, single.residual)
+    return _fit_clusters([_PointSet.of(np.asarray(points, dtype=float))], eye, limits)[0]
+
+
+def _fit_clusters(clusters: Sequence[_PointSet], eye_xy: FloatArray, limits: StemLimits) -> list[ClusterFit]:
+    """`fit_cluster` for every cluster of a cloud, the stem-like ones fitted in one batch."""
+    rejections = _shape_rejections(clusters, limits)
+    candidates = [c for c, reason in zip(clusters, rejections, strict=True) if reason is None]
+    singles = iter(_fit_tubes(candidates, eye_xy, limits))
+    fits = []
+    for cluster, reason in zip(clusters, rejections, strict=True):
+        if reason is not None:
+            fits.append(ClusterFit((), reason, None))
+            continue
+        single = next(singles)
+        if single.is_thin(limits):
+            fits.append(ClusterFit((single.stem,), None, single.residual, (cluster.points,)))  # type: ignore[arg-type]
+            continue
+        split = _split_into_tubes(cluster.points, eye_xy, limits)
+        if split:
+            residual = max(fit.residual for fit in split)
+            fits.append(ClusterFit(tuple(f.stem for f in split), None, residual, tuple(f.points for f in split)))  # type: ignore[misc]
+        else:
+            fits.append(_enclosing_tube(cluster.points, limits, single.residual))
+    return fits
 
 
 @dataclass(frozen=True)
@@ -275,8 +349,8 @@ class _TubeFit:
     def surface_distance(self, points: FloatArray) -> FloatArray:
         """Horizontal distance of each point from the tube's axis at its height, minus the radius."""
         assert self.axis is not None and self.stem is not None
-        xy = self.axis.at(points[:, 2])
-        return np.hypot(points[:, 0] - xy[:, 0], points[:, 1] - xy[:, 1]) - self.stem.radius
+        x, y = self.axis.at(points[:, 2])
+        return np.hypot(points[:, 0] - x, points[:, 1] - y) - self.stem.radius
 
 
 @dataclass(frozen=True)
@@ -287,131 +361,188 @@ class _ScaledAxis:
     mid: float
     half: float
 
-    def at(self, z: FloatArray) -> FloatArray:
-        """(n, 2) axis points; beyond the fitted range along the end tangents, as `StemCurve`."""
+    def at(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """x and y of the axis at heights `z`; beyond the fitted range along the end tangents, as `StemCurve`."""
         u = (z - self.mid) / self.half
         inside = np.clip(u, -1.0, 1.0)
-        value = np.zeros((len(u), 2)) + self.coef[-1]
-        slope = np.zeros((len(u), 2))
-        for c in self.coef[-2::-1]:  # Horner, with the derivative alongside
-            slope = slope * inside[:, None] + value
-            value = value * inside[:, None] + c
-        return value + (u - inside)[:, None] * slope
+        beyond = u - inside
+        xy = []
+        for c in self.coef.T:  # Horner, with the derivative alongside
+            value, slope = np.full_like(u, c[-1]), np.zeros_like(u)
+            for ck in c[-2::-1]:
+                slope = slope * inside + value
+                value = value * inside + ck
+            xy.append(value + beyond * slope)
+        return xy[0], xy[1]
 
 
-def _shape_rejection(points: FloatArray, limits: StemLimits) -> str | None:
-    n = len(points)
-    if n < limits.min_points:
-        return f"{n} points, fewer than {limits.min_points}"
-    span = float(np.ptp(points[:, 2]))
-    if span < limits.min_length:
-        return f"{span * 1000:.0f} mm tall, shorter than {limits.min_length * 1000:.0f} mm"
-    sample = points[:: max(1, -(-n // _MAX_FIT_POINTS))]
-    axis = np.linalg.svd(sample - sample.mean(axis=0), full_matrices=False)[2][0]
-    tilt = math.degrees(math.acos(min(1.0, abs(float(axis[2])))))
-    if tilt > limits.max_tilt_deg:
-        return f"tilted {tilt:.0f} deg from vertical, more than {limits.max_tilt_deg:.0f}"
-    return None
+def _shape_rejections(clusters: Sequence[_PointSet], limits: StemLimits) -> list[str | None]:
+    """Why each cluster is not stem-like (too few points, too short, too tilted), None where it may be a stem."""
+    reasons: list[str | None] = []
+    for cluster in clusters:
+        n = len(cluster.points)
+        if n < limits.min_points:
+            reasons.append(f"{n} points, fewer than {limits.min_points}")
+        elif cluster.span < limits.min_length:
+            reasons.append(f"{cluster.span * 1000:.0f} mm tall, shorter than {limits.min_length * 1000:.0f} mm")
+        else:
+            reasons.append(None)
+    upright = [k for k, reason in enumerate(reasons) if reason is None]
+    if upright:
+        (x, y, z), valid, count = _padded([clusters[k].sample for k in upright])
+        centred = np.stack([(v - (v.sum(axis=1) / count)[:, None]) * valid for v in (x, y, z)], axis=1)  # (C, 3, N)
+        axis = np.linalg.eigh(centred @ centred.transpose(0, 2, 1))[1][:, :, -1]  # principal axis of each sample
+        for k, axis_z in zip(upright, np.abs(axis[:, 2]), strict=True):
+            tilt = math.degrees(math.acos(min(1.0, float(axis_z))))
+            if tilt > limits.max_tilt_deg:
+                reasons[k] = f"tilted {tilt:.0f} deg from vertical, more than {limits.max_tilt_deg:.0f}"
+    return reasons
+
+
+def _padded(samples: Sequence[FloatArray]) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """x, y, z (3, C, N) of C samples padded with zeros to the longest; weights (C, N), 1 on a point; point counts."""
+    count = np.array([len(s) for s in samples], dtype=float)
+    coords = np.zeros((len(samples), int(count.max()), 3))
+    for k, s in enumerate(samples):
+        coords[k, : len(s)] = s
+    valid = (np.arange(coords.shape[1]) < count[:, None]).astype(float)
+    return np.ascontiguousarray(coords.transpose(2, 0, 1)), valid, count
 
 
 def _fit_tube(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> _TubeFit:
-    """The quartic tube (axis and radius) whose surface passes through `points`.
+    return _fit_tubes([_PointSet.of(points)], eye_xy, limits)[0]
 
-    Fitted on an evenly strided subset in centred, scaled z.
+
+def _fit_tubes(sets: Sequence[_PointSet], eye_xy: FloatArray, limits: StemLimits) -> list[_TubeFit]:
+    """For each point set, the quartic tube (axis and radius) whose surface passes through its points.
+
+    All sets in one batch, each on its evenly strided subset in centred, scaled z. The points' own
+    curve is the surface the camera saw: laterally on the axis, so it gives the silhouette radius; the
+    axis lies behind it, pi/4 R on average for depth pixels spread evenly across the silhouette, which
+    starts the fit of the axis at that radius. Without a silhouette estimate the radius is fitted too.
     """
-    n = len(points)
-    if n < limits.min_points:
-        return _TubeFit(None, math.inf, points)
-    z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
-    if z1 - z0 < limits.min_length:
-        return _TubeFit(None, math.inf, points)
-    sample = points[:: max(1, -(-n // _MAX_FIT_POINTS))]
+    fits = [_TubeFit(None, math.inf, s.points) for s in sets]
+    usable = [k for k, s in enumerate(sets) if len(s.points) >= limits.min_points and s.span >= limits.min_length]
+    if not usable:
+        return fits
+    chosen = [sets[k] for k in usable]
+    (x, y, z), valid, count = _padded([s.sample for s in chosen])
+    z0, z1 = np.array([s.z0 for s in chosen]), np.array([s.z1 for s in chosen])
     mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
-    degree = 4 if z1 - z0 >= _SHORT_STEM else 2
-    u = (sample[:, 2] - mid) / half
-    basis = np.vander(u, degree + 1, increasing=True)
-    xy = sample[:, :2]
+    degree = np.where(z1 - z0 >= _SHORT_STEM, _DEGREE, _SHORT_DEGREE)
+    u = (z - mid[:, None]) / half[:, None] * valid
+    basis = _basis(u, valid, degree)
+    xy = np.stack((x, y), axis=2)
+    transposed = basis.transpose(0, 2, 1)
+    fit_lines = np.linalg.solve(transposed @ basis + _REGULARISER * np.eye(_DEGREE + 1), transposed)  # (C, 5, N)
+    surface = basis @ (fit_lines @ xy)
     nominal = limits.nominal_radius
     bounds = (_RADIUS_RANGE[0] * nominal, _RADIUS_RANGE[1] * nominal)
-    # The points' own curve is the surface the camera saw: laterally on the axis, so it gives the
-    # silhouette radius; the axis lies behind it, pi/4 R on average for depth pixels spread evenly
-    # across the silhouette, which starts the fit of the axis at that radius.
-    surface = basis @ np.linalg.lstsq(basis, xy, rcond=None)[0]
-    silhouette = _silhouette_radius(xy, surface, u, eye_xy)
-    if silhouette is None:
-        coef, radius = _tube_gauss_newton(xy, basis, _behind(basis, surface, eye_xy, nominal), nominal, bounds)
-        thick = radius >= bounds[1] - 1e-9
-    else:
-        radius = float(np.clip(silhouette, *bounds))
-        thick = silhouette >= bounds[1]  # a tube this thick is likely two stems in one
-        coef, _ = _tube_gauss_newton(xy, basis, _behind(basis, surface, eye_xy, 0.25 * math.pi * radius), radius, None)
-    stem = StemCurve(
-        coef_x=_absolute_z(coef[:, 0], mid, half),
-        coef_y=_absolute_z(coef[:, 1], mid, half),
-        z_range=(z0, z1),
-        radius=radius,
-    )
-    fit = _TubeFit(stem, math.inf, points, _ScaledAxis(coef, mid, half), thick)
-    residual = float(np.sqrt(np.mean(fit.surface_distance(sample) ** 2)))
-    return dataclasses.replace(fit, residual=residual)
+    silhouette = _silhouette_radii(xy, surface, u, valid, eye_xy)
+    free = np.isnan(silhouette)
+    radius = np.where(free, nominal, np.clip(silhouette, *bounds))
+    start = fit_lines @ _behind(surface, eye_xy, np.where(free, nominal, 0.25 * math.pi * radius))
+    coef, radius = _tube_gauss_newton(xy, valid, basis, start, radius, free, bounds)
+    thick = np.where(free, radius >= bounds[1] - 1e-9, silhouette >= bounds[1])  # likely two stems in one
+    centre = basis @ coef
+    distance = np.hypot(x - centre[..., 0], y - centre[..., 1]) - radius[:, None]
+    residual = np.sqrt(np.sum(distance * distance * valid, axis=1) / count)
+    for k, s in enumerate(chosen):
+        scaled = coef[k, : degree[k] + 1]
+        stem = StemCurve(
+            coef_x=_absolute_z(scaled[:, 0], mid[k], half[k]),
+            coef_y=_absolute_z(scaled[:, 1], mid[k], half[k]),
+            z_range=(s.z0, s.z1),
+            radius=float(radius[k]),
+        )
+        axis = _ScaledAxis(scaled, float(mid[k]), float(half[k]))
+        fits[usable[k]] = _TubeFit(stem, float(residual[k]), s.points, axis, bool(thick[k]))
+    return fits
 
 
-def _behind(basis: FloatArray, surface: FloatArray, eye_xy: FloatArray, depth: float) -> FloatArray:
-    """Axis coefficients of the curve `depth` behind the seen surface, away from the camera."""
+def _basis(u: FloatArray, valid: FloatArray, degree: IntArray) -> FloatArray:
+    """(C, N, 5) powers u^0..u^4 of each set's scaled heights, zero on padding and above the set's degree."""
+    powers = [valid]
+    for _ in range(_DEGREE):
+        powers.append(powers[-1] * u)  # repeated products, as np.vander forms them
+    used = np.arange(_DEGREE + 1) <= degree[:, None]
+    return np.stack(powers, axis=2) * used[:, None, :]
+
+
+def _behind(surface: FloatArray, eye_xy: FloatArray, depth: FloatArray) -> FloatArray:
+    """The seen surface (C, N, 2) moved `depth` (C,) away from the camera."""
     away = surface - eye_xy
-    away /= np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-12)
-    return np.linalg.lstsq(basis, surface + depth * away, rcond=None)[0]
+    away /= np.maximum(np.sqrt(away[..., :1] ** 2 + away[..., 1:] ** 2), 1e-12)
+    return surface + depth[:, None, None] * away
 
 
 def _tube_gauss_newton(
-    xy: FloatArray, basis: FloatArray, coef: FloatArray, radius: float, bounds: tuple[float, float] | None
-) -> tuple[FloatArray, float]:
-    """Refine axis coefficients (k, 2) in scaled z, and the radius when `bounds` are given, to the points.
+    xy: FloatArray,
+    valid: FloatArray,
+    basis: FloatArray,
+    coef: FloatArray,
+    radius: FloatArray,
+    free: NDArray[np.bool_],
+    bounds: tuple[float, float],
+) -> tuple[FloatArray, FloatArray]:
+    """Refine axis coefficients (C, 5, 2) in scaled z, and the radius where `free`, to the points.
 
-    Iteratively reweighted Gauss-Newton on r_i = ||p_i,xy - c(z_i)|| - R with Huber weights.
+    Iteratively reweighted Gauss-Newton on r_i = ||p_i,xy - c(z_i)|| - R with Huber weights. Basis
+    columns above a set's degree are zero and the radius column of a fixed radius too, so the
+    regulariser keeps those parameters where they are. A set stops moving once its step is below
+    the tolerance; the batch stops when all have.
     """
-    k = basis.shape[1]
-    free = bounds is not None
-    regulariser = 1e-9 * np.eye(2 * k + free)
+    sets, _, width = basis.shape
+    radius_column = (free[:, None] * valid)[..., None]
+    regulariser = _REGULARISER * np.eye(2 * width + 1)
+    moving = np.ones(sets, dtype=bool)
     for _ in range(_FIT_ITERATIONS):
         offset = xy - basis @ coef
-        rho = np.maximum(np.sqrt(np.einsum("ij,ij->i", offset, offset)), 1e-9)
-        residual = rho - radius
-        weight = np.minimum(1.0, _HUBER / np.maximum(np.abs(residual), 1e-12))
-        unit = offset / rho[:, None]
-        columns = [unit[:, :1] * basis, unit[:, 1:] * basis] + ([np.ones((len(xy), 1))] if free else [])
-        jac = np.concatenate(columns, axis=1)  # -d residual / d (coef, R)
-        jw = jac * weight[:, None]
-        step = np.linalg.solve(jw.T @ jac + regulariser, jw.T @ residual)
-        coef = coef + step[: 2 * k].reshape(2, k).T
-        if bounds is not None:
-            radius = float(np.clip(radius + step[-1], *bounds))
-        if np.max(np.abs(step)) < _FIT_TOLERANCE:
+        rho = np.maximum(np.sqrt(offset[..., 0] ** 2 + offset[..., 1] ** 2), 1e-9)
+        residual = rho - radius[:, None]
+        weight = np.minimum(1.0, _HUBER / np.maximum(np.abs(residual), 1e-12)) * valid
+        unit = offset / rho[..., None]
+        jac = np.concatenate((unit[..., :1] * basis, unit[..., 1:] * basis, radius_column), axis=2)  # -d r / d params
+        jw = (jac * weight[..., None]).transpose(0, 2, 1)
+        step = np.linalg.solve(jw @ jac + regulariser, jw @ residual[..., None])[..., 0] * moving[:, None]
+        coef = coef + step[:, : 2 * width].reshape(sets, 2, width).transpose(0, 2, 1)
+        radius = np.where(free, np.clip(radius + step[:, -1], *bounds), radius)
+        moving &= np.abs(step).max(axis=1) >= _FIT_TOLERANCE
+        if not moving.any():
             break
     return coef, radius
 
 
-def _silhouette_radius(xy: FloatArray, axis: FloatArray, u: FloatArray, eye_xy: FloatArray) -> float | None:
-    """The stem radius from the points' spread across the line of sight.
+def _silhouette_radii(
+    xy: FloatArray, axis: FloatArray, u: FloatArray, valid: FloatArray, eye_xy: FloatArray
+) -> FloatArray:
+    """Each set's stem radius from its points' spread across the line of sight; NaN with too few points.
 
     Depth pixels fall evenly across a stem's silhouette, so the lateral offsets from the axis are
     uniform in [-R, R] while depth noise acts along the line of sight, where it biases a radius fitted
     to the arc: R is the 90th percentile of |lateral| / 0.9, per slab of height and then the median
-    over slabs (robust to another stem's points in a few slabs). None with too few points.
+    over slabs (robust to another stem's points in a few slabs).
     """
+    sets = u.shape[0]
     towards = eye_xy - axis
-    towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-12)
+    towards /= np.maximum(np.sqrt(towards[..., :1] ** 2 + towards[..., 1:] ** 2), 1e-12)
     offset = xy - axis
-    lateral = np.abs(offset[:, 0] * towards[:, 1] - offset[:, 1] * towards[:, 0])
-    slab = np.minimum(((u + 1.0) * 0.5 * _RADIUS_SLABS).astype(int), _RADIUS_SLABS - 1)
+    lateral = np.abs(offset[..., 0] * towards[..., 1] - offset[..., 1] * towards[..., 0]).ravel()
+    # Slab of each point, numbered across the batch; padding goes to an extra slab per set, never used.
+    slab_in_set = np.minimum(((u + 1.0) * 0.5 * _RADIUS_SLABS).astype(int), _RADIUS_SLABS - 1)
+    slab = np.where(valid > 0, slab_in_set, _RADIUS_SLABS)
+    slab = (slab + (_RADIUS_SLABS + 1) * np.arange(sets)[:, None]).ravel()
     order = np.lexsort((lateral, slab))  # by slab, then by |lateral| within it
-    counts = np.bincount(slab, minlength=_RADIUS_SLABS)
-    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    counts = np.bincount(slab, minlength=sets * (_RADIUS_SLABS + 1))
+    starts = (np.cumsum(counts) - counts).reshape(sets, -1)[:, :-1]
+    counts = counts.reshape(sets, -1)[:, :-1]
     used = counts >= _RADIUS_SLAB_POINTS
-    if not used.any():
-        return None
-    ninetieth = lateral[order[starts[used] + (0.9 * (counts[used] - 1)).astype(int)]]
-    return float(np.median(ninetieth)) / 0.9
+    rank = np.where(used, starts + (0.9 * (counts - 1)).astype(int), 0)
+    ninetieth = np.sort(np.where(used, lateral[order[rank]], np.inf), axis=1)
+    slabs = used.sum(axis=1)
+    rows = np.arange(sets)
+    median = 0.5 * (ninetieth[rows, np.maximum(slabs - 1, 0) // 2] + ninetieth[rows, slabs // 2])
+    return np.where(slabs > 0, median / 0.9, np.nan)
 
 
 def _split_into_tubes(points: FloatArray, eye_xy: FloatArray, limits: StemLimits) -> list[_TubeFit]:
@@ -425,16 +556,19 @@ def _split_into_tubes(points: FloatArray, eye_xy: FloatArray, limits: StemLimits
     for _ in range(_MAX_SPLIT_STEMS):
         if len(remaining) < limits.min_points:
             break
-        z = remaining[:, 2]
+        x, y, z = np.ascontiguousarray(remaining.T)
         lo, hi = np.quantile(z, (1 / 3, 2 / 3))
         low, high = np.flatnonzero(z <= lo), np.flatnonzero(z >= hi)
         if not len(low) or not len(high):
             break
         i = low[rng.integers(len(low), size=_RANSAC_HYPOTHESES)]
         j = high[rng.integers(len(high), size=_RANSAC_HYPOTHESES)]
-        slope = (remaining[j, :2] - remaining[i, :2]) / np.maximum(z[j] - z[i], 1e-6)[:, None]  # (H, 2)
-        line = remaining[i, None, :2] + (z[None, :] - z[i, None])[..., None] * slope[:, None, :]  # (H, n, 2)
-        near = np.linalg.norm(remaining[None, :, :2] - line, axis=2) <= _RANSAC_BAND
+        rise = np.maximum(z[j] - z[i], 1e-6)
+        slope_x, slope_y = (x[j] - x[i]) / rise, (y[j] - y[i]) / rise
+        dz = z[None, :] - z[i, None]  # (H, n)
+        dx = x[None, :] - (x[i, None] + dz * slope_x[:, None])
+        dy = y[None, :] - (y[i, None] + dz * slope_y[:, None])
+        near = np.sqrt(dx * dx + dy * dy) <= _RANSAC_BAND
         best = int(np.argmax(near.sum(axis=1)))
         members = remaining[near[best]]
         if len(members) < limits.min_points:
@@ -490,7 +624,7 @@ def _enclosing_tube(points: FloatArray, limits: StemLimits, thin_residual: float
     """The tube around the points' own quartic curve that holds them all, or a rejection when too thick."""
     z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
     mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
-    degree = 4 if z1 - z0 >= _SHORT_STEM else 2
+    degree = _DEGREE if z1 - z0 >= _SHORT_STEM else _SHORT_DEGREE
     basis = np.vander((points[:, 2] - mid) / half, degree + 1, increasing=True)
     coef = np.linalg.lstsq(basis, points[:, :2], rcond=None)[0]
     offset = points[:, :2] - basis @ coef
@@ -504,10 +638,29 @@ def _enclosing_tube(points: FloatArray, limits: StemLimits, thin_residual: float
 def _absolute_z(coef_scaled: FloatArray, mid: float, half: float) -> tuple[float, float, float, float, float]:
     """Coefficients of sum c_k ((z - mid) / half)^k as a quartic in absolute z (binomial expansion)."""
     coef = [0.0] * 5
-    for k, c in enumerate(coef_scaled):
+    for k, c in enumerate(coef_scaled.tolist()):
         for j in range(k + 1):
-            coef[j] += float(c) * math.comb(k, j) * (-mid) ** (k - j) / half**k
+            coef[j] += c * math.comb(k, j) * (-mid) ** (k - j) / half**k
     return tuple(coef)  # type: ignore[return-value]
+
+
+def _cluster_point_sets(
+    cropped: FloatArray, voxel_of_point: IntArray, inlier: NDArray[np.bool_], labels: IntArray
+) -> list[_PointSet]:
+    """The raw points behind each cluster's voxels, in cloud order, cluster by cluster."""
+    if labels.max(initial=NOISE) == NOISE:
+        return []
+    voxel_label = np.full(len(inlier), NOISE, dtype=np.int64)
+    voxel_label[np.flatnonzero(inlier)] = labels
+    point_label = voxel_label[voxel_of_point]
+    order, starts = _stable_groups(point_label + 1)
+    ends = np.append(starts[1:], len(order))
+    run_label = point_label[order[starts]]
+    return [
+        _PointSet.of(cropped.take(order[start:end], axis=0))
+        for start, end, label in zip(starts.tolist(), ends.tolist(), run_label.tolist(), strict=True)
+        if label != NOISE
+    ]
 
 
 def build_environment_model(
@@ -525,23 +678,15 @@ def build_environment_model(
     voxels = grid.centroids[inlier]
     labels = dbscan_anisotropic(voxels, config.dbscan_eps, config.dbscan_min_samples, config.beta)
 
-    # Raw points behind each inlier voxel, grouped by the voxel's cluster.
-    voxel_label = np.full(len(grid.centroids), NOISE, dtype=np.int64)
-    voxel_label[np.flatnonzero(inlier)] = labels
-    point_label = voxel_label[grid.voxel_of_point]
-    order = np.argsort(point_label, kind="stable")
-    clusters = int(labels.max(initial=NOISE)) + 1
-    bounds = np.searchsorted(point_label[order], np.arange(clusters + 1))
+    clusters = _cluster_point_sets(cropped, grid.voxel_of_point, inlier, labels)
     limits = StemLimits.from_config(config)
     thin: list[StemCurve] = []
     thin_members: list[FloatArray] = []
     thick: list[StemCurve] = []
     reports: list[ClusterReport] = []
-    for label in range(clusters):
-        members = cropped[order[bounds[label] : bounds[label + 1]]]
-        fit = fit_cluster(members, eye, limits)
-        span = float(np.ptp(members[:, 2])) if len(members) else 0.0
-        reports.append(ClusterReport(label, len(members), span, len(fit.stems), fit.reason, fit.residual))
+    for label, (cluster, fit) in enumerate(zip(clusters, _fit_clusters(clusters, eye[:2], limits), strict=True)):
+        report = ClusterReport(label, len(cluster.points), cluster.span, len(fit.stems), fit.reason, fit.residual)
+        reports.append(report)
         if fit.members:
             thin.extend(fit.stems)
             thin_members.extend(fit.members)

@@ -28,12 +28,16 @@ class StemCurve:
     def centre(self, z: ArrayLike) -> FloatArray:
         """Points on the stem's axis at heights `z`: shape (3,) for a scalar, (n, 3) for n heights."""
         zs = np.asarray(z, dtype=float)
-        flat = np.atleast_1d(zs)
-        inside = np.clip(flat, *self.z_range)
-        x = _polyval(self.coef_x, inside) + (flat - inside) * _polyder(self.coef_x, inside)
-        y = _polyval(self.coef_y, inside) + (flat - inside) * _polyder(self.coef_y, inside)
-        points = np.stack([x, y, flat], axis=-1)
-        return points[0] if zs.ndim == 0 else points
+        if zs.ndim == 0:  # plain floats: a scalar height costs a few microseconds, not a dozen array calls
+            h = float(zs)
+            inside = min(max(h, self.z_range[0]), self.z_range[1])
+            x = _polyval(self.coef_x, inside) + (h - inside) * _polyder(self.coef_x, inside)
+            y = _polyval(self.coef_y, inside) + (h - inside) * _polyder(self.coef_y, inside)
+            return np.array([x, y, h])
+        inside = np.clip(zs, *self.z_range)
+        x = _polyval(self.coef_x, inside) + (zs - inside) * _polyder(self.coef_x, inside)
+        y = _polyval(self.coef_y, inside) + (zs - inside) * _polyder(self.coef_y, inside)
+        return np.stack([x, y, zs], axis=-1)
 
     def tangent(self, z: ArrayLike) -> FloatArray:
         """Unit tangents (pointing up) at heights `z`, shaped like `centre`."""
@@ -62,9 +66,13 @@ class StemCurve:
         )
 
 
-def _polyval(coef: tuple[float, ...], z: FloatArray) -> FloatArray:
-    return np.polynomial.polynomial.polyval(z, coef)
+def _polyval(coef: tuple[float, ...], z: Any) -> Any:
+    """sum c_k z^k for a float or an array, by Horner's rule like `numpy.polynomial.polynomial.polyval`."""
+    value = coef[-1]
+    for c in coef[-2::-1]:
+        value = c + value * z
+    return value
 
 
-def _polyder(coef: tuple[float, ...], z: FloatArray) -> FloatArray:
-    return np.polynomial.polynomial.polyval(z, np.polynomial.polynomial.polyder(coef))
+def _polyder(coef: tuple[float, ...], z: Any) -> Any:
+    return _polyval(tuple(k * c for k, c in enumerate(coef))[1:], z)
