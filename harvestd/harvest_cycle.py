@@ -5,12 +5,13 @@
         └──────────── from the place pose ◄── release at the bin ◄── place ◄── retract ◄── cut ┘
 
 On the servo loop's phase events: entering `cut` closes the gripper, then the cutter (the trajectory
-dwells there for `tool.cut_dwell_s`); entering `retract` opens the cutter and keeps the gripper closed;
-at the end of `place` the gripper opens and the arm waits `tool.release_dwell_s`. The controller trails
-its servo targets (its lookahead), so the tools act once the measured joints have reached the pose the
-stream rests on, not when the target was sent. The next truss is
-perceived from the place pose (the bin is behind the base, out of the camera's view), so the arm only
-goes home when the harvest ends.
+dwells there for `tool.cut_dwell_s`), once the arm is on the pick pose: not at all if it does not get
+there within the dwell, since blades closing anywhere else could cut a stem. Entering `retract` opens
+the cutter and keeps the gripper closed; at the end of `place` the gripper opens and the arm waits
+`tool.release_dwell_s`. The controller trails its servo targets (its lookahead), so the tools act once
+the measured joints have reached the pose the stream rests on, not when the target was sent. The next
+truss is perceived from the place pose (the bin is behind the base, out of the camera's view), so the
+arm only goes home when the harvest ends.
 
 Planning ahead: while the arm carries out a pick, the worker plans the next open target of the same
 perception from the configuration that pick ends in (the last sample of its stream). After the release,
@@ -280,16 +281,18 @@ class HarvestCycle:
                 self._plan_ahead(perception, following, plan.q[-1])
             elif phase == "cut":
                 self._host.enter(State.CUTTING, phase)
-                cut_started = True
-                if not await self._host.settle(q_cut, tool.cut_dwell_s):
-                    self._host.note("the arm had not settled on the pick pose within the cut dwell; cutting now")
-                await self._host.set_tool(tool.gripper_output, True)
-                await self._host.set_tool(tool.cutter_output, True)
+                if await self._host.settle(q_cut, tool.cut_dwell_s):
+                    cut_started = True
+                    await self._host.set_tool(tool.gripper_output, True)
+                    await self._host.set_tool(tool.cutter_output, True)
+                else:  # blades closed anywhere else could cut a stem: the pass goes on empty, the look after tells
+                    self._host.note("the arm did not reach the pick pose within the cut dwell: no cut")
             elif phase == "retract":
                 self._host.enter(State.RETRACTING, phase)
-                await self._host.set_tool(tool.cutter_output, False)
-                self._host.show_truss(True)
-                self._prepare_next_view()
+                if cut_started:
+                    await self._host.set_tool(tool.cutter_output, False)
+                    self._host.show_truss(True)
+                    self._prepare_next_view()
             elif phase == "place":
                 self._host.enter(State.PLACING, phase)
 
