@@ -2,7 +2,8 @@
 
 Scene: `{"version": 1, "robot": "aubo_i3", "q_init": [6], "pick_point": [3], "place_point": [3],
 "cloud": [[x, y, z], ...]}`; `robot` and `place_point` may be left out (the configuration's), other
-keys are ignored. Anything else wrong (not JSON, a missing key, a wrong shape, a non-finite number,
+keys are ignored. Anything else wrong (not JSON, nested too deeply, a file over 64 MiB, a missing key,
+a wrong shape, a non-finite number or one out of range: a position beyond 100 m, a joint beyond 2 pi,
 an unknown robot model, an unsupported version) is a `SceneError` whose one-line message names the
 problem.
 
@@ -15,6 +16,7 @@ apart from the plan time). A refusal has `ok` false, its `reason`, and null `sub
 from __future__ import annotations
 
 import json
+import math
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +32,9 @@ from harvestd.errors import HarvestdError, SceneError
 FloatArray = NDArray[np.float64]
 
 SCENE_VERSION = 1
+MAX_SCENE_BYTES = 64 << 20  # far above any camera crop (20k points are about 0.6 MB); bounds what is read
+MAX_POSITION_M = 100.0  # a coordinate farther from the base than this is a unit mistake, not a greenhouse
+MAX_JOINT_RAD = 2 * math.pi  # the widest joint range the configuration allows is +-360 deg
 ROBOT_MODELS: tuple[str, ...] = typing.get_args(typing.get_type_hints(ArmConfig)["model"])
 
 
@@ -46,6 +51,9 @@ def read_scene(path: str | Path) -> Scene:
     """Parse a scene file; every problem is a one-line `SceneError` naming the file."""
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_SCENE_BYTES:
+            raise SceneError(f"{path}: {size} bytes is over the {MAX_SCENE_BYTES} byte limit of a scene file")
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise SceneError(f"{path}: cannot read: {exc.strerror or exc}") from None
@@ -61,6 +69,8 @@ def parse_scene(text: str, source: str = "scene") -> Scene:
         raise SceneError(f"{source}: not valid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
     except ValueError as exc:
         raise SceneError(f"{source}: {exc}") from None
+    except RecursionError:
+        raise SceneError(f"{source}: not a scene: JSON nested too deeply") from None
     if not isinstance(data, dict):
         raise SceneError(f"{source}: expected a JSON object, got {type(data).__name__}")
     version = data.get("version", SCENE_VERSION)
@@ -77,9 +87,9 @@ def parse_scene(text: str, source: str = "scene") -> Scene:
     place = data.get("place_point")
     return Scene(
         robot=robot,
-        q_init=_array(data["q_init"], (6,), "q_init", source),
-        pick_point=_array(data["pick_point"], (3,), "pick_point", source),
-        place_point=None if place is None else _array(place, (3,), "place_point", source),
+        q_init=_array(data["q_init"], 6, MAX_JOINT_RAD, "q_init", source),
+        pick_point=_array(data["pick_point"], 3, MAX_POSITION_M, "pick_point", source),
+        place_point=None if place is None else _array(place, 3, MAX_POSITION_M, "place_point", source),
         cloud=_cloud(data["cloud"], source),
     )
 
@@ -88,14 +98,11 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"{name} is not a number a scene may hold")
 
 
-def _array(value: Any, shape: tuple[int, ...], key: str, source: str) -> FloatArray:
-    what = f"{shape[0]} finite numbers"
-    if not isinstance(value, list) or len(value) != shape[0] or not all(_is_number(v) for v in value):
-        raise SceneError(f"{source}: {key}: expected a list of {what}, got {_show(value)}")
-    array = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(array)):
-        raise SceneError(f"{source}: {key}: expected a list of {what}, got {_show(value)}")
-    return array
+def _array(value: Any, length: int, bound: float, key: str, source: str) -> FloatArray:
+    if not isinstance(value, list) or len(value) != length or not all(_is_bounded(v, bound) for v in value):
+        what = f"a list of {length} finite numbers within +-{bound:g}"
+        raise SceneError(f"{source}: {key}: expected {what}, got {_show(value)}")
+    return np.asarray(value, dtype=float)
 
 
 def _cloud(value: Any, source: str) -> FloatArray:
@@ -104,19 +111,25 @@ def _cloud(value: Any, source: str) -> FloatArray:
     for i, point in enumerate(value):
         if not isinstance(point, list) or len(point) != 3 or not all(_is_number(v) for v in point):
             raise SceneError(f"{source}: cloud[{i}]: expected [x, y, z] (3 numbers), got {_show(point)}")
-    cloud = np.asarray(value, dtype=float).reshape(-1, 3)
-    bad = np.flatnonzero(~np.all(np.isfinite(cloud), axis=1))
-    if len(bad):
-        raise SceneError(f"{source}: cloud[{bad[0]}]: not finite: {cloud[bad[0]].tolist()}")
-    return cloud
+        if not all(_is_bounded(v, MAX_POSITION_M) for v in point):
+            raise SceneError(f"{source}: cloud[{i}]: not finite or farther than {MAX_POSITION_M:g} m: {_show(point)}")
+    return np.asarray(value, dtype=float).reshape(-1, 3)
 
 
 def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
+def _is_bounded(value: Any, bound: float) -> bool:
+    """A finite number within +-bound (compared exactly, so a 400-digit integer is refused, not overflowed)."""
+    return _is_number(value) and abs(value) <= bound
+
+
 def _show(value: Any) -> str:
-    text = json.dumps(value)
+    try:
+        text = json.dumps(value)
+    except RecursionError:
+        return f"a {type(value).__name__} nested too deeply"
     return text if len(text) <= 60 else text[:57] + "..."
 
 
