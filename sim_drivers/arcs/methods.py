@@ -126,6 +126,7 @@ class _SimMethods:
     def get_state(self) -> dict[str, Any]:
         state = dataclasses.asdict(self._robot.snapshot(self._server.counters()))  # enums are str, tuples lists
         state["servo_log_next"] = self._robot.servo_log.count
+        state["stop_joint_times"] = list(self._robot.stop_joint_log)
         return state
 
     def reset(self) -> int:

@@ -52,6 +52,7 @@ OK, QUEUE_FULL, NOT_OPERABLE, INVALID_ARGUMENT, NOT_SERVO_MODE = 0, 2, -1, -5, -
 # A servo target's velocity (from the previous target) feeds forward this many send periods after it
 # arrives, so arrival jitter does not make the arm brake between targets; then the arm settles on it.
 SERVO_FEED_FORWARD_PERIODS = 1.5
+STOP_JOINT_LOG_SIZE = 1000  # the arrival times of the last stopJoint calls (Sim.getState), for fault tests
 _STEADY_SPEED = 1e-4  # rad/s
 _STEADY_ERROR = 1e-5  # rad
 
@@ -147,6 +148,7 @@ class SimRobot:
         self.dt = cycle_s
         self.params = params
         self.servo_log = ServoLog(params.servo_log_capacity)
+        self.stop_joint_log: deque[float] = deque(maxlen=STOP_JOINT_LOG_SIZE)  # arrival times of stopJoint
         self._clock = clock
         self._on_tool_output = on_tool_output
         self._limit = math.radians(params.joint_limit_deg)
@@ -165,6 +167,7 @@ class SimRobot:
         self.tool_outputs = [False] * self.params.tool_outputs
         self.servo_mode = 0
         self.servo_log.clear()
+        self.stop_joint_log.clear()
         self.counters = {"cycles": 0, "servo_accepted": 0, "servo_refused": 0, "moves": 0, "protective_stops": 0}
         self._time = 0.0  # simulated time, advanced by step()
         self._transition: tuple[RobotMode, float] | None = None
@@ -354,6 +357,7 @@ class SimRobot:
     def stop_joint(self, acceleration: float) -> int:
         if acceleration <= 0:
             return INVALID_ARGUMENT
+        self.stop_joint_log.append(self._clock())
         self._stop(min(acceleration, self.params.hard_stop_acceleration), all_tasks=True)
         return OK
 
