@@ -323,7 +323,9 @@ class HarvestCycle:
             plan_time_s=plan.plan_time_s,
             reason=reason,
         )
-        if result is not None:
+        if result is None:  # tried again after the recovery; the attempt is on record meanwhile
+            self._host.note(f"{Outcome.FAULT} at {_format(point)}: {reason}; trying again")
+        else:
             self._host.report(result)
 
     def _prepare_next_view(self) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import logging
 import queue
 import socket
 import time
@@ -98,6 +99,17 @@ class Listener:
         self.session.close()
 
 
+class DaemonLog(logging.Handler):
+    """The daemon's log lines (its notes: what the recording's /events gets), readable while it runs."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
 class FaultRig:
     """The simulated controller with the world on its tool outputs, a control connection, and a daemon's config."""
 
@@ -122,6 +134,10 @@ class FaultRig:
         )
         self.lines: list[str] = []
         self.listener: Listener | None = None
+        self.log = DaemonLog()
+        logger = logging.getLogger("harvestd.daemon")
+        logger.addHandler(self.log)
+        logger.setLevel(logging.INFO)
 
     def daemon(self, worker_placement: WorkerPlacement = "process") -> Daemon:
         return Daemon(
@@ -166,6 +182,7 @@ class FaultRig:
     def close(self) -> None:
         if self.listener is not None:
             self.listener.close()
+        logging.getLogger("harvestd.daemon").removeHandler(self.log)
         self._control.close()
         self.sim.stop()
 
