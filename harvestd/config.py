@@ -212,6 +212,7 @@ class ZenohConfig:
     allow_commands: bool = False
     multicast_scouting: bool = False
     max_command_bytes: int = _opt(4096, 16, 1 << 20)
+    config_file: str = ""  # a zenoh JSON5 configuration (TLS, access control); its keys win over the ones above
 
 
 @dataclass(frozen=True)
@@ -263,14 +264,18 @@ def load_config(path: str | Path | None = None) -> Config:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not valid TOML (not UTF-8 text)") from None
     return parse_config(text, source=str(path))
 
 
 def parse_config(text: str, source: str = "config.toml") -> Config:
     try:
         raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
+    except ValueError as exc:  # TOMLDecodeError, or an integer too long for Python to convert
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid TOML: nested too deeply") from None
     config = _build(Config, raw, source, prefix="")
     _check_cross_field(config, source)
     return config
@@ -281,7 +286,7 @@ def _build(cls: type, raw: dict[str, Any], source: str, prefix: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(raw) - set(fields))
     if unknown:
-        raise ConfigError(f"{source}: {prefix}{unknown[0]}: unknown key")
+        raise ConfigError(f"{source}: {prefix}{_key(unknown[0])}: unknown key")
     values: dict[str, Any] = {}
     for name, value in raw.items():
         key = f"{prefix}{name}"
@@ -357,6 +362,11 @@ def _noun(kind: type, lo: float | None, hi: float | None, plural: bool = False) 
     return name
 
 
+def _key(name: str) -> str:
+    """A key as written in TOML: bare when it can be, quoted otherwise (so a newline in it stays on one line)."""
+    return name if name and all(c.isascii() and (c.isalnum() or c in "_-") for c in name) else json.dumps(name)
+
+
 def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else repr(x)
 
@@ -367,9 +377,10 @@ def _article(noun: str) -> str:
 
 def _show(value: Any) -> str:
     try:
-        return json.dumps(value)
-    except (TypeError, ValueError):
-        return repr(value)
+        text = json.dumps(value)
+    except (TypeError, ValueError):  # dates and times: TOML has them, JSON does not
+        text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _check_cross_field(config: Config, source: str) -> None:
@@ -403,6 +414,9 @@ def _check_cross_field(config: Config, source: str) -> None:
     quat = config.camera.base_from_camera_quat_xyzw
     if abs(math.sqrt(sum(c * c for c in quat)) - 1.0) > 1e-3:
         raise ConfigError(f"{source}: camera.base_from_camera_quat_xyzw: not a unit quaternion")
+    zenoh_file = config.zenoh.config_file
+    if zenoh_file and not Path(zenoh_file).is_file():
+        raise ConfigError(f"{source}: zenoh.config_file: no such file: {_show(zenoh_file)}")
     if not config.robot_id or any(c in config.robot_id for c in "/*$?# "):
         raise ConfigError(
             f"{source}: robot_id: expected a non-empty name without '/', '*', '$', '?', '#' or spaces, "

@@ -11,7 +11,8 @@
   JSON object, unknown verb, or the daemon's own refusal).
 
 The session is a peer by default, listening on loopback only, with multicast scouting off: nothing on the
-network sees the robot unless `[zenoh]` says so.
+network sees the robot unless `[zenoh]` says so. TLS and access control come from a zenoh configuration file
+(`zenoh.config_file`, docs/security.md).
 """
 
 from __future__ import annotations
@@ -120,12 +121,27 @@ def keys(robot_id: str) -> dict[str, str]:
 
 
 def session_config(settings: ZenohConfig, listen: Sequence[str]) -> zenoh.Config:
-    config = zenoh.Config()
+    """zenoh's configuration: `zenoh.config_file` when given, then `[zenoh]` for each key that file leaves unset.
+
+    A key counts as set in the file when zenoh reads a value there other than its own default (`mode` and
+    `scouting/multicast/enabled` default to unset), so a file with TLS endpoints keeps them and one with only
+    access control still listens where `[zenoh]` says.
+    """
     try:
-        config.insert_json5("mode", json.dumps(settings.mode))
-        config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-        config.insert_json5("listen/endpoints", json.dumps(list(listen) if settings.mode == "peer" else []))
-        config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+        config = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
+    except zenoh.ZError as exc:
+        raise TelemetryError(f"zenoh.config_file: {settings.config_file}: {_first_line(exc)}") from None
+    defaults = zenoh.Config()
+    ours = {
+        "mode": settings.mode,
+        "connect/endpoints": list(settings.connect),
+        "listen/endpoints": list(listen) if settings.mode == "peer" else [],
+        "scouting/multicast/enabled": settings.multicast_scouting,
+    }
+    try:
+        for key, value in ours.items():
+            if config.get_json(key) == defaults.get_json(key):
+                config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
         raise TelemetryError(f"zenoh: invalid [zenoh] settings: {exc}") from None
     return config
@@ -133,7 +149,7 @@ def session_config(settings: ZenohConfig, listen: Sequence[str]) -> zenoh.Config
 
 def open_session(settings: ZenohConfig, listen: Sequence[str] = ()) -> zenoh.Session:
     """A session on `listen` (peer mode) connecting to `settings.connect`; TelemetryError naming the problem."""
-    if settings.mode == "client" and not settings.connect:
+    if settings.mode == "client" and not settings.connect and not settings.config_file:
         raise TelemetryError('zenoh: mode "client" needs a router in zenoh.connect')
     try:
         return zenoh.open(session_config(settings, listen))
@@ -169,6 +185,10 @@ def _loopback(endpoint: str) -> str:
     for wildcard in ("0.0.0.0", "[::]"):
         endpoint = endpoint.replace(f"/{wildcard}:", "/127.0.0.1:")
     return endpoint
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
 
 
 def _first_line(exc: BaseException) -> str:
@@ -312,8 +332,8 @@ class Telemetry:
         if verb not in VERBS:
             return CommandReply.refuse(f"unknown command {verb!r}; expected one of {', '.join(VERBS)}")
         try:
-            args = json.loads(payload) if payload.strip() else {}
-        except (UnicodeDecodeError, json.JSONDecodeError):
+            args = json.loads(payload, parse_constant=_reject_constant) if payload.strip() else {}
+        except (ValueError, RecursionError):  # not UTF-8, not JSON, NaN, nested too deeply, a 5000-digit number
             return CommandReply.refuse("the payload is not JSON")
         if not isinstance(args, dict):
             return CommandReply.refuse("the payload must be a JSON object")
