@@ -44,7 +44,16 @@ from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.outcomes import MATCH_RADIUS_M, Outcome, Point, TargetBook, TrussResult
 from harvestd.servo_loop import MotionFinished, StreamTrajectory
 from harvestd.states import State
-from harvestd.worker import Perception, PlannedPick, PlanningWorker, PlanRequest, Refusal, SimScene, WorkerError
+from harvestd.worker import (
+    LookFailed,
+    Perception,
+    PlannedPick,
+    PlanningWorker,
+    PlanRequest,
+    Refusal,
+    SimScene,
+    WorkerError,
+)
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +61,7 @@ FloatArray = NDArray[np.float64]
 MAX_JOINT_MOVE_TICKS = 125 * 60  # a joint move longer than a minute is a bug in its limits
 SETTLE_TIMEOUT_S = 1.0  # for the arm to come to rest over the bin after the last target went out
 LOOKAHEAD_START_TOLERANCE_RAD = 1e-3  # a plan made ahead is used only if the arm ended where it was to start
+LOOK_ATTEMPTS = 3  # looks in a row that give nothing fit to plan from before the camera is a fault
 
 
 class CycleFault(Exception):
@@ -176,9 +186,18 @@ class HarvestCycle:
             preparing, self._preparing = self._preparing, None
             with contextlib.suppress(WorkerError):  # the read below meets the same problem and reports it
                 await preparing
-        perception = await self._worker.perceive(self._host.scene(), with_color=self.recording_images)
-        self._host.show_perception(perception)
-        return perception
+        failed = 0
+        while True:
+            try:
+                perception = await self._worker.perceive(self._host.scene(), with_color=self.recording_images)
+            except LookFailed as exc:
+                failed += 1
+                if failed == LOOK_ATTEMPTS:
+                    raise WorkerError(f"{LOOK_ATTEMPTS} looks in a row failed, the last: {exc}") from None
+                self._host.note(f"look failed ({exc}): no plan from it; looking again", say=True)
+                continue
+            self._host.show_perception(perception)
+            return perception
 
     def _confirm(self, perception: Perception) -> None:
         """The last pick worked if its truss is gone from its pick point."""

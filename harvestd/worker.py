@@ -27,7 +27,7 @@ import multiprocessing
 import os
 import time
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,6 +38,9 @@ from harvestd.errors import HarvestdError
 from harvestd.outcomes import Outcome
 from harvestd.vision.stems import StemCurve
 
+if TYPE_CHECKING:
+    from harvestd.drivers.camera import RgbdFrame
+
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
@@ -47,6 +50,11 @@ WORKER_NICENESS = 5  # below the daemon's threads (and the in-process simulator)
 
 class WorkerError(HarvestdError):
     """The worker could not perceive or plan (camera failure, worker process gone)."""
+
+
+class LookFailed(WorkerError):
+    """One look gave nothing fit to plan from (no frame, a stale or depthless frame, the detector failing on
+    it); the next look may well work, so the cycle looks again instead of holding a fault at once."""
 
 
 # --- requests and results ------------------------------------------------------------------------------------
@@ -210,8 +218,14 @@ class _WorkerState:
             camera = self.camera_for(scene)
             frame = camera.read(self.config.camera.frame_timeout_s)
         except CameraError as exc:
-            raise WorkerError(f"camera: {exc}") from None
-        result = perceive_frame(frame, self.detector, self.config, with_stems=False)
+            raise LookFailed(f"camera: {exc}") from None
+        problem = frame_problem(frame, self.config.camera.max_frame_age_s)
+        if problem is not None:
+            raise LookFailed(problem)
+        try:
+            result = perceive_frame(frame, self.detector, self.config, with_stems=False)
+        except Exception as exc:  # the detector (torch) failing on one frame: no plan from that look
+            raise LookFailed(f"perception: {type(exc).__name__}: {exc}") from None
         self.perceptions += 1
         self.targets = result.targets
         return Perception(
@@ -261,6 +275,17 @@ class _WorkerState:
             nodes=pick.nodes,
             plan_time_s=elapsed,
         )
+
+
+def frame_problem(frame: RgbdFrame, max_age_s: float) -> str | None:
+    """Why a frame (`RgbdFrame`) must not be planned from, None when it may: older than `max_age_s` (a driver
+    handing back a frame it already delivered), or without a single valid depth pixel."""
+    age = frame.age()
+    if age > max_age_s:
+        return f"camera: frame {frame.frame_number} is {age:.2f} s old (limit {max_age_s:g} s)"
+    if not frame.depth.any():
+        return f"camera: frame {frame.frame_number} has no valid depth"
+    return None
 
 
 _state: _WorkerState | None = None

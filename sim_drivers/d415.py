@@ -12,7 +12,8 @@ state of the world (`remove_truss` changes it) and each frame adds the sensor's 
 - colour sensor noise.
 
 Faults for tests and fault injection: `inject_timeout(n)`, `inject_stall(seconds)` (no new frames, so
-`read_latest` turns stale), `inject_zero_depth(n)` and `inject_disconnect()`.
+`read_latest` turns stale), `inject_stale(n)` (a driver handing back the frame it already delivered),
+`inject_zero_depth(n)` and `inject_disconnect()`.
 
 `truth_labels` gives, per truss in view, its class, image boxes, pick pixel and 3-D pick point, and
 how much of it is visible, for detector training and tests.
@@ -221,6 +222,7 @@ def _view(camera: CameraConfig, intrinsics: CameraIntrinsics | None) -> CameraVi
 @dataclass
 class _Faults:
     timeouts: int = 0
+    stale: int = 0
     zero_depth: int = 0
     stall: tuple[float, float] = (-math.inf, -math.inf)  # no frames from, until (host clock)
     disconnected: bool = False
@@ -300,6 +302,11 @@ class SimulatedD415(Camera):
             now = self._clock()
             self._faults.stall = (now, now + seconds)
 
+    def inject_stale(self, count: int = 1) -> None:
+        """The next `count` reads return the last frame delivered again, with its old receive time."""
+        with self._lock:
+            self._faults.stale += count
+
     def inject_zero_depth(self, count: int = 1) -> None:
         """The next `count` frames have no valid depth at all."""
         with self._lock:
@@ -336,6 +343,9 @@ class SimulatedD415(Camera):
                 self._faults.timeouts -= 1
                 wait_until = now + timeout
                 slot = None
+            elif self._faults.stale > 0 and stream.last_frame is not None:
+                self._faults.stale -= 1
+                return stream.last_frame
             else:
                 last = stream.last_frame.frame_number if stream.last_frame else -1
                 resume = max(now, self._faults.stall[1]) if now >= self._faults.stall[0] else now
