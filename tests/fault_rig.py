@@ -39,6 +39,7 @@ from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.world import SimWorld
 
 WAIT_S = 60.0
+START_WAIT_S = 180.0  # start-up (the worker loads torch and renders the first scene) on a machine others load too
 SEED = 8  # a greenhouse whose best-scored ripe trusses the planner accepts
 HOME = tuple(np.radians(Config().arm.home_deg))
 # This VM's host stalls its cores now and then for tens of milliseconds: the stream tolerates longer silences
@@ -215,7 +216,7 @@ async def wait_for(condition: Callable[[], bool], what: str, timeout: float = WA
 async def started(daemon: Daemon) -> asyncio.Task[int]:
     task = asyncio.create_task(daemon.run())
     ready = asyncio.create_task(daemon.wait_started())
-    await asyncio.wait({task, ready}, timeout=WAIT_S, return_when=asyncio.FIRST_COMPLETED)
+    await asyncio.wait({task, ready}, timeout=START_WAIT_S, return_when=asyncio.FIRST_COMPLETED)
     if task.done():
         task.result()
     assert ready.done(), "the daemon did not start"
