@@ -13,6 +13,7 @@ import json
 import math
 import os
 import socket
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, TypeVar
@@ -358,9 +359,14 @@ def as_vector(method: str, result: Any, length: int = JOINTS) -> np.ndarray:
     if type(result) is not list or len(result) != length or not all(type(x) in (float, int) for x in result):
         _refused(method, result)
         raise AuboProtocolError(f"{method}: expected a list of {length} numbers, got {_describe(result)}")
-    if not all(map(math.isfinite, result)):
+    if not all(map(_finite, result)):
         raise AuboProtocolError(f"{method}: non-finite value in {_describe(result)}")
     return np.array(result, dtype=float)
+
+
+def _finite(x: float) -> bool:
+    """A finite float, or an int a float can hold (ints compare exactly: a 400-digit one must not overflow)."""
+    return math.isfinite(x) if type(x) is float else abs(x) <= sys.float_info.max
 
 
 def as_names(method: str, result: Any) -> tuple[str, ...]:

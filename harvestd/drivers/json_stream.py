@@ -17,7 +17,10 @@ from typing import Any
 # Bytes that change the scanner's state outside a string, and inside one.
 _STRUCTURAL = re.compile(rb'[{}\[\]"]')
 _IN_STRING = re.compile(rb'["\\]')
-_WHITESPACE = b" \t\r\n"
+# Between messages: where the next non-whitespace byte is, and where the next message begins (searched in C:
+# a peer streaming stray text up to the size bound must not cost a Python loop per byte).
+_NOT_WHITESPACE = re.compile(rb"[^ \t\r\n]")
+_MESSAGE_START = re.compile(rb"[{\[]")
 
 
 class JsonStreamOverflow(Exception):
@@ -76,16 +79,16 @@ class JsonStreamDecoder:
                 out.append(_decoder.decode(raw.decode("utf-8")))
             except (ValueError, UnicodeDecodeError) as exc:
                 out.append(JsonParseError(raw[:200], str(exc)))
+            except RecursionError:  # within the size bound, but nested past what the parser can recurse into
+                out.append(JsonParseError(raw[:200], "nested too deeply"))
         return out
 
     def _skip_to_message(self, out: list[Any | JsonParseError]) -> bool:
         """Drop whitespace and stray bytes before the next message; False when none has begun."""
-        start = 0
-        while start < len(self._buffer) and self._buffer[start] in _WHITESPACE:
-            start += 1
-        junk_end = start
-        while junk_end < len(self._buffer) and self._buffer[junk_end] not in b"{[":
-            junk_end += 1
+        text = _NOT_WHITESPACE.search(self._buffer)
+        start = len(self._buffer) if text is None else text.start()
+        message = _MESSAGE_START.search(self._buffer, start)
+        junk_end = len(self._buffer) if message is None else message.start()
         if junk_end > start:
             stray = bytes(self._buffer[start:junk_end])
             # Stray text at the end of the buffer may still be growing: wait for more, unless a line
