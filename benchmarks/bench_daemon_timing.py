@@ -365,6 +365,14 @@ def report(
         outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
     median = f"{statistics.median(cycles):.2f} s" if cycles else "-"
     print(f"trusses: {len(results)} over {len(scenes.seeds)} greenhouses, per-truss cycle time median {median}")
+    steps: dict[str, list[float]] = {}
+    for r in results:
+        for step, seconds in r.phases if r.ok else ():
+            steps.setdefault(step, []).append(seconds)
+    if steps:
+        medians = ", ".join(f"{step} {statistics.median(values):.2f}" for step, values in steps.items())
+        ahead = sum(r.planned_ahead for r in results if r.ok)
+        print(f"per-step medians of the picked trusses (s): {medians}; planned ahead {ahead} of {len(cycles)}")
     print("outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())) + f"; faults {daemon.faults}")
     kinds = [e.kind for e in world.events()]
     print(

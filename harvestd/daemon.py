@@ -24,11 +24,11 @@ Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, fi
   there they cost the servo thread nothing but a share of the second core;
 - threads of the telemetry publisher, the recorder's writer, zenoh and the systemd watchdog, each
   draining bounded buffers the servo thread only appends to;
-- once started, every thread of this process but the servo thread (and the simulator's) runs at
+- once the servo loop runs, every thread of this process but the servo thread (and the simulator's) runs at
   SCHED_FIFO `servo.realtime_priority // 2`: the servo thread waits for whichever thread holds the GIL
   to hand it over, and a holder preempted by some other process (the worker, anything else on the
   machine) would hand it over only when next scheduled, tens of milliseconds later on a busy machine.
-  The worker process is started before that and stays SCHED_OTHER (nice 5);
+  The worker process is started before that and stays SCHED_OTHER;
 - the simulated controller (`--sim`): `SimArcsThread` in this process, started at SCHED_FIFO just
   below the servo thread, so its replies and its arrival log time the sender, as a real controller's
   real-time core would (see `harvestd.commands.run`).
@@ -146,6 +146,7 @@ class Daemon:
         self._started = asyncio.Event()
         self._ended_in_fault = False
         self.faults = 0
+        self.fault_reasons: list[str] = []  # of every fault held, in order (the summary lists them)
 
     # --- lifecycle -----------------------------------------------------------------------------------------
 
@@ -161,14 +162,14 @@ class Daemon:
             async with contextlib.AsyncExitStack() as stack:
                 await self._start_up(stack)
                 self._started.set()
-                if self._exit_when_done or self.config.harvest.autostart:
-                    self._start_harvest()
+                if (self._exit_when_done or self.config.harvest.autostart) and self.states.state is not State.FAULT:
+                    self._start_harvest()  # a fault met during start-up is held (and ends a --sim run)
                 await self._until_shutdown()
         finally:
             for signum in (signal.SIGTERM, signal.SIGINT):
                 self._loop.remove_signal_handler(signum)
         assert self.cycle is not None
-        self._say(Summary.of(self.cycle.book.results, self.faults).line())
+        self._say(Summary.of(self.cycle.book.results, self.faults, self.fault_reasons).line())
         return 1 if self._ended_in_fault else 0
 
     def request_shutdown(self) -> None:
@@ -228,6 +229,7 @@ class Daemon:
         self.states.enter(State.IDLE)
         self._say(f"homed to {list(config.arm.home_deg)} deg in {seconds:.1f} s")
         await self._start_servo(stack)
+        self._raise_daemon_threads(stack)  # from now on the servo thread must not wait on a preempted GIL holder
         self._telemetry = Telemetry(config, handler=from_asyncio(asyncio.get_running_loop(), self.command))
         self._telemetry.open()
         stack.callback(self._telemetry.close)
@@ -246,7 +248,6 @@ class Daemon:
         notifier = Notifier()
         feeder = WatchdogFeeder(notifier, lambda: self._servo is not None and self._servo.alive)
         feeder.start()
-        self._raise_daemon_threads(stack)
         stack.callback(feeder.stop)
         stack.callback(notifier.stopping)
         record = f", recording {config.record.path}" if config.record.path else ""
@@ -484,12 +485,13 @@ class Daemon:
         if self.states.state is State.FAULT:
             return
         self.faults += 1
+        self.fault_reasons.append(reason)
         paused = self.states.state is State.PAUSED
         self._pause_requested = False
         self.states.enter(State.FAULT, fault=reason)
         log.error("fault: %s", reason)
+        self._say(f"fault: {reason}")
         if self._exit_when_done:  # nobody is there to resume: the arm is stopped, the run ends (exit 1)
-            self._say(f"fault: {reason}")
             self._ended_in_fault = True
             self._finished.set()
         if paused and self._activity is not None and self._activity is not asyncio.current_task():
@@ -552,8 +554,10 @@ class Daemon:
         finally:
             self._phase_sink = None
 
-    async def settle(self, q_target: FloatArray | None, timeout: float) -> bool:
-        """Until the measured joints reach `q_target` (None: wherever the stream comes to rest).
+    async def settle(
+        self, q_target: FloatArray | None, timeout: float, tolerance: float = SETTLE_TOLERANCE_RAD
+    ) -> bool:
+        """Until the measured joints are within `tolerance` of `q_target` (None: where the stream comes to rest).
 
         A controller trails its servo targets (its lookahead), so the last target sent is not yet the pose.
         """
@@ -568,7 +572,7 @@ class Daemon:
                     previous is not None and float(np.max(np.abs(latest.q_cmd - previous))) <= REST_STEP_RAD
                 )
                 target = latest.q_cmd if q_target is None else q_target
-                if resting and float(np.max(np.abs(latest.q - target))) <= SETTLE_TOLERANCE_RAD:
+                if resting and float(np.max(np.abs(latest.q - target))) <= tolerance:
                     return True
                 previous = latest.q_cmd
             if time.monotonic() >= deadline:

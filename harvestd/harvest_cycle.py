@@ -61,6 +61,9 @@ FloatArray = NDArray[np.float64]
 MAX_JOINT_MOVE_TICKS = 125 * 60  # a joint move longer than a minute is a bug in its limits
 SETTLE_TIMEOUT_S = 1.0  # for the arm to come to rest over the bin after the last target went out
 LOOKAHEAD_START_TOLERANCE_RAD = 1e-3  # a plan made ahead is used only if the arm ended where it was to start
+# The gripper opens once the arm is this near its rest over the bin (a few mm at the TCP; the truss only has to
+# fall into the bin), instead of waiting for the controller's last fraction of a millimetre.
+RELEASE_TOLERANCE_RAD = 0.01
 LOOK_ATTEMPTS = 3  # looks in a row that give nothing fit to plan from before the camera is a fault
 
 
@@ -81,8 +84,9 @@ class CycleHost(Protocol):
         """A tool output; CycleFault (the arm held) when the controller refuses it."""
         ...
 
-    async def settle(self, q_target: FloatArray | None, timeout: float) -> bool:
-        """Wait until the measured joints reach `q_target` (None: where the stream rests); False on timeout."""
+    async def settle(self, q_target: FloatArray | None, timeout: float, tolerance: float = ...) -> bool:
+        """Wait until the measured joints are within `tolerance` (rad) of `q_target` (None: where the stream
+        rests; by default the pose itself); False on timeout."""
         ...
 
     async def checkpoint(self, resume_to: State) -> None:
@@ -101,6 +105,28 @@ class CycleHost(Protocol):
     def show_truss(self, held: bool) -> None: ...
 
 
+class CycleClock:
+    """When each step of one attempt at a truss began, from its perceiving on: where its cycle time goes."""
+
+    def __init__(self) -> None:
+        self.started = time.monotonic()
+        self._marks: list[tuple[str, float]] = [("perceive", self.started)]
+
+    def mark(self, step: str) -> None:
+        self._marks.append((step, time.monotonic()))
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.started
+
+    def phases(self) -> tuple[tuple[str, float], ...]:
+        """Seconds per step up to now, in order; a step entered again (planning after a pause) adds up."""
+        ends = [t for _, t in self._marks[1:]] + [time.monotonic()]
+        totals: dict[str, float] = {}
+        for (step, start), end in zip(self._marks, ends, strict=True):
+            totals[step] = totals.get(step, 0.0) + end - start
+        return tuple(totals.items())
+
+
 @dataclass(frozen=True)
 class _Attempt:
     """A pick that went all the way to the bin, waiting for the next look to confirm it."""
@@ -109,6 +135,7 @@ class _Attempt:
     cycle_time_s: float
     plan_time_s: float
     planned_ahead: bool
+    phases: tuple[tuple[str, float], ...]
 
 
 @dataclass
@@ -159,19 +186,21 @@ class HarvestCycle:
     async def _run(self, limit: int) -> None:
         while True:
             await self._host.checkpoint(State.PERCEIVING)
-            started = time.monotonic()
+            clock = CycleClock()
             perception = await self._perceive()
             self._confirm(perception)
             if self._reached(limit):
                 return
-            candidates = self.book.open_targets([s.point for s in perception.sightings])
+            candidates = self._planned_first(
+                perception, self.book.open_targets([s.point for s in perception.sightings])
+            )
             if not candidates:
                 if self._host.next_scene():
                     continue
                 why = perception.reason or "every truss in view has ended"
                 self._host.note(f"{Outcome.NO_TARGET} left: {why}", say=True)
                 return
-            await self._plan_and_pick(perception, candidates, started, limit)
+            await self._plan_and_pick(perception, candidates, clock, limit)
             if self._reached(limit) and self._pending is None:
                 return
 
@@ -215,20 +244,25 @@ class HarvestCycle:
             plan_time_s=attempt.plan_time_s,
             planned_ahead=attempt.planned_ahead,
             reason=reason,
+            phases=attempt.phases,
         )
         if result is None:
-            self._host.note(f"{outcome} at {_format(attempt.point)}; trying again")
+            why = f": {reason}" if reason else ""
+            self._host.note(f"{outcome} at {_format(attempt.point)}{why}; trying again", say=True)
         else:
             self._host.report(result)
 
     # --- planning and picking ------------------------------------------------------------------------------
 
-    async def _plan_and_pick(self, perception: Perception, candidates: list[int], started: float, limit: int) -> None:
+    async def _plan_and_pick(
+        self, perception: Perception, candidates: list[int], clock: CycleClock, limit: int
+    ) -> None:
         """Plan the best open target; on a refusal the next. Returns after one pick (or when all refused)."""
         for position, index in enumerate(candidates):
             point = perception.sightings[index].point
             while True:
                 self._host.enter(State.PLANNING)
+                clock.mark("plan")
                 plan, ahead = await self._plan(perception, index)
                 self._host.show_plan(plan)
                 if isinstance(plan, Refusal):
@@ -240,7 +274,7 @@ class HarvestCycle:
                     break
                 await self._host.checkpoint(State.APPROACHING)
                 following = self._next_open(perception, candidates[position + 1 :])
-                if await self._pick(plan, point, started, ahead, perception, following):
+                if await self._pick(plan, point, clock, ahead, perception, following):
                     return
                 # Held by a pause on the way in: once resumed, plan again from where the arm stopped.
                 await self._host.checkpoint(State.PLANNING)
@@ -260,6 +294,17 @@ class HarvestCycle:
             lookahead.plan.cancel()
         request = PlanRequest(perception.number, index, tuple(q_now.tolist()))
         return await self._worker.plan(request), False
+
+    def _planned_first(self, perception: Perception, candidates: list[int]) -> list[int]:
+        """The open targets, the one planned ahead first: any order among them is as good, and that one is planned."""
+        if self._lookahead is None:
+            return candidates
+        planned = np.asarray(self._lookahead.point)
+        distances = [float(np.linalg.norm(np.asarray(perception.sightings[i].point) - planned)) for i in candidates]
+        if not distances or min(distances) > MATCH_RADIUS_M:
+            return candidates
+        first = candidates[int(np.argmin(distances))]
+        return [first, *(i for i in candidates if i != first)]
 
     def _next_open(self, perception: Perception, later: list[int]) -> int | None:
         return next((i for i in later if not self.book.is_closed(perception.sightings[i].point)), None)
@@ -282,7 +327,7 @@ class HarvestCycle:
         self,
         plan: PlannedPick,
         point: Point,
-        started: float,
+        clock: CycleClock,
         planned_ahead: bool,
         perception: Perception,
         following: int | None,
@@ -295,6 +340,7 @@ class HarvestCycle:
 
         async def on_phase(phase: str) -> None:
             nonlocal cut_started
+            clock.mark(phase)
             if phase == "approach":
                 self._host.enter(State.APPROACHING, phase)
                 self._plan_ahead(perception, following, plan.q[-1])
@@ -305,7 +351,7 @@ class HarvestCycle:
                     await self._host.set_tool(tool.gripper_output, True)
                     await self._host.set_tool(tool.cutter_output, True)
                 else:  # blades closed anywhere else could cut a stem: the pass goes on empty, the look after tells
-                    self._host.note("the arm did not reach the pick pose within the cut dwell: no cut")
+                    self._host.note("the arm did not reach the pick pose within the cut dwell: no cut", say=True)
             elif phase == "retract":
                 self._host.enter(State.RETRACTING, phase)
                 if cut_started:
@@ -319,31 +365,33 @@ class HarvestCycle:
             finished = await self._host.stream(trajectory, on_phase)
         except CycleFault as exc:
             self._drop_lookahead()
-            self._record_fault(point, started, plan, str(exc))
+            self._record_fault(point, clock, plan, str(exc))
             raise
         if not finished.completed:
             self._drop_lookahead()
             if cut_started:
                 await self._host.set_tool(tool.cutter_output, False)
             return False
-        if not await self._host.settle(None, SETTLE_TIMEOUT_S):
+        clock.mark("settle")
+        if not await self._host.settle(None, SETTLE_TIMEOUT_S, RELEASE_TOLERANCE_RAD):
             self._host.note("the arm had not settled over the bin; releasing now")
+        clock.mark("release")
         await self._host.set_tool(tool.gripper_output, False)
         self._host.show_truss(False)
         await asyncio.sleep(tool.release_dwell_s)
-        self._pending = _Attempt(point, time.monotonic() - started, plan.plan_time_s, planned_ahead)
+        self._pending = _Attempt(point, clock.elapsed(), plan.plan_time_s, planned_ahead, clock.phases())
         return True
 
-    def _record_fault(self, point: Point, started: float, plan: PlannedPick, reason: str) -> None:
+    def _record_fault(self, point: Point, clock: CycleClock, plan: PlannedPick, reason: str) -> None:
         result = self.book.record(
             point,
             Outcome.FAULT,
-            cycle_time_s=time.monotonic() - started,
+            cycle_time_s=clock.elapsed(),
             plan_time_s=plan.plan_time_s,
             reason=reason,
         )
         if result is None:  # tried again after the recovery; the attempt is on record meanwhile
-            self._host.note(f"{Outcome.FAULT} at {_format(point)}: {reason}; trying again")
+            self._host.note(f"{Outcome.FAULT} at {_format(point)}: {reason}; trying again", say=True)
         else:
             self._host.report(result)
 

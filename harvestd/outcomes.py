@@ -49,16 +49,20 @@ class TrussResult:
     plan_time_s: float | None  # of the last plan
     reason: str | None = None
     planned_ahead: bool = False  # the last plan was made while the arm carried the truss before
+    phases: tuple[tuple[str, float], ...] = ()  # where the last attempt's cycle time went: (step, seconds)
 
     @property
     def ok(self) -> bool:
         return self.outcome is Outcome.PICKED
 
     def line(self) -> str:
-        """`truss 3: picked in 5.4 s (plan 12 ms)` or `truss 4: unreachable (W_U: no IK solution ...)`."""
+        """`truss 3: picked in 5.4 s (plan 12 ms) [perceive 0.3, plan 0.0, approach 2.1, ...]` or
+        `truss 4: unreachable (W_U: no IK solution ...)`."""
         if self.ok:
             plan = _ms(self.plan_time_s) + (" ahead" if self.planned_ahead else "")
-            return f"truss {self.number}: picked in {self.cycle_time_s or 0.0:.1f} s (plan {plan})"
+            steps = ", ".join(f"{step} {seconds:.1f}" for step, seconds in self.phases)
+            where = f" [{steps}]" if steps else ""
+            return f"truss {self.number}: picked in {self.cycle_time_s or 0.0:.1f} s (plan {plan}){where}"
         after = f" after {self.attempts} attempts" if self.attempts > 1 else ""
         why = f" ({self.reason})" if self.reason else ""
         return f"truss {self.number}: {self.outcome}{after}{why}"
@@ -121,6 +125,7 @@ class TargetBook:
         plan_time_s: float | None = None,
         planned_ahead: bool = False,
         reason: str | None = None,
+        phases: tuple[tuple[str, float], ...] = (),
     ) -> TrussResult | None:
         """One attempt's outcome; returns the truss's final result when this one settles it, else None."""
         entry = self.find(point)
@@ -142,6 +147,7 @@ class TargetBook:
             plan_time_s=plan_time_s,
             reason=reason,
             planned_ahead=planned_ahead,
+            phases=phases,
         )
         entry.final = result
         self.results.append(result)
@@ -159,20 +165,24 @@ class Summary:
     attempted: int
     median_cycle_time_s: float | None
     faults: int
+    fault_reasons: tuple[str, ...] = ()  # of the faults held, in order
 
     @classmethod
-    def of(cls, results: Sequence[TrussResult], faults: int) -> Summary:
+    def of(cls, results: Sequence[TrussResult], faults: int, fault_reasons: Sequence[str] = ()) -> Summary:
         cycles = [r.cycle_time_s for r in results if r.ok and r.cycle_time_s is not None]
         return cls(
             picked=sum(r.ok for r in results),
             attempted=len(results),
             median_cycle_time_s=statistics.median(cycles) if cycles else None,
             faults=faults,
+            fault_reasons=tuple(fault_reasons),
         )
 
     def line(self) -> str:
+        """`summary: picked 2 / 3 attempted, median cycle time 5.8 s, faults 1 (no_reply: ...)`."""
         median = "-" if self.median_cycle_time_s is None else f"{self.median_cycle_time_s:.1f} s"
+        reasons = f" ({'; '.join(self.fault_reasons)})" if self.fault_reasons else ""
         return (
             f"summary: picked {self.picked} / {self.attempted} attempted, median cycle time {median}, "
-            f"faults {self.faults}"
+            f"faults {self.faults}{reasons}"
         )

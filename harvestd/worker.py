@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import dataclasses
 import logging
+import math
 import multiprocessing
 import os
 import time
@@ -34,6 +36,7 @@ from numpy.typing import NDArray
 
 from harvestd.config import Config
 from harvestd.control.kinematics import DHParams
+from harvestd.control.limiter import JointLimits
 from harvestd.errors import HarvestdError
 from harvestd.outcomes import Outcome
 from harvestd.vision.stems import StemCurve
@@ -45,7 +48,9 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 Point = tuple[float, float, float]
-WORKER_NICENESS = 5  # below the daemon's threads (and the in-process simulator) when the cores are contended
+# A controller stops the arm (protective stop) once a joint passes its limit, and it tracks the stream with a
+# little overshoot: a stream that runs a joint to the limit itself stops the arm mid-pick.
+STREAM_LIMIT_MARGIN_RAD = math.radians(0.5)
 
 
 class WorkerError(HarvestdError):
@@ -151,6 +156,19 @@ def refusal_reason(reason: str | None, rejections: list[str]) -> str:
     return reason or "the planner refused"
 
 
+def near_joint_limit(q: FloatArray, limits: JointLimits, margin: float = STREAM_LIMIT_MARGIN_RAD) -> str | None:
+    """Why a joint stream may not go to the controller (a joint within `margin` of a limit), None when it may."""
+    lower, upper = np.asarray(limits.lower) + margin, np.asarray(limits.upper) - margin
+    beyond = np.maximum(lower - q, q - upper)  # (n, 6), > 0 where a sample is too near a limit
+    if not np.any(beyond > 0):
+        return None
+    sample, joint = np.unravel_index(int(np.argmax(beyond)), beyond.shape)
+    return (
+        f"the trajectory runs joint {joint + 1} to {math.degrees(float(q[sample, joint])):.1f} deg, within "
+        f"{math.degrees(margin):.1f} deg of its limit, where the controller stops the arm"
+    )
+
+
 # --- the worker process --------------------------------------------------------------------------------------
 
 
@@ -166,6 +184,7 @@ class _WorkerState:
         self.detector = Detector.from_config(config.detector)
         self.kinematics = ArmKinematics.from_config(config, dh)
         self.planner = OpsPlanner(config, self.kinematics)
+        self.limits = JointLimits.from_arm_config(config.arm)
         self.camera: Any = None
         self.scene: SimScene | None = None
         self.perceptions = 0
@@ -211,6 +230,7 @@ class _WorkerState:
 
     def perceive(self, scene: SimScene | None, with_color: bool) -> Perception:
         from harvestd.drivers.camera import CameraError
+        from harvestd.hanging_trusses import hanging_trusses, without_hanging_trusses
         from harvestd.vision.perception import perceive_frame
 
         started = time.perf_counter()
@@ -226,8 +246,12 @@ class _WorkerState:
             result = perceive_frame(frame, self.detector, self.config, with_stems=False)
         except Exception as exc:  # the detector (torch) failing on one frame: no plan from that look
             raise LookFailed(f"perception: {type(exc).__name__}: {exc}") from None
+        trusses = hanging_trusses(frame, result.detections, self.config)
         self.perceptions += 1
-        self.targets = result.targets
+        self.targets = tuple(
+            dataclasses.replace(t, cloud=without_hanging_trusses(t.cloud, trusses, frame.intrinsics, self.config))
+            for t in result.targets
+        )
         return Perception(
             number=self.perceptions,
             t=frame.received_at,
@@ -266,6 +290,9 @@ class _WorkerState:
                 outcome, reason = Outcome.UNREACHABLE, pick.reason or "the rollout failed"
             return Refusal(context, outcome, reason, elapsed)
         trajectory = pick.trajectory
+        too_near = near_joint_limit(np.asarray(trajectory.q), self.limits)
+        if too_near is not None:
+            return Refusal(context, Outcome.UNREACHABLE, too_near, elapsed)
         return PlannedPick(
             context=context,
             q=np.asarray(trajectory.q),
@@ -296,9 +323,11 @@ def _initialize(config: Config, dh: DHParams | None) -> None:
     """Load once. A user's mistake (no weights file, no camera) is kept for `_ready` to report in one line:
     raised here, it would break the pool and print a traceback from the child instead."""
     global _state, _load_error
-    if os.sched_getscheduler(0) != os.SCHED_OTHER:  # spawned from a real-time thread of the daemon
+    # Spawned from a real-time thread of the daemon: back to SCHED_OTHER, at the default nice value. The
+    # daemon's threads are SCHED_FIFO and preempt it whatever its nice value; a higher one would only make
+    # it lose the cores to every other process on the machine (planning took 5-10x as long on a busy one).
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    os.nice(WORKER_NICENESS)
     try:
         _state = _WorkerState(config, dh)
     except HarvestdError as exc:

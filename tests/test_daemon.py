@@ -29,8 +29,9 @@ from harvestd.control.time_parameterization import limit_violation
 from harvestd.daemon import Daemon
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.harvest_cycle import Lookahead, joint_move
-from harvestd.outcomes import MATCH_RADIUS_M
+from harvestd.outcomes import MATCH_RADIUS_M, Outcome, Summary, TrussResult
 from harvestd.states import State
+from harvestd.worker import STREAM_LIMIT_MARGIN_RAD, near_joint_limit
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.world import SimWorld, WorldEventKind
 
@@ -216,3 +217,23 @@ def test_a_plan_made_ahead_fits_only_its_own_target_from_where_it_starts():
     assert ahead.fits((0.1 + MATCH_RADIUS_M / 2, -0.55, 0.2), q_end + 1e-4)
     assert "another target" in ahead.misfit((0.1 + 2 * MATCH_RADIUS_M, -0.55, 0.2), q_end)
     assert "rad from where that plan starts" in ahead.misfit((0.1, -0.55, 0.2), q_end + 0.01)
+
+
+def test_a_stream_that_runs_a_joint_to_its_limit_is_not_sent():
+    limits = JointLimits.from_arm_config(Config().arm)
+    q = np.tile(np.array(HOME), (5, 1))
+    assert near_joint_limit(q, limits) is None
+    q[3, 3] = limits.upper[3] - STREAM_LIMIT_MARGIN_RAD / 2  # at the limit: the controller would stop the arm
+    reason = near_joint_limit(q, limits)
+    assert reason is not None and reason.startswith("the trajectory runs joint 4 to 174.8 deg")
+
+
+def test_the_lines_say_where_a_cycle_went_and_what_each_fault_was():
+    steps = (("perceive", 0.31), ("plan", 0.0))
+    picked = TrussResult(1, (0.1, -0.55, 0.2), Outcome.PICKED, 1, 5.4, 0.012, phases=steps)
+    assert picked.line() == "truss 1: picked in 5.4 s (plan 12 ms) [perceive 0.3, plan 0.0]"
+    summary = Summary.of([picked], 2, ["no_reply: 3 replies in a row later than 24 ms", "camera: timeout"])
+    assert summary.line() == (
+        "summary: picked 1 / 1 attempted, median cycle time 5.4 s, faults 2 "
+        "(no_reply: 3 replies in a row later than 24 ms; camera: timeout)"
+    )
