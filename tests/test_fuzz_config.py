@@ -287,13 +287,15 @@ def test_the_cli_prints_the_loaders_one_line_and_exits_2(workdir: Path, key: Key
         (b"[arm]\nport = 1" + b"0" * 5000 + b"\n", "not valid TOML: Exceeds the limit"),
         (b"x = " + b"[" * 100_000, "not valid TOML: nested too deeply"),
         (b'[zenoh]\nconfig_file = "/nonexistent/zenoh.json5"\n', 'zenoh.config_file: no such file: "/nonexistent'),
+        (b"[arm]\njoint_max_speed = [" + b"1.0, " * 100_000 + b"]\n", "arm.joint_max_speed: expected a list of 6"),
     ],
 )
-def test_unreadable_configs_are_one_line_errors(workdir: Path, data: bytes, message: str) -> None:
+def test_hostile_configs_are_one_short_line(workdir: Path, data: bytes, message: str) -> None:
     config = workdir / "bad.toml"
     config.write_bytes(data)
     status, err = run_cli(config, workdir / "no-scene.json")
     assert status == 2 and err.startswith(f"{config}: {message}") and err.count("\n") == 1, err
+    assert len(err) < len(str(config)) + 200, err
 
 
 def test_the_installed_command_prints_one_line_and_no_traceback(tmp_path: Path) -> None:
