@@ -5,6 +5,11 @@ clearance to the ground-truth stems. Plan and cycle times and nodes are taken ov
 planner produced a plan for; the success rate is over all scenes (a refusal or timeout is a failed
 pick). The paper's numbers (real greenhouse, AUBO arm, i7 CPU) stand beside for reference:
 AORRTC stands for its RRT*-connect and PRM* for its Lazy-PRM*; it has no plain RRT-Connect.
+
+Columns: `env ms` the environment model (cloud -> stems, the same for every planner of a scene);
+`plan ms` the stem model -> the plan; `ctrl s` OPS's controller run closed-loop (the execution,
+computed tick by tick as the arm moves); `cycle s` environment + plan + the trajectory's duration
+(see `runner`).
 """
 
 from __future__ import annotations
@@ -43,13 +48,15 @@ class RunRecord:
     planned: bool  # the planner returned a trajectory
     success: bool  # ... that reaches the pick pose and touches no ground-truth stem
     reason: str  # why not, empty on success
-    plan_time_s: float
-    cycle_time_s: float  # NaN without a trajectory
+    plan_time_s: float  # from the stem model to the plan
+    cycle_time_s: float  # environment + plan + trajectory; NaN without a trajectory
     nodes: int
     min_clearance_m: float  # over every sample, to the ground-truth stems; NaN without a trajectory
     pick_error_m: float  # TCP to the true pick point at the cut; NaN without a trajectory
     approach_tilt_deg: float  # approach axis from horizontal at the cut; NaN without a trajectory
     collided: bool
+    environment_time_s: float = math.nan  # the cloud to the stem model, shared by all planners of a scene
+    rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run (the execution, not planning)
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,8 @@ class PlannerSummary:
     collisions: int
     plan_time_median_s: float
     plan_time_p95_s: float
+    environment_time_median_s: float
+    rollout_time_median_s: float
     cycle_time_mean_s: float
     cycle_time_median_s: float
     nodes_mean: float
@@ -94,6 +103,8 @@ def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[Pla
                 collisions=sum(r.collided for r in mine),
                 plan_time_median_s=_stat(np.median, plan_times),
                 plan_time_p95_s=_stat(lambda a: np.percentile(a, 95), plan_times),
+                environment_time_median_s=_stat(np.median, _finite([r.environment_time_s for r in mine])),
+                rollout_time_median_s=_stat(np.median, _finite([r.rollout_time_s for r in planned])),
                 cycle_time_mean_s=_stat(np.mean, cycle_times),
                 cycle_time_median_s=_stat(np.median, cycle_times),
                 nodes_mean=_stat(np.mean, np.array([r.nodes for r in planned], dtype=float)),
@@ -111,7 +122,8 @@ def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[Pla
 def format_table(rows: Sequence[PlannerSummary]) -> str:
     """Table 1 side by side, with the paper's figures in brackets."""
     header = (
-        f"{'planner':<11} {'success':>16} {'coll':>4} {'plan ms p50':>11} {'p95':>7} {'[paper s]':>9} "
+        f"{'planner':<11} {'success':>16} {'coll':>4} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'[paper s]':>9} "
+        f"{'ctrl s':>6} "
         f"{'cycle s mean':>12} {'p50':>6} {'[paper]':>7} {'nodes':>7} {'[paper]':>7} {'clear mm min':>12} {'p50':>5}"
     )
     lines = [header, "-" * len(header)]
@@ -119,14 +131,35 @@ def format_table(rows: Sequence[PlannerSummary]) -> str:
         name = PAPER_TABLE1[r.planner].name if r.planner in PAPER_TABLE1 else "-"
         success = f"{r.successes}/{r.scenes} {100 * r.success_rate:5.1f}%"
         lines.append(
-            f"{r.planner:<11} {success:>16} {r.collisions:>4} {_f(1000 * r.plan_time_median_s, 11, 1)} "
-            f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(r.paper_plan_time_s, 9, 2)} "
+            f"{r.planner:<11} {success:>16} {r.collisions:>4} {_f(1000 * r.environment_time_median_s, 6, 1)} "
+            f"{_f(1000 * r.plan_time_median_s, 11, 1)} "
+            f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(r.paper_plan_time_s, 9, 2)} {_f(r.rollout_time_median_s, 6, 2)} "
             f"{_f(r.cycle_time_mean_s, 12, 2)} {_f(r.cycle_time_median_s, 6, 2)} {_f(r.paper_cycle_time_s, 7, 2)} "
             f"{_f(r.nodes_mean, 7, 0)} {_f(r.paper_nodes, 7, 0)} "
             f"{_f(1000 * r.min_clearance_m, 12, 1)} {_f(1000 * r.min_clearance_median_m, 5, 1)}"
             + (f"   paper: {name} {100 * r.paper_success_rate:.2f}%" if r.planner in PAPER_TABLE1 else "")
         )
+    lines.extend(_versus(rows))
     return "\n".join(lines)
+
+
+def _versus(rows: Sequence[PlannerSummary]) -> list[str]:
+    """OPS against each baseline: how many times faster it plans and how much shorter its cycle is."""
+    ops = next((r for r in rows if r.planner == "ops"), None)
+    if ops is None:
+        return []
+    lines = []
+    for r in rows:
+        if r is ops:
+            continue
+        faster = r.plan_time_median_s / ops.plan_time_median_s if ops.plan_time_median_s > 0 else math.nan
+        shorter_mean = 100.0 * (1.0 - ops.cycle_time_mean_s / r.cycle_time_mean_s)
+        shorter_median = 100.0 * (1.0 - ops.cycle_time_median_s / r.cycle_time_median_s)
+        lines.append(
+            f"ops vs {r.planner}: plan time {faster:.1f}x faster (medians); "
+            f"cycle time {shorter_mean:.1f} % shorter (means), {shorter_median:.1f} % (medians)"
+        )
+    return lines
 
 
 def write_csv(path: Path, rows: Sequence[PlannerSummary] | Sequence[RunRecord]) -> None:
@@ -164,6 +197,11 @@ def write_plot(path: Path, records: Sequence[RunRecord], planners: Sequence[str]
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
+
+
+def _finite(values: Sequence[float]) -> np.ndarray:
+    array = np.asarray(values, dtype=float)
+    return array[np.isfinite(array)]
 
 
 def _stat(function: object, values: np.ndarray) -> float:

@@ -1,10 +1,22 @@
 """Runs every planner on N simulated pick scenes and judges each trajectory against the ground truth.
 
 Order of work, so that timings are not disturbed by each other: all scenes are generated and OPS
-plans each one in this process first (the machine otherwise idle), which also yields the stem model
-and the goal configurations the baselines plan to (the same as OPS's); then the baselines run in
-`workers` forked processes, each pick in a fresh one, seeded with the scene's seed; finally every
-trajectory is checked against the scene's true stems and pick point.
+plans each one in this process first (as `harvestd plan` does: `plan_pick_ops`), which also yields
+the stem model and the goal configurations the baselines plan to (the same as OPS's); then the
+baselines run in `workers` forked processes, each pick in a fresh one, seeded with the scene's seed;
+finally every trajectory is checked against the scene's true stems and pick point.
+
+Times, the same way for every planner (wall clock, in the process that plans):
+
+- environment time: the cloud to the stem model (`build_environment_model`), done once per scene
+  and shared by all planners; its own column.
+- plan time: the stem model to the plan. OPS: sub-spaces, pose and waypoints (and the paths of the
+  fallback sub-spaces it needed). A baseline: the goal configurations it takes from OPS (OPS's plan
+  time) plus its three OMPL queries, their simplification and the time parameterisation.
+- rollout time (OPS only): computing the task-priority controller closed-loop through the
+  waypoints. The controller is the execution: on the arm it runs tick by tick while the arm moves
+  (about 1 ms of each 8 ms tick), so it is reported beside the plan time, not in it.
+- cycle time: environment + plan + the trajectory's duration.
 """
 
 from __future__ import annotations
@@ -28,10 +40,10 @@ from harvestd.control.baselines import (
     pick_deadline_s,
     with_goal_time,
 )
-from harvestd.control.collision import RobotCapsules, StemObstacles
+from harvestd.control.collision import RobotCapsules
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.ops import OpsPlan, OpsPlanner
-from harvestd.control.rollout import rollout
+from harvestd.control.pick_plan import plan_pick_ops
 from sim_drivers.greenhouse import PickScene, pick_scene
 
 FloatArray = NDArray[np.float64]
@@ -45,11 +57,13 @@ class PlannedPick:
     planner: str
     ok: bool
     reason: str | None
-    plan_time_s: float
+    plan_time_s: float  # from the stem model
     nodes: int
     q: FloatArray | None  # (T, 6) every dt
     phase: tuple[str, ...] | None
-    cycle_time_s: float
+    cycle_time_s: float  # environment + plan + the trajectory's duration
+    environment_time_s: float = math.nan  # the cloud to the stem model (the scene's, shared by all planners)
+    rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run
 
 
 def run_bench(
@@ -72,23 +86,26 @@ def run_bench(
     for i in range(scenes):
         scene = pick_scene(first_seed + i, config)
         cases.append(scene)
-        ops_plan, ops_pick = _plan_ops(ops, scene)
+        ops_plan, ops_pick = _plan_ops(config, ops, scene)
         ops_plans[scene.seed] = ops_plan
         if "ops" in planners:
             picks["ops", scene.seed] = ops_pick
         goals = goals_from_ops(ops_plan, kinematics)
         for name in baselines:
             if goals is None:
-                picks[name, scene.seed] = _refused(name, f"no goal: OPS refused ({ops_plan.reason})")
+                picks[name, scene.seed] = _refused(name, f"no goal: OPS refused ({ops_plan.reason})", ops_plan)
             else:
                 queries.append(BaselineQuery(name, ops_plan.stems, goals, config, scene.seed))  # type: ignore[arg-type]
         progress(f"scene {i + 1}/{scenes} (seed {scene.seed}): OPS {_outcome(ops_pick)}")
+    environment = {seed: plan.environment_time_s for seed, plan in ops_plans.items()}
     if queries:
         progress(f"{len(queries)} baseline picks on {workers} worker processes")
         pool = BaselinePool(workers, pick_deadline_s(config))
         for done, (index, plan) in enumerate(pool.run(queries), 1):
             query = queries[index]
-            pick = _from_baseline(with_goal_time(plan, ops_plans[query.seed]))
+            pick = _from_baseline(
+                with_goal_time(plan, ops_plans[query.seed], environment=False), environment[query.seed]
+            )
             picks[query.planner, query.seed] = pick
             progress(f"{done}/{len(queries)} seed {query.seed} {query.planner}: {_outcome(pick)}")
     records = []
@@ -109,6 +126,8 @@ def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunR
             success=False,
             reason=pick.reason or "no plan",
             plan_time_s=pick.plan_time_s,
+            environment_time_s=pick.environment_time_s,
+            rollout_time_s=pick.rollout_time_s,
             cycle_time_s=math.nan,
             nodes=pick.nodes,
             min_clearance_m=math.nan,
@@ -124,6 +143,8 @@ def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunR
         success=check.success,
         reason=check.reason,
         plan_time_s=pick.plan_time_s,
+        environment_time_s=pick.environment_time_s,
+        rollout_time_s=pick.rollout_time_s,
         cycle_time_s=pick.cycle_time_s,
         nodes=pick.nodes,
         min_clearance_m=check.min_clearance_m,
@@ -133,7 +154,7 @@ def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunR
     )
 
 
-def _from_baseline(plan: BaselinePlan) -> PlannedPick:
+def _from_baseline(plan: BaselinePlan, environment_time_s: float) -> PlannedPick:
     trajectory = plan.trajectory
     return PlannedPick(
         planner=plan.planner,
@@ -143,12 +164,13 @@ def _from_baseline(plan: BaselinePlan) -> PlannedPick:
         nodes=plan.nodes,
         q=None if trajectory is None else trajectory.q,
         phase=None if trajectory is None else trajectory.phase,
-        cycle_time_s=plan.cycle_time_s,
+        cycle_time_s=environment_time_s + plan.cycle_time_s,
+        environment_time_s=environment_time_s,
     )
 
 
-def _refused(planner: str, reason: str) -> PlannedPick:
-    return PlannedPick(planner, False, reason, 0.0, 0, None, None, math.nan)
+def _refused(planner: str, reason: str, ops_plan: OpsPlan) -> PlannedPick:
+    return PlannedPick(planner, False, reason, 0.0, 0, None, None, math.nan, ops_plan.environment_time_s)
 
 
 def _outcome(pick: PlannedPick) -> str:
@@ -157,15 +179,18 @@ def _outcome(pick: PlannedPick) -> str:
     return f"planned in {pick.plan_time_s * 1000:.0f} ms, cycle {pick.cycle_time_s:.2f} s"
 
 
-def _plan_ops(ops: OpsPlanner, scene: PickScene) -> tuple[OpsPlan, PlannedPick]:
-    """OPS as `harvestd plan` runs it: the pose, then the controller's rollout through the waypoints."""
-    plan = ops.plan(scene.cloud, scene.pick_point, scene.q_init, scene.place_point)
-    if not plan.ok:
-        return plan, PlannedPick("ops", False, plan.reason, plan.plan_time_s, 0, None, None, math.nan)
-    result = rollout(plan.waypoints, scene.q_init, StemObstacles(plan.stems), ops.kinematics, ops.config)
-    plan_time = plan.plan_time_s + result.compute_time_s
-    if not result.ok:
-        return plan, PlannedPick("ops", False, f"rollout: {result.reason}", plan_time, plan.nodes, None, None, math.nan)
-    trajectory = result.trajectory
-    cycle = (len(trajectory.q) - 1) * trajectory.dt + plan_time
-    return plan, PlannedPick("ops", True, None, plan_time, plan.nodes, trajectory.q, trajectory.phase, cycle)
+def _plan_ops(config: Config, ops: OpsPlanner, scene: PickScene) -> tuple[OpsPlan, PlannedPick]:
+    """OPS as `harvestd plan` runs it (`plan_pick_ops`): the pose, then the controller's rollout through the
+    waypoints, falling back on the other sub-spaces' best picks when it does not complete."""
+    pick, plan, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config, ops)
+    environment = plan.environment_time_s
+    plan_time = pick.plan_time_s - environment
+    rollout_time = math.nan if pick.rollout_time_s is None else pick.rollout_time_s
+    if not pick.ok or pick.trajectory is None:
+        reason = pick.reason or "no plan"
+        return plan, PlannedPick("ops", False, reason, plan_time, 0, None, None, math.nan, environment, rollout_time)
+    trajectory = pick.trajectory
+    cycle = environment + plan_time + (len(trajectory.q) - 1) * trajectory.dt
+    return plan, PlannedPick(
+        "ops", True, None, plan_time, pick.nodes, trajectory.q, trajectory.phase, cycle, environment, rollout_time
+    )

@@ -277,19 +277,22 @@ def plan_with_ompl(
     """`harvestd plan --planner X`: OPS's stem model and goals, then the pick by `planner` in a worker.
 
     The baseline's `plan_time_s` includes the environment model and the goal selection it shares with
-    OPS (`OpsPlan.plan_time_s`), as OPS's own plan time does. The OPS plan is returned for the plan
-    file's `stems` and `subspace`.
+    OPS (`OpsPlan.environment_time_s`, `OpsPlan.plan_time_s`), as OPS's own plan time does. The OPS
+    plan is returned for the plan file's `stems` and `subspace`.
     """
     kinematics = ArmKinematics.from_config(config)
     ops_plan = OpsPlanner(config, kinematics).plan(cloud, pick_point, q_init, place_point)
     goals = goals_from_ops(ops_plan, kinematics)
     if goals is None:
         reason = f"no goal configuration: OPS refused ({ops_plan.reason})"
-        return ops_plan, BaselinePlan(planner, False, reason, ops_plan.plan_time_s, 0, None)
+        shared = ops_plan.environment_time_s + ops_plan.plan_time_s
+        return ops_plan, BaselinePlan(planner, False, reason, shared, 0, None)
     plan = plan_pick_in_worker(BaselineQuery(planner, ops_plan.stems, goals, config, seed))
     return ops_plan, with_goal_time(plan, ops_plan)
 
 
-def with_goal_time(plan: BaselinePlan, ops_plan: OpsPlan) -> BaselinePlan:
-    """The baseline's plan time plus the environment model and goal selection it took from OPS."""
-    return dataclasses.replace(plan, plan_time_s=plan.plan_time_s + ops_plan.plan_time_s)
+def with_goal_time(plan: BaselinePlan, ops_plan: OpsPlan, environment: bool = True) -> BaselinePlan:
+    """The baseline's plan time plus the goal selection it took from OPS and (`environment`) the
+    environment model."""
+    shared = ops_plan.plan_time_s + (ops_plan.environment_time_s if environment else 0.0)
+    return dataclasses.replace(plan, plan_time_s=plan.plan_time_s + shared)

@@ -136,18 +136,21 @@ class StemObstacles:
         f = self.FINE_PER_COARSE
         coarse_counts = [max(2, int(np.ceil((s.z_range[1] - s.z_range[0]) / (f * fine_step))) + 1) for s in self.stems]
         longest = max(coarse_counts, default=2)
-        self._fine = np.zeros((len(self.stems), f * (longest - 1) + 1, 3))
-        self._ends = np.zeros((len(self.stems), 2, 2, 3))  # stem, (below, above), (start, end)
+        k, fine_count = len(self.stems), f * (longest - 1) + 1
+        heights = np.zeros((k, fine_count + 4))
         for i, (stem, n) in enumerate(zip(self.stems, coarse_counts, strict=True)):
             z0, z1 = stem.z_range
             z = np.linspace(z0, z1, f * (n - 1) + 1)
             # Pad with the top vertex: repeated vertices make zero-length chords that never win over a neighbour.
-            z = np.concatenate(
-                (z, np.full(self._fine.shape[1] - len(z), z1), [z0 - _EXTENSION, z0, z1, z1 + _EXTENSION])
+            heights[i] = np.concatenate(
+                (z, np.full(fine_count - len(z), z1), [z0 - _EXTENSION, z0, z1, z1 + _EXTENSION])
             )
-            points = axis_points([stem], z)[0]
-            self._fine[i] = points[:-4]
-            self._ends[i] = points[-4:].reshape(2, 2, 3)
+        # Every stem at every stem's heights in one evaluation; each keeps its own.
+        points = axis_points(self.stems, heights.reshape(-1)).reshape(k, k, fine_count + 4, 3)[
+            np.arange(k), np.arange(k)
+        ]
+        self._fine = points[:, :fine_count].copy()
+        self._ends = points[:, fine_count:].reshape(k, 2, 2, 3).copy()  # stem, (below, above), (start, end)
         self._coarse = self._fine[:, ::f]  # (K, C, 3)
         self._window = np.arange(-f, f)  # fine chords [j-f, j+f) around fine vertex j
         # All chords (fine ones, then the two end chords) as start points and vectors, for point queries.
@@ -155,6 +158,41 @@ class StemObstacles:
         vectors = np.concatenate((np.diff(self._fine, axis=1), self._ends[:, :, 1] - self._ends[:, :, 0]), axis=1)
         self._chord_start, self._chord_vector = starts, vectors
         self._chord_length2 = np.maximum(np.einsum("kci,kci->kc", vectors, vectors), _TINY)
+        self._hull_start, self._hull_end, self._hull_slack = self._hull(self.BOUND_PIECES)
+
+    BOUND_PIECES = 4  # chords of each curved part in the bound of `capsule_clearance`
+
+    def _hull(self, pieces: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """A coarse stand-in for each stem: `pieces` chords over its curved part and the two end chords,
+        with how far (K,) the 5 mm chords stray from it at most. Distances to the stand-in, less that,
+        bound the distances to the model from below: a point on a 5 mm chord lies between two fine
+        vertices, and the distance to a segment is convex, so it strays no more than they do."""
+        count = self._fine.shape[1]
+        cuts = np.unique(np.round(np.linspace(0, count - 1, pieces + 1)).astype(int))
+        piece = np.clip(np.searchsorted(cuts, np.arange(count), side="right") - 1, 0, len(cuts) - 2)
+        start = self._fine[:, cuts[piece]]  # (K, n, 3): each fine vertex's piece
+        vector = self._fine[:, cuts[piece + 1]] - start
+        rel = self._fine - start
+        t = np.clip(
+            np.einsum("kni,kni->kn", rel, vector) / np.maximum(np.einsum("kni,kni->kn", vector, vector), _TINY),
+            0.0,
+            1.0,
+        )
+        slack = np.linalg.norm(rel - t[..., None] * vector, axis=-1).max(axis=1, initial=0.0)
+        starts = np.concatenate((self._fine[:, cuts[:-1]], self._ends[:, :, 0]), axis=1)  # (K, P + 2, 3)
+        ends = np.concatenate((self._fine[:, cuts[1:]], self._ends[:, :, 1]), axis=1)
+        return starts, ends, slack + 1e-6  # rounding
+
+    def capsule_clearance_bound(self, a: ArrayLike, b: ArrayLike, radius: ArrayLike) -> FloatArray:
+        """A lower bound (...) of `capsule_clearance`, from the coarse stand-ins (`_hull`): a few times
+        cheaper, and within the stand-ins' slack (about a millimetre for these near-straight stems)."""
+        a = np.asarray(a, dtype=float)[..., None, None, :]
+        b = np.asarray(b, dtype=float)[..., None, None, :]
+        if not len(self.stems):
+            return np.full(np.broadcast_shapes(a.shape, b.shape)[:-3], np.inf)
+        distance, _, _ = closest_points_segments(a, b, self._hull_start, self._hull_end)  # (..., K, P + 2)
+        surface = distance.min(axis=-1) - self._hull_slack - self.radii  # (..., K)
+        return surface.min(axis=-1) - np.asarray(radius, dtype=float)
 
     def __len__(self) -> int:
         return len(self.stems)
@@ -198,15 +236,30 @@ class StemObstacles:
             tangent=chord / np.linalg.norm(chord, axis=-1, keepdims=True),
         )
 
-    def capsule_clearance(self, a: ArrayLike, b: ArrayLike, radius: ArrayLike) -> FloatArray:
+    def capsule_clearance(
+        self, a: ArrayLike, b: ArrayLike, radius: ArrayLike, exact_below: float = np.inf
+    ) -> FloatArray:
         """Signed distance (...) of capsules a-b with `radius` (broadcast to (...)) to the nearest stem tube.
 
-        +inf when there are no stems.
+        +inf when there are no stems. With `exact_below`, capsules whose lower bound
+        (`capsule_clearance_bound`) is already at least that get the bound instead: every value below
+        `exact_below` is exact, every other one is at least `exact_below` (so comparisons with a
+        threshold up to it are exact), and far capsules cost a fraction of the exact query.
         """
-        d = self.segment_distances(a, b).distance  # (..., K)
-        if d.shape[-1] == 0:
-            return np.full(d.shape[:-1], np.inf)
-        return np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
+        if not len(self.stems):
+            return np.full(np.broadcast_shapes(np.shape(a), np.shape(b))[:-1], np.inf)
+        if np.isinf(exact_below):
+            d = self.segment_distances(a, b).distance  # (..., K)
+            return np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
+        shape = np.broadcast_shapes(np.shape(a), np.shape(b))
+        a = np.broadcast_to(np.asarray(a, dtype=float), shape).reshape(-1, 3)
+        b = np.broadcast_to(np.asarray(b, dtype=float), shape).reshape(-1, 3)
+        r = np.broadcast_to(np.asarray(radius, dtype=float), shape[:-1]).reshape(-1)
+        result = self.capsule_clearance_bound(a, b, r)
+        near = np.flatnonzero(result < exact_below)
+        if len(near):
+            result[near] = self.capsule_clearance(a[near], b[near], r[near])
+        return result.reshape(shape[:-1])
 
     def nearest_stem_point(self, point: ArrayLike) -> NearestStemPoint | None:
         """The nearest stem's axis point to `point` (3,), None when there are no stems.
@@ -329,10 +382,13 @@ class RobotCapsules:
             ends.append(tcp - self.truss_bottom * down)
         return np.stack(starts, axis=-2), np.stack(ends, axis=-2)
 
-    def clearances(self, frames: ArrayLike, obstacles: StemObstacles, holding_truss: bool) -> FloatArray:
-        """Signed distance (..., M) of every capsule to the nearest stem."""
+    def clearances(
+        self, frames: ArrayLike, obstacles: StemObstacles, holding_truss: bool, exact_below: float = np.inf
+    ) -> FloatArray:
+        """Signed distance (..., M) of every capsule to the nearest stem (`exact_below`: as in
+        `StemObstacles.capsule_clearance`)."""
         a, b = self.segments(frames, holding_truss)
-        return obstacles.capsule_clearance(a, b, self.radii(holding_truss))
+        return obstacles.capsule_clearance(a, b, self.radii(holding_truss), exact_below)
 
 
 def clearance(
@@ -341,13 +397,15 @@ def clearance(
     obstacles: StemObstacles,
     capsules: RobotCapsules,
     holding_truss: bool | ArrayLike,
+    exact_below: float = np.inf,
 ) -> FloatArray:
     """Smallest signed distance (n,) of the robot (and the truss where held) to the stems, per configuration.
 
-    `holding_truss` is one flag for all configurations or one per configuration.
+    `holding_truss` is one flag for all configurations or one per configuration; `exact_below` as in
+    `StemObstacles.capsule_clearance`.
     """
     frames = kinematics.frame_poses_batch(np.asarray(q, dtype=float).reshape(-1, 6))
     held = np.broadcast_to(np.asarray(holding_truss, dtype=bool), (len(frames),))
-    per_capsule = capsules.clearances(frames, obstacles, holding_truss=True)  # (n, 5)
+    per_capsule = capsules.clearances(frames, obstacles, holding_truss=True, exact_below=exact_below)  # (n, 5)
     per_capsule[~held, -1] = np.inf
     return per_capsule.min(axis=-1) if len(frames) else np.zeros(0)

@@ -67,6 +67,7 @@ _TRANSFER_STEP = 0.05  # rad: samples of a joint-space move checked against the 
 _SINGULAR_AT_ZERO = [2]  # q3 = 0: the stretched elbow (the wrist's, q5 = 0, is crossed: see _on_branch)
 _LINE_STEP = 0.1  # m between the entry (exit) distances tried when the furthest is off the branch
 _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
+_TUCKED_WRISTS = (np.radians([-90.0, -90.0]), np.radians([90.0, 90.0]))  # q4, q5 with the tool up, the arm straight up
 
 
 class Phase(StrEnum):
@@ -128,8 +129,9 @@ class OpsPlan:
     T_pick: FloatArray | None  # T_d = fk(q*)
     q_place: tuple[float, ...] | None
     waypoints: tuple[Waypoint, ...]
-    plan_time_s: float
+    plan_time_s: float  # from the stem model to the waypoints (what every planner is timed on)
     environment: EnvironmentModel | None = None
+    environment_time_s: float = 0.0  # from the cloud to the stem model (before any planner)
 
     @property
     def nodes(self) -> int:
@@ -205,13 +207,20 @@ class OpsPlanner:
         q_init: ArrayLike,
         place_point: ArrayLike | None = None,
     ) -> OpsPlan:
-        """Cloud -> environment model -> sub-spaces -> pose -> waypoints, timed as `plan_time_s`."""
+        """Cloud -> environment model (timed as `environment_time_s`) -> sub-spaces -> pose -> waypoints
+        (timed as `plan_time_s`)."""
         start = time.perf_counter()
         environment = build_environment_model(
             cloud, pick_point, self.config.environment, self.config.camera.base_from_camera_xyz
         )
+        modelled = time.perf_counter()
         plan = self._plan(environment.stems, pick_point, q_init, place_point)
-        return _replace(plan, plan_time_s=time.perf_counter() - start, environment=environment)
+        return _replace(
+            plan,
+            plan_time_s=time.perf_counter() - modelled,
+            environment=environment,
+            environment_time_s=modelled - start,
+        )
 
     def plan_with_stems(
         self,
@@ -279,9 +288,13 @@ class OpsPlanner:
         )
 
         survivors = np.flatnonzero(has_exit & enters & reachable)
-        solutions = [self._well_placed(self.kinematics.ik(approach_poses(pick, float(yaws[j])), q0)) for j in survivors]
+        solutions = [
+            self._within_margin(self.kinematics.ik(approach_poses(pick, float(yaws[j])), q0)) for j in survivors
+        ]
         which = np.concatenate([np.full(len(q), j) for j, q in zip(survivors, solutions, strict=True)] + [[]])
         q_all = np.concatenate([*solutions, np.zeros((0, 6))])
+        conditioned = self._conditioned(q_all)
+        which, q_all = which[conditioned], q_all[conditioned]
         scores = self._scores(q0, q_all)
         candidates = [
             PickCandidate(int(owner[j]), float(yaws[j]), float(exits.lift[j]), tuple(q.tolist()), float(score))
@@ -381,7 +394,8 @@ class OpsPlanner:
             if tip is not None and tip.clearance - p.sweep.gripper_radius < p.sweep.d1:
                 why = f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm"
                 continue
-            if self.capsules.clearances(self.kinematics.frame_poses(q_entry), obstacles, False).min() < p.arm_clearance:
+            frames = self.kinematics.frame_poses(q_entry)
+            if self.capsules.clearances(frames, obstacles, False, p.arm_clearance).min() < p.arm_clearance:
                 why = "the arm would touch a stem at the entry waypoint"
                 continue
             approach = self._transfer(q_init, q_entry, False, scene, turn_last=True)
@@ -400,7 +414,7 @@ class OpsPlanner:
         longest = float(self._back_distance(pick, yaw, p.exit_distance)[0])
         for point, q_exit in self._on_line(raised, theta, q_lift, p.exit_distance, longest):
             frames = self.kinematics.frame_poses(q_exit)
-            if self.capsules.clearances(frames, obstacles, True)[:4].min() < p.arm_clearance:
+            if self.capsules.clearances(frames, obstacles, True, p.arm_clearance)[:4].min() < p.arm_clearance:
                 why = "the arm would touch a stem at the exit waypoint"
                 continue
             q_place = self._place_configuration(place, q_exit)
@@ -437,18 +451,23 @@ class OpsPlanner:
         """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`): straight
         if it is free, else in pieces that move groups of joints one after the other: the base joint
         on its own last (q_b's posture first, at q_a's base angle; `turn_last`) or first, then orders
-        of the base, the shoulder and elbow, and the wrist; None if none is free."""
+        of the base, the shoulder and elbow, and the wrist; or, for a change of posture, through the arm
+        tucked up (`_tucked_routes`); None if none is free."""
         if self._free(q_a, q_b, holding_truss, scene):
             return []
         base, arm, wrist = (0,), (1, 2), (3, 4, 5)
         two = [(arm + wrist, base), (base, arm + wrist)] if turn_last else [(base, arm + wrist), (arm + wrist, base)]
         orders = [*two, (wrist, arm, base), (arm, wrist, base), (base, wrist, arm), (base, arm, wrist)]
+        routes = []
         for order in orders:
             points, q = [q_a], q_a.copy()
             for group in order:
                 q = q.copy()
                 q[list(group)] = q_b[list(group)]
                 points.append(q)
+            routes.append(points)
+        routes.extend(_tucked_routes(q_a, q_b))
+        for points in routes:
             if all(self._free(x, y, holding_truss, scene) for x, y in itertools.pairwise(points)):
                 return points[1:-1]
         return None
@@ -470,13 +489,9 @@ class OpsPlanner:
         near = inside.any(axis=1)
         if not near.any() or not len(scene.obstacles):
             return True
-        clear = self.capsules.clearances(frames[near], scene.obstacles, holding_truss)
-        return bool(clear.min() >= self.params.arm_clearance)
-
-    def _well_placed(self, q: FloatArray) -> FloatArray:
-        """The configurations (n, 6) within the joint margins and well conditioned (`_conditioned`)."""
-        q = self._within_margin(q)
-        return q[[self._conditioned(x) for x in q]] if len(q) else q
+        needed = self.params.arm_clearance
+        clear = self.capsules.clearances(frames[near], scene.obstacles, holding_truss, exact_below=needed)
+        return bool(clear.min() >= needed)
 
     def _within_margin(self, q: FloatArray) -> FloatArray:
         """The configurations (n, 6) at least `joint_margin` inside every joint limit (the controller may
@@ -495,14 +510,14 @@ class OpsPlanner:
         for distance in np.linspace(shortest, max(shortest, longest), count + 1):
             point = start + float(distance) * back
             q = self._on_branch(point, theta, q_ref)
-            if q is not None and self._conditioned(q):
+            if q is not None and self._conditioned(q[None])[0]:
                 yield point, q
 
-    def _conditioned(self, q: FloatArray) -> bool:
-        """Far enough from singularities for the controller's straight moves: the 5-DOF task's
-        manipulability at least the controller's `singular_threshold` (no damping needed)."""
-        J = self.kinematics.jacobian(q)[:5]
-        return math.sqrt(max(float(np.linalg.det(J @ J.T)), 0.0)) >= self.config.controller.singular_threshold
+    def _conditioned(self, q: FloatArray) -> NDArray[np.bool_]:
+        """Per configuration (n, 6): far enough from singularities for the controller's straight moves, the
+        5-DOF task's manipulability at least the controller's `singular_threshold` (no damping needed)."""
+        frames = self.kinematics.frame_poses_batch(q)
+        return task_manipulability(frames, self.kinematics.tool_length) >= self.config.controller.singular_threshold
 
     def _on_branch(self, point: FloatArray, theta: float, q_ref: FloatArray) -> FloatArray | None:
         """The IK solution at the horizontal pose at `point` nearest `q_ref`, if it is on q_ref's branch: no
@@ -563,7 +578,8 @@ class OpsPlanner:
 
     def _arm_clear(self, candidate: PickCandidate, obstacles: StemObstacles) -> bool:
         frames = self.kinematics.frame_poses(np.array(candidate.q))
-        return bool(self.capsules.clearances(frames, obstacles, holding_truss=False).min() >= self.params.arm_clearance)
+        needed = self.params.arm_clearance
+        return bool(self.capsules.clearances(frames, obstacles, False, needed).min() >= needed)
 
     def _clear_per_sub_space(
         self, candidates: list[PickCandidate], obstacles: StemObstacles
@@ -580,7 +596,7 @@ class OpsPlanner:
         while pending:
             group = [queue[0] for queue in pending.values()]
             frames = self.kinematics.frame_poses_batch(np.array([c.q for c in group]))
-            clear = self.capsules.clearances(frames, obstacles, holding_truss=False).min(axis=1)
+            clear = self.capsules.clearances(frames, obstacles, False, self.params.arm_clearance).min(axis=1)
             for c, free in zip(group, clear >= self.params.arm_clearance, strict=True):
                 queue = pending[c.sub_space]
                 queue.pop(0)
@@ -662,7 +678,20 @@ def approach_poses(points: ArrayLike, theta: ArrayLike) -> FloatArray:
 
 
 def manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:
-    """sqrt(det(J J^T)) = |det J| of the TCP's geometric Jacobian, from DH frame poses (..., 7, 4, 4).
+    """sqrt(det(J J^T)) = |det J| of the TCP's geometric Jacobian, from DH frame poses (..., 7, 4, 4)."""
+    return np.abs(np.linalg.det(_jacobian_columns(frames, tool_length)))
+
+
+def task_manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:
+    """sqrt(det(J_d J_d^T)) of the 5-DOF pick task (the TCP position and the two tilts: the Jacobian's first
+    five rows), from DH frame poses (..., 7, 4, 4)."""
+    columns = _jacobian_columns(frames, tool_length)[..., :5]  # J_d^T: (..., 6, 5)
+    gram = np.swapaxes(columns, -1, -2) @ columns
+    return np.sqrt(np.maximum(np.linalg.det(gram), 0.0))
+
+
+def _jacobian_columns(frames: ArrayLike, tool_length: float) -> FloatArray:
+    """The TCP's geometric Jacobian, transposed: (..., 6 joints, 6 rows [linear; angular]).
 
     Joint i turns about z of DH frame i, whose origin lies on its axis, so J's column i is
     `[z_i × (p_tcp - o_i); z_i]`.
@@ -672,8 +701,7 @@ def manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:
     origin = T[..., 1:, :3, 3]
     tcp = T[..., 6, :3, 3] + tool_length * T[..., 6, :3, 2]
     linear = np.cross(z, tcp[..., None, :] - origin)
-    J = np.concatenate((linear, z), axis=-1)  # (..., 6 columns, 6 rows)
-    return np.abs(np.linalg.det(J))
+    return np.concatenate((linear, z), axis=-1)
 
 
 @dataclass(frozen=True)
@@ -685,6 +713,22 @@ class _Surroundings:
     wall: float
     centre: FloatArray
     half_extent: FloatArray
+
+
+def _tucked_routes(q_a: FloatArray, q_b: FloatArray) -> list[list[FloatArray]]:
+    """Moves that change the arm's posture (an elbow flipped, the base turned past the row) through the
+    arm tucked straight up (`_TUCKED_WRISTS`: shoulder and elbow at zero, the tool pointing up), where
+    it stays within a few centimetres of the base's axis whatever the base angle: fold up, turn the
+    base, then unfold into q_b whole, wrist first or wrist last. The nearer wrist posture first."""
+    routes = []
+    for wrist in sorted(_TUCKED_WRISTS, key=lambda w: float(np.abs(q_a[3:5] - w).sum() + np.abs(q_b[3:5] - w).sum())):
+        up_a, up_b = q_a.copy(), q_b.copy()
+        up_a[1:5] = up_b[1:5] = (0.0, 0.0, *wrist)
+        wrist_first, arm_first = up_b.copy(), up_b.copy()
+        wrist_first[3:] = q_b[3:]
+        arm_first[1:3] = q_b[1:3]
+        routes += [[q_a, up_a, up_b, q_b], [q_a, up_a, up_b, wrist_first, q_b], [q_a, up_a, up_b, arm_first, q_b]]
+    return routes
 
 
 def _no_feasible_reason(sub_spaces: tuple[SubSpace, ...]) -> str:

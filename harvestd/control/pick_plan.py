@@ -52,7 +52,7 @@ class PickPlan:
     ok: bool
     reason: str | None
     planner: str
-    plan_time_s: float
+    plan_time_s: float  # from the cloud: the environment model and the planner (for OPS, its fallbacks' paths too)
     stems: tuple[StemCurve, ...]
     subspace: SubspaceChoice | None
     q_pick: tuple[float, ...] | None
@@ -93,13 +93,13 @@ def plan_pick_ops(
     ops = planner.plan(cloud, pick_point, q_init, place_point)
     stems = ops.stems
     if not ops.ok or ops.chosen is None:
-        return _refusal(ops, ops.reason or "no plan", ops.plan_time_s, None), ops, None
+        return _refusal(ops, ops.reason or "no plan", ops.environment_time_s + ops.plan_time_s, None), ops, None
 
     obstacles = StemObstacles(stems)
     q0 = np.asarray(q_init, dtype=float)
     pick = np.asarray(ops.pick_point)
     place = np.asarray(planner.params.place_point if place_point is None else place_point, dtype=float)
-    plan_time, rollout_time = ops.plan_time_s, 0.0
+    plan_time, rollout_time = ops.environment_time_s + ops.plan_time_s, 0.0
     attempts = [(ops.chosen, ops.waypoints)]
     result: RolloutResult | None = None
     failures: list[str] = []
