@@ -117,6 +117,7 @@ class Recorder:
 
     def open(self) -> Recorder:
         try:
+            _keep_previous(self.path)
             self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot write the recording: {exc.strerror or exc}") from None
@@ -301,6 +302,20 @@ class Recorder:
             log.error("recording stopped: %s", self.error)
             return False
         return True
+
+
+def _keep_previous(path: Path) -> None:
+    """A recording already at `path` is moved aside to `<stem>.<its mtime><suffix>`, never overwritten: after a
+    crash and a restart (systemd restarts the daemon with the same configuration) it is the only record."""
+    if not path.is_file():
+        return
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(path.stat().st_mtime))
+    kept = path.with_name(f"{path.stem}.{stamp}{path.suffix}")
+    n = 1
+    while kept.exists():
+        kept = path.with_name(f"{path.stem}.{stamp}-{n}{path.suffix}")
+        n += 1
+    path.rename(kept)
 
 
 def _joint_state(ns: int, sample: ServoSample) -> Callable[[], dict[str, Any]]:

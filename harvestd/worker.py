@@ -22,11 +22,13 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import ctypes
 import dataclasses
 import logging
 import math
 import multiprocessing
 import os
+import signal
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -45,6 +47,7 @@ if TYPE_CHECKING:
     from harvestd.drivers.camera import RgbdFrame
 
 log = logging.getLogger(__name__)
+PR_SET_PDEATHSIG = 1  # prctl(2)
 
 FloatArray = NDArray[np.float64]
 Point = tuple[float, float, float]
@@ -319,10 +322,23 @@ _state: _WorkerState | None = None
 _load_error: str | None = None
 
 
+def _die_with_the_daemon(daemon_pid: int | None) -> None:
+    """SIGKILL this process when the daemon dies, however it dies (kill -9 included): an orphaned worker would
+    hold the camera and a core from the daemon restarted in its place. The daemon's main thread spawns it."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL) != 0:
+        log.warning("worker: cannot follow the daemon's death: %s", os.strerror(ctypes.get_errno()))
+    if os.getppid() != daemon_pid:  # it died before the line above
+        os._exit(1)
+
+
 def _initialize(config: Config, dh: DHParams | None) -> None:
     """Load once. A user's mistake (no weights file, no camera) is kept for `_ready` to report in one line:
     raised here, it would break the pool and print a traceback from the child instead."""
     global _state, _load_error
+    daemon = multiprocessing.parent_process()
+    if daemon is not None:  # the worker process, not the thread placement
+        _die_with_the_daemon(daemon.pid)
     # Spawned from a real-time thread of the daemon: back to SCHED_OTHER, at the default nice value. The
     # daemon's threads are SCHED_FIFO and preempt it whatever its nice value; a higher one would only make
     # it lose the cores to every other process on the machine (planning took 5-10x as long on a busy one).
