@@ -13,11 +13,13 @@ from the configuration.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import dataclasses
 import json
 import logging
 import queue
 import socket
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -100,6 +102,65 @@ class Listener:
         self.session.close()
 
 
+class Relay:
+    """A TCP relay between the daemon and the simulated controller that can make the controller unreachable.
+
+    During an outage (`cut(seconds)`) every relayed connection is dropped and every new one is accepted and
+    closed at once, as a rebooting controller's network would; the times of those attempts are kept, so a
+    test can tell reconnecting with backoff from hammering. Its own thread and event loop.
+    """
+
+    def __init__(self, host: str, port: int) -> None:
+        self._target = (host, port)
+        self._loop = asyncio.new_event_loop()
+        self._down_until = 0.0
+        self._links: set[asyncio.StreamWriter] = set()
+        self.refused: list[float] = []  # connections closed during an outage, when
+        started: concurrent.futures.Future[int] = concurrent.futures.Future()
+        self._thread = threading.Thread(target=self._run, args=(started,), name="relay", daemon=True)
+        self._thread.start()
+        self.port = started.result(timeout=10.0)
+
+    def cut(self, seconds: float) -> None:
+        """Unreachable from now for `seconds`: the links open now drop at once."""
+        self._loop.call_soon_threadsafe(self._cut, seconds)
+
+    def _cut(self, seconds: float) -> None:
+        self._down_until = time.monotonic() + seconds
+        for writer in list(self._links):
+            writer.transport.abort()
+
+    def close(self) -> None:
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(10.0)
+
+    def _run(self, started: concurrent.futures.Future[int]) -> None:
+        server = self._loop.run_until_complete(asyncio.start_server(self._serve, "127.0.0.1", 0))
+        started.set_result(server.sockets[0].getsockname()[1])
+        self._loop.run_forever()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if time.monotonic() < self._down_until:
+            self.refused.append(time.monotonic())
+            writer.transport.abort()
+            return
+        upstream_reader, upstream = await asyncio.open_connection(*self._target)
+        self._links.update((writer, upstream))
+        await asyncio.gather(_pipe(reader, upstream), _pipe(upstream_reader, writer))
+        self._links.difference_update((writer, upstream))
+
+
+async def _pipe(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    try:
+        while data := await reader.read(65536):
+            writer.write(data)
+            await writer.drain()
+    except ConnectionError:
+        pass
+    finally:
+        writer.transport.abort()
+
+
 class DaemonLog(logging.Handler):
     """The daemon's log lines (its notes: what the recording's /events gets), readable while it runs."""
 
@@ -114,14 +175,17 @@ class DaemonLog(logging.Handler):
 class FaultRig:
     """The simulated controller with the world on its tool outputs, a control connection, and a daemon's config."""
 
-    def __init__(self, tmp: Path, *, max_retries: int = 5, **overrides: Any) -> None:
+    def __init__(self, tmp: Path, *, max_retries: int = 5, relay: bool = False, **overrides: Any) -> None:
         base = dataclasses.replace(Config().with_sim(), scene=dataclasses.replace(Config().scene, seed=SEED))
         self.world = SimWorld.from_seed(SEED, base)
         quick = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02, initial_q=HOME)
         self.sim = SimArcsThread(arm=quick, on_tool_output=self.world.on_tool_output)
         host, port = start_realtime(self.sim, SIMULATOR_PRIORITY)  # as `harvestd run --sim` does
-        self._control = AuboSyncClient(host, port, timeout=5.0)
+        self._control = AuboSyncClient(host, port, timeout=5.0)  # the test's own, never through the relay
         self._control.connect()
+        self.relay = Relay(host, port) if relay else None
+        if self.relay is not None:
+            port = self.relay.port
         self.recording = tmp / "faults.mcap"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.config = dataclasses.replace(
@@ -184,6 +248,8 @@ class FaultRig:
         if self.listener is not None:
             self.listener.close()
         logging.getLogger("harvestd.daemon").removeHandler(self.log)
+        if self.relay is not None:
+            self.relay.close()
         self._control.close()
         self.sim.stop()
 

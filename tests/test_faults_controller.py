@@ -21,6 +21,7 @@ import pytest
 import pytest_asyncio
 from fault_rig import (
     MOVING,
+    VM_SLACK_S,
     FaultRig,
     Listener,
     command_until_accepted,
@@ -39,6 +40,7 @@ pytestmark = pytest.mark.asyncio(loop_scope="module")
 
 HELD_STILL_S = 1.0  # how long the test watches for motion while the fault is held
 STALL_S = 3.0  # longer than the silence bound, so the stall is detected while it lasts
+OUTAGE_S = 3.0  # the controller unreachable (rebooting): every reconnection attempt fails meanwhile
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,15 @@ CASES = [
         True,
     ),
     Case(
+        "controller unreachable for a while",
+        lambda rig: rig.relay.cut(OUTAGE_S),
+        _nothing,
+        ("connection_lost",),
+        _none_in_flight,
+        lambda rig: connection_bound_s(rig.config),
+        True,
+    ),
+    Case(
         "replies delayed past the bound",
         lambda rig: rig.call("Sim.setReplyDelay", 4 * rig.config.servo.reply_timeout_s),
         lambda rig: rig.call("Sim.setReplyDelay", 0.0),
@@ -105,6 +116,20 @@ CASES = [
 ]
 
 
+def assert_reconnected_with_backoff(rig: FaultRig, cut: float, first_stop: float) -> None:
+    """Both connections (the servo thread's, the driver's) kept trying through the outage, each attempt at
+    least the minimum backoff after its previous one (a client hammering the controller would try every tick),
+    and stopJoint went out within the longest backoff of the controller being back."""
+    assert rig.relay is not None
+    arm = rig.config.arm
+    attempts = [t for t in rig.relay.refused if t < cut + OUTAGE_S]
+    assert len(attempts) >= 2, "no attempt to reconnect during the outage"
+    most = 2 * (OUTAGE_S / arm.reconnect_backoff_min_s + 1)
+    assert len(attempts) <= most, f"{len(attempts)} attempts in {OUTAGE_S:g} s (with backoff at most {most:.0f})"
+    back = cut + OUTAGE_S
+    assert first_stop - back <= arm.reconnect_backoff_max_s + VM_SLACK_S, f"stopJoint {first_stop - back:.2f} s late"
+
+
 @dataclass
 class Harvester:
     """One daemon for every case (start-up costs seconds on this VM); each case leaves it homed and idle."""
@@ -118,7 +143,7 @@ class Harvester:
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def harvester(tmp_path_factory):
-    rig = FaultRig(tmp_path_factory.mktemp("faults_controller"))
+    rig = FaultRig(tmp_path_factory.mktemp("faults_controller"), relay=True)
     try:
         daemon = rig.daemon()
         run = await started(daemon)
@@ -158,6 +183,8 @@ async def test_a_controller_fault_mid_stream_stops_the_arm_and_holds_until_home(
     if case.reconnects:
         await wait_for(lambda: rig.counters()["connections_open"] >= 3, "the daemon's connections back")
         assert rig.counters()["connections"] >= connections + 2  # the servo thread's and the driver's
+    if case.name == "controller unreachable for a while":
+        assert_reconnected_with_backoff(rig, injected, first_stop)
     held, moves = rig.accepted_count(), rig.counters()["moves"]
     await asyncio.sleep(HELD_STILL_S)
     assert rig.accepted_count() == held and rig.counters()["moves"] == moves, "motion while the fault was held"
