@@ -124,7 +124,8 @@ class PlannedPick:
     dt: float
     theta: float  # the chosen approach yaw
     nodes: int
-    plan_time_s: float  # OPS and the rollout
+    plan_time_s: float  # OPS, the rollout and the check of the stream
+    time_scale: float = 1.0  # below 1: the rollout's stream slowed down so the servo loop sends it unchanged
 
     @property
     def duration_s(self) -> float:
@@ -273,6 +274,7 @@ class _WorkerState:
     def plan(self, request: PlanRequest) -> PlanResult:
         """OPS and the controller's rollout (`plan_pick_ops`, as `harvestd plan` runs them) for one target."""
         from harvestd.control.pick_plan import plan_pick_ops
+        from harvestd.streamable import TIME_SCALES, make_streamable
 
         if request.perception != self.perceptions or not 0 <= request.target < len(self.targets):
             raise WorkerError(f"plan request for target {request.target} of perception {request.perception}: stale")
@@ -293,17 +295,26 @@ class _WorkerState:
                 outcome, reason = Outcome.UNREACHABLE, pick.reason or "the rollout failed"
             return Refusal(context, outcome, reason, elapsed)
         trajectory = pick.trajectory
-        too_near = near_joint_limit(np.asarray(trajectory.q), self.limits)
+        stream = make_streamable(np.asarray(trajectory.q), tuple(trajectory.phase), trajectory.dt, self.limits)
+        elapsed = time.perf_counter() - started  # with the check of the stream, which the daemon waits for too
+        if stream is None:
+            slowest = min(TIME_SCALES)
+            reason = (
+                f"the servo stream cannot follow the trajectory within the joint limits, even at {slowest:.0%} speed"
+            )
+            return Refusal(context, Outcome.UNREACHABLE, reason, elapsed)
+        too_near = near_joint_limit(stream.q, self.limits)
         if too_near is not None:
             return Refusal(context, Outcome.UNREACHABLE, too_near, elapsed)
         return PlannedPick(
             context=context,
-            q=np.asarray(trajectory.q),
-            phase=tuple(trajectory.phase),
+            q=stream.q,
+            phase=stream.phase,
             dt=trajectory.dt,
             theta=pick.subspace.theta if pick.subspace is not None else float("nan"),
             nodes=pick.nodes,
             plan_time_s=elapsed,
+            time_scale=stream.scale,
         )
 
 
