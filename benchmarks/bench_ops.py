@@ -7,8 +7,9 @@ For each scene of `sim_drivers.greenhouse.pick_scene(seed)` the pick is planned 
 ground truth: success is a trajectory that reaches the pick pose within 5 mm with the approach axis
 within 2 degrees of horizontal, no sample of which has the arm (or, from the first retract sample on,
 the held truss) touching a true stem. Every sample's joint position, speed, acceleration and jerk are
-checked against the limits too. Plan time covers cloud -> environment model -> sub-spaces -> pose ->
-waypoints; the rollout's compute time is reported apart (it stands in for real-time execution).
+checked against the limits too. Plan time covers stem model -> sub-spaces -> pose -> waypoints (as
+`harvestd bench` times every planner); the environment model (cloud -> stems) and the rollout's
+compute time (it stands in for real-time execution) are reported apart.
 Timings are wall-clock and CPU time on a shared machine: quote them with its load.
 """
 
@@ -65,6 +66,7 @@ def main() -> None:
     limits = JointLimits.from_arm_config(config.arm)
     outcomes: Counter[str] = Counter()
     plan_times, plan_cpu, rollout_times, durations, cycles, lifts = [], [], [], [], [], []
+    environment_times: list[float] = []
     started = time.perf_counter()
     for seed in range(args.seed, args.seed + args.scenes):
         scene = pick_scene(seed, config)
@@ -72,8 +74,9 @@ def main() -> None:
             scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config, planner
         )
         plan_times.append(ops.plan_time_s)
+        environment_times.append(ops.environment_time_s)
         started_cpu = time.thread_time()  # the same plan again, timed in CPU time (less hit by the machine's load)
-        planner.plan(scene.cloud, scene.pick_point, scene.q_init, scene.place_point)
+        planner.plan_with_stems(ops.stems, scene.pick_point, scene.q_init, scene.place_point)
         plan_cpu.append(time.thread_time() - started_cpu)
         if plan.trajectory is None or result is None:
             outcomes["refused"] += 1
@@ -108,6 +111,8 @@ def main() -> None:
     )
     for name, count in sorted(outcomes.items()):
         print(f"  {name:18s} {count:5d}  {100.0 * count / n:6.2f} %")
+    median = 1000 * np.median(environment_times)
+    print(f"  environment    median {median:6.1f} ms (wall; cloud -> stem model, before any planner)")
     median, p90 = 1000 * np.median(plan_times), 1000 * np.percentile(plan_times, 90)
     print(f"  plan time      median {median:6.1f} ms  p90 {p90:6.1f} ms (wall)")
     median, p90 = 1000 * np.median(plan_cpu), 1000 * np.percentile(plan_cpu, 90)

@@ -138,3 +138,20 @@ def test_the_point_query_matches_the_segment_query():
         assert fast.stem == general.stem
         assert fast.axis_distance == pytest.approx(general.axis_distance, abs=1e-12)
         assert np.allclose(fast.point, general.point) and np.allclose(fast.tangent, general.tangent)
+
+
+def test_the_cheap_bound_never_overstates_and_exact_below_is_exact_where_it_matters():
+    rng = np.random.default_rng(2)
+    obstacles = StemObstacles(STEMS)
+    a = rng.uniform([-0.3, -0.7, 0.0], [0.4, -0.2, 1.0], (3000, 3))
+    b = a + rng.normal(0.0, 0.1, (3000, 3))
+    exact = obstacles.capsule_clearance(a, b, 0.03)
+    bound = obstacles.capsule_clearance_bound(a, b, 0.03)
+    assert np.all(bound <= exact + 1e-12)
+    assert np.max(exact - bound) < 0.05  # a bound, yet a useful one for these bent stems
+    mixed = obstacles.capsule_clearance(a, b, 0.03, exact_below=0.02)
+    near = exact < 0.02
+    assert near.any() and (~near).any()
+    assert np.array_equal(mixed[near], exact[near])
+    assert np.all((mixed[~near] >= 0.02) & (mixed[~near] <= exact[~near] + 1e-12))
+    assert np.all(StemObstacles([]).capsule_clearance(a, b, 0.03, exact_below=0.02) == np.inf)

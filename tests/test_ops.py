@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -11,7 +12,7 @@ from stem_scenes import stem
 
 from harvestd.config import Config
 from harvestd.control.collision import StemObstacles
-from harvestd.control.ops import OpsPlanner, approach_poses, manipulability
+from harvestd.control.ops import OpsPlanner, _lattice_route, approach_poses, manipulability, task_manipulability
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose
 
@@ -159,6 +160,8 @@ def test_batch_helpers_match_the_kinematics(planner):
     kin = planner.kinematics
     q = np.random.default_rng(0).normal(0.0, 1.0, (6, 6))
     assert np.allclose(manipulability(kin.frame_poses_batch(q), kin.tool_length), [kin.manipulability(x) for x in q])
+    task = [math.sqrt(max(np.linalg.det(kin.jacobian(x)[:5] @ kin.jacobian(x)[:5].T), 0.0)) for x in q]
+    assert np.allclose(task_manipulability(kin.frame_poses_batch(q), kin.tool_length), task)
     points = np.random.default_rng(1).normal(0.0, 0.3, (5, 3))
     thetas = np.linspace(-1.0, 1.0, 5)
     poses = approach_poses(points, thetas)
@@ -182,3 +185,21 @@ def test_waypoints_lie_on_the_approach_line_and_at_the_place_point(planner):
     pick = plan.waypoints[names.index("pick")]
     assert pick.stop and not pick.holding_truss and pick.joints is None
     assert all(w.holding_truss for w in plan.waypoints[names.index("pick") + 1 :])
+
+
+def test_a_blocked_posture_change_goes_round_through_the_arm_tucked_up():
+    q_a = np.radians([60.0, 25.0, 105.0, -100.0, 60.0, 0.0])
+    q_b = np.radians([114.0, 29.0, -121.0, 30.0, 149.0, 0.0])
+
+    def free(x: np.ndarray, y: np.ndarray) -> bool:
+        # Stand-in for the checks: any move that swings the elbow while the shoulder is down is blocked.
+        return not (abs(x[2] - y[2]) > 1e-9 and min(abs(x[1]), abs(y[1])) > 1e-9)
+
+    vias = _lattice_route(q_a, q_b, free)
+    assert vias is not None and len(vias) >= 2
+    route = [q_a, *vias, q_b]
+    for x, y in itertools.pairwise(route):
+        assert free(x, y)
+        assert np.count_nonzero(np.abs(x - y) > 1e-12) <= 3  # one joint group at a time
+    assert any(abs(v[1]) < 1e-12 for v in vias)  # the shoulder raised straight up on the way
+    assert _lattice_route(q_a, q_b, lambda x, y: False) is None

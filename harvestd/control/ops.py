@@ -32,10 +32,12 @@ When no sub-space is feasible, the plan says which filter removed each one.
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import itertools
 import math
 import time
-from collections.abc import Iterator, Sequence
+import weakref
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -61,13 +63,16 @@ FloatArray = NDArray[np.float64]
 
 _PLACE_YAWS = np.radians(np.arange(-180.0, 180.0, 15.0))  # candidate approach yaws at the place point
 _PLACE_TRIED = 3  # reachable place yaws nearest the outward direction that get a full IK
-_ALTERNATIVES = 3  # picks in other sub-spaces kept for the rollout to fall back on
+_ALTERNATIVES = 3  # picks in other sub-spaces (or at other yaws) kept for the rollout to fall back on
+_ALTERNATIVE_YAW_GAP = math.radians(7.5)  # a fallback in the chosen pick's sub-space turns at least this far from it
 _BRANCH_STEP = 1.5  # rad: a waypoint's configuration this near the pick's is on its IK branch
 _TRANSFER_STEP = 0.05  # rad: samples of a joint-space move checked against the row's front
 _SINGULAR_AT_ZERO = [2]  # q3 = 0: the stretched elbow (the wrist's, q5 = 0, is crossed: see _on_branch)
 _LINE_STEP = 0.1  # m between the entry (exit) distances tried when the furthest is off the branch
 _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
 _TUCKED_WRISTS = (np.radians([-90.0, -90.0]), np.radians([90.0, 90.0]))  # q4, q5 with the tool up, the arm straight up
+_VIA_COST = 0.3  # rad of joint travel a further via of a free-space move is worth
+_LATTICE_TRIES = 40  # routes a blocked free-space move tries through the tucked posture
 
 
 class Phase(StrEnum):
@@ -125,7 +130,7 @@ class OpsPlan:
     stems: tuple[StemCurve, ...]
     sub_spaces: tuple[SubSpace, ...]
     chosen: PickCandidate | None
-    alternatives: tuple[PickCandidate, ...]  # the best picks of the other feasible sub-spaces, by score
+    alternatives: tuple[PickCandidate, ...]  # fallbacks: the other feasible sub-spaces' best picks, then other yaws
     T_pick: FloatArray | None  # T_d = fk(q*)
     q_place: tuple[float, ...] | None
     waypoints: tuple[Waypoint, ...]
@@ -199,6 +204,10 @@ class OpsPlanner:
         self.params = OpsParams.from_config(config)
         self.capsules = RobotCapsules.from_tool_config(config.tool)
         self._place_cache: dict[tuple[float, float, float], FloatArray] = {}
+        # Free-space moves already checked, per stem model (one per plan; the pick point comes with it).
+        self._checked_moves: weakref.WeakKeyDictionary[StemObstacles, dict[tuple[bytes, bytes, bool], bool]] = (
+            weakref.WeakKeyDictionary()
+        )
 
     def plan(
         self,
@@ -337,7 +346,7 @@ class OpsPlanner:
                     break
                 continue
             waypoints, q_place = path
-            best = [candidate, *[c for c in ranked[rank + 1 :] if id(c) in clear]]
+            alternatives = self._alternatives(candidate, ranked[rank + 1 :], clear, obstacles)
             return OpsPlan(
                 ok=True,
                 reason=None,
@@ -346,7 +355,7 @@ class OpsPlanner:
                 stems=stems,
                 sub_spaces=sub_spaces_t,
                 chosen=candidate,
-                alternatives=tuple(best[1 : 1 + _ALTERNATIVES]),
+                alternatives=alternatives,
                 T_pick=self.kinematics.fk(np.array(candidate.q)),
                 q_place=tuple(q_place.tolist()),
                 waypoints=waypoints,
@@ -451,8 +460,8 @@ class OpsPlanner:
         """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`): straight
         if it is free, else in pieces that move groups of joints one after the other: the base joint
         on its own last (q_b's posture first, at q_a's base angle; `turn_last`) or first, then orders
-        of the base, the shoulder and elbow, and the wrist; or, for a change of posture, through the arm
-        tucked up (`_tucked_routes`); None if none is free."""
+        of the base, the shoulder and elbow, and the wrist; else the shortest free route of single group
+        moves through the arm tucked up (`_lattice_route`); None if there is none."""
         if self._free(q_a, q_b, holding_truss, scene):
             return []
         base, arm, wrist = (0,), (1, 2), (3, 4, 5)
@@ -466,11 +475,18 @@ class OpsPlanner:
                 q[list(group)] = q_b[list(group)]
                 points.append(q)
             routes.append(points)
-        routes.extend(_tucked_routes(q_a, q_b))
+        checked = self._checked_moves.setdefault(scene.obstacles, {})
+
+        def free(x: FloatArray, y: FloatArray) -> bool:
+            key = (x.tobytes(), y.tobytes(), holding_truss)
+            if key not in checked:
+                checked[key] = self._free(x, y, holding_truss, scene)
+            return checked[key]
+
         for points in routes:
-            if all(self._free(x, y, holding_truss, scene) for x, y in itertools.pairwise(points)):
+            if all(free(x, y) for x, y in itertools.pairwise(points)):
                 return points[1:-1]
-        return None
+        return _lattice_route(q_a, q_b, free)
 
     def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:
         """The straight joint-space move, sampled every `_TRANSFER_STEP`, is free: where a capsule end lies
@@ -575,6 +591,24 @@ class OpsPlanner:
         )
         poses = approach_poses(points, np.broadcast_to(yaws[:, None], points.shape[:2]))
         return self.kinematics.reachable(poses).all(axis=1)
+
+    def _alternatives(
+        self, chosen: PickCandidate, lower: list[PickCandidate], clear: set[int], obstacles: StemObstacles
+    ) -> tuple[PickCandidate, ...]:
+        """Up to `_ALTERNATIVES` picks for the rollout to fall back on, by score: the best of each other
+        feasible sub-space, then other yaws (at least `_ALTERNATIVE_YAW_GAP` from the chosen one) of any
+        sub-space whose arm is clear at the pick pose."""
+        others = [c for c in lower if id(c) in clear]
+        for c in lower:
+            if len(others) >= _ALTERNATIVES:
+                break
+            if (
+                id(c) not in clear
+                and abs(c.theta - chosen.theta) >= _ALTERNATIVE_YAW_GAP
+                and self._arm_clear(c, obstacles)
+            ):
+                others.append(c)
+        return tuple(others[:_ALTERNATIVES])
 
     def _arm_clear(self, candidate: PickCandidate, obstacles: StemObstacles) -> bool:
         frames = self.kinematics.frame_poses(np.array(candidate.q))
@@ -715,20 +749,72 @@ class _Surroundings:
     half_extent: FloatArray
 
 
-def _tucked_routes(q_a: FloatArray, q_b: FloatArray) -> list[list[FloatArray]]:
-    """Moves that change the arm's posture (an elbow flipped, the base turned past the row) through the
-    arm tucked straight up (`_TUCKED_WRISTS`: shoulder and elbow at zero, the tool pointing up), where
-    it stays within a few centimetres of the base's axis whatever the base angle: fold up, turn the
-    base, then unfold into q_b whole, wrist first or wrist last. The nearer wrist posture first."""
-    routes = []
+def _lattice_route(
+    q_a: FloatArray, q_b: FloatArray, free: Callable[[FloatArray, FloatArray], bool]
+) -> list[FloatArray] | None:
+    """Vias of the shortest free joint-space route from q_a to q_b that moves one joint group at a time
+    (the base; the shoulder; the elbow; the wrist), each group at its start value, its goal value or
+    tucked (shoulder and elbow at zero, the wrist in a `_TUCKED_WRISTS` posture: the arm straight up,
+    the tool pointing up, within a few centimetres of the base's axis whatever the base angle): the
+    way round an elbow flip or a base turn past the row. Lazy search: the shortest route (largest
+    joint travel per move plus `_VIA_COST` per move) is checked move by move, a blocked move removed,
+    until one is free or none is left (None), at most `_LATTICE_TRIES` times."""
+    groups = ((0,), (1,), (2,), (3, 4, 5))
     for wrist in sorted(_TUCKED_WRISTS, key=lambda w: float(np.abs(q_a[3:5] - w).sum() + np.abs(q_b[3:5] - w).sum())):
-        up_a, up_b = q_a.copy(), q_b.copy()
-        up_a[1:5] = up_b[1:5] = (0.0, 0.0, *wrist)
-        wrist_first, arm_first = up_b.copy(), up_b.copy()
-        wrist_first[3:] = q_b[3:]
-        arm_first[1:3] = q_b[1:3]
-        routes += [[q_a, up_a, up_b, q_b], [q_a, up_a, up_b, wrist_first, q_b], [q_a, up_a, up_b, arm_first, q_b]]
-    return routes
+        tucked = np.array([q_a[0], 0.0, 0.0, wrist[0], wrist[1], q_a[5]])
+        values = [[q_a[list(g)], q_b[list(g)]] + ([tucked[list(g)]] if i else []) for i, g in enumerate(groups)]
+
+        def joints(node: tuple[int, ...], values: list[list[FloatArray]] = values) -> FloatArray:
+            return np.concatenate([values[i][v] for i, v in enumerate(node)])
+
+        start, goal = (0, 0, 0, 0), (1, 1, 1, 1)
+        blocked: set[tuple[tuple[int, ...], tuple[int, ...]]] = set()
+        for _ in range(_LATTICE_TRIES):
+            route = _shortest(start, goal, [len(v) for v in values], joints, blocked)
+            if route is None:
+                break
+            for x, y in itertools.pairwise(route):
+                if not free(joints(x), joints(y)):
+                    blocked.add((x, y))
+                    break
+            else:
+                return [joints(node) for node in route[1:-1]]
+    return None
+
+
+def _shortest(
+    start: tuple[int, ...],
+    goal: tuple[int, ...],
+    sizes: list[int],
+    joints: Callable[[tuple[int, ...]], FloatArray],
+    blocked: set[tuple[tuple[int, ...], tuple[int, ...]]],
+) -> list[tuple[int, ...]] | None:
+    """Dijkstra over the lattice of group values (neighbours differ in one group), blocked moves left out."""
+    cost = {start: 0.0}
+    previous: dict[tuple[int, ...], tuple[int, ...]] = {}
+    queue = [(0.0, start)]
+    while queue:
+        c, node = heapq.heappop(queue)
+        if node == goal:
+            route = [node]
+            while route[-1] != start:
+                route.append(previous[route[-1]])
+            return route[::-1]
+        if c > cost[node]:
+            continue
+        here = joints(node)
+        for group, size in enumerate(sizes):
+            for value in range(size):
+                if value == node[group]:
+                    continue
+                nxt = (*node[:group], value, *node[group + 1 :])
+                if (node, nxt) in blocked:
+                    continue
+                step = c + float(np.max(np.abs(joints(nxt) - here))) + _VIA_COST
+                if step < cost.get(nxt, math.inf):
+                    cost[nxt], previous[nxt] = step, node
+                    heapq.heappush(queue, (step, nxt))
+    return None
 
 
 def _no_feasible_reason(sub_spaces: tuple[SubSpace, ...]) -> str:
