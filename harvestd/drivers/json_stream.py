@@ -17,10 +17,9 @@ from typing import Any
 # Bytes that change the scanner's state outside a string, and inside one.
 _STRUCTURAL = re.compile(rb'[{}\[\]"]')
 _IN_STRING = re.compile(rb'["\\]')
-# Between messages: where the next non-whitespace byte is, and where the next message begins (searched in C:
-# a peer streaming stray text up to the size bound must not cost a Python loop per byte).
+# Between messages, where the next non-whitespace byte is: searched in C, as the next `{` or `[` is, so that a
+# peer streaming stray text up to the size bound does not cost a Python loop per byte.
 _NOT_WHITESPACE = re.compile(rb"[^ \t\r\n]")
-_MESSAGE_START = re.compile(rb"[{\[]")
 
 
 class JsonStreamOverflow(Exception):
@@ -87,16 +86,19 @@ class JsonStreamDecoder:
         """Drop whitespace and stray bytes before the next message; False when none has begun."""
         text = _NOT_WHITESPACE.search(self._buffer)
         start = len(self._buffer) if text is None else text.start()
-        message = _MESSAGE_START.search(self._buffer, start)
-        junk_end = len(self._buffer) if message is None else message.start()
+        junk_end = min(
+            (i for i in (self._buffer.find(b"{", start), self._buffer.find(b"[", start)) if i >= 0),
+            default=len(self._buffer),
+        )
         if junk_end > start:
-            stray = bytes(self._buffer[start:junk_end])
             # Stray text at the end of the buffer may still be growing: wait for more, unless a line
             # break (which ends any stray text) or the size bound says it is complete.
-            if junk_end == len(self._buffer) and len(stray) <= self._max and b"\n" not in stray:
+            growing = junk_end == len(self._buffer) and junk_end - start <= self._max
+            if growing and self._buffer.find(b"\n", start, junk_end) < 0:
                 del self._buffer[:start]
                 return False
-            out.append(JsonParseError(stray[:200], "expected a JSON object or array"))
+            stray = bytes(self._buffer[start : min(junk_end, start + 200)])
+            out.append(JsonParseError(stray, "expected a JSON object or array"))
         del self._buffer[:junk_end]
         return bool(self._buffer)
 
