@@ -216,10 +216,19 @@ def test_a_result_of_the_wrong_type_or_not_finite_is_a_protocol_error(hostile, d
 
 
 @pytest.mark.parametrize(
-    "literal", [b"NaN", b"Infinity", b"-Infinity", b"nan", b"1e99999", b"[" * 20_000 + b"0" + b"]" * 20_000]
+    ("literal", "match"),
+    [
+        (b"NaN", "unparseable reply (non-standard JSON constant NaN)"),  # the decoder refuses the constant
+        (b"Infinity", "unparseable reply (non-standard JSON constant Infinity)"),
+        (b"-Infinity", "unparseable reply (non-standard JSON constant -Infinity)"),
+        (b"nan", "unparseable reply (Expecting value"),
+        (b"1e99999", "non-finite value"),  # valid JSON that parses to inf: the result check refuses it
+        (b"[" * 20_000 + b"0" + b"]" * 20_000, "unparseable reply (nested too deeply)"),
+    ],
+    ids=["NaN", "Infinity", "-Infinity", "nan", "1e99999", "nested-20000"],
 )
 @pytest.mark.parametrize("driver", ["sync", "async"])
-def test_nan_infinity_and_deep_nesting_in_joint_values_are_protocol_errors(hostile, driver, literal):
+def test_nan_infinity_and_deep_nesting_in_joint_values_are_protocol_errors(hostile, driver, literal, match):
     def nan_joints(request: dict[str, Any], send: Send, _: threading.Event) -> None:
         send(b'{"jsonrpc":"2.0","id":%d,"result":[0.1,0.2,%s,0.4,0.5,0.6]}' % (request["id"], literal))
 
@@ -230,7 +239,7 @@ def test_nan_infinity_and_deep_nesting_in_joint_values_are_protocol_errors(hosti
     else:
         outcome = async_call(server.port, lambda client: client.joint_positions())
     assert isinstance(outcome, AuboProtocolError), outcome
-    assert any(words in str(outcome) for words in ("unparseable reply", "non-finite value")), outcome
+    assert match in str(outcome), outcome
 
 
 # --- size, endless replies, floods ---------------------------------------------------------------------------
