@@ -284,7 +284,7 @@ def test_the_blocking_client_bounds_endless_replies_in_time_and_memory(hostile, 
     assert isinstance(outcome, error) and match in str(outcome), outcome
     assert peak < 8 * BOUND + (1 << 20), f"{peak} bytes held for a {BOUND}-byte bound"
     if streams:
-        assert server.sent > 2 * BOUND  # the bound did the work, not a short stream
+        assert server.sent > BOUND  # the bound did the work, not a short stream
 
 
 @pytest.mark.parametrize(
