@@ -111,16 +111,17 @@ def test_summary_takes_times_over_planned_picks_and_success_over_all_scenes() ->
     assert math.isnan(rrt.paper_plan_time_s)  # the paper has no plain RRT-Connect
     table = format_table([ops, rrt])
     assert "ops" in table and "rrtconnect" in table and "12.51" in table
-    assert "ops vs rrtconnect: plan time 133.3x faster (medians); cycle time 34.6 % shorter (means)" in table
+    assert "ops vs rrtconnect: plan time 133.3x faster (medians; CPU nanx); cycle time 34.6 % shorter (means)" in table
 
 
 def test_summary_reports_the_environment_model_and_the_rollout_apart() -> None:
     timed = [
         dataclasses.replace(record("ops", 1, True, 0.010, 8.0, 5), environment_time_s=0.02, rollout_time_s=0.9),
         dataclasses.replace(record("ops", 2, True, 0.020, 9.0, 5), environment_time_s=0.04, rollout_time_s=1.1),
-        dataclasses.replace(record("rrtconnect", 1, True, 1.0, 12.0, 40), environment_time_s=0.02),
+        dataclasses.replace(record("rrtconnect", 1, True, 1.0, 12.0, 40), environment_time_s=0.02, plan_cpu_s=0.5),
     ]
     ops, rrt = summarize(timed, ["ops", "rrtconnect"])
+    assert math.isnan(ops.plan_cpu_median_s) and rrt.plan_cpu_median_s == pytest.approx(0.5)
     assert ops.environment_time_median_s == pytest.approx(0.03) and ops.rollout_time_median_s == pytest.approx(1.0)
     assert rrt.environment_time_median_s == pytest.approx(0.02) and math.isnan(rrt.rollout_time_median_s)
 
@@ -166,5 +167,6 @@ def test_bench_on_two_scenes_writes_the_table_csvs_and_plot(tmp_path: Path, caps
             assert float(run["cycle_time_s"]) > float(run["plan_time_s"]) + float(run["environment_time_s"])
             assert float(run["plan_time_s"]) > 0.0
             assert (float(run["rollout_time_s"]) > 0.0) == (run["planner"] == "ops")
+            assert 0.0 < float(run["plan_cpu_s"]) < 10.0 * float(run["plan_time_s"])
     png = (out / "bench.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000

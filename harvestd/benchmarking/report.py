@@ -7,9 +7,9 @@ pick). The paper's numbers (real greenhouse, AUBO arm, i7 CPU) stand beside for 
 AORRTC stands for its RRT*-connect and PRM* for its Lazy-PRM*; it has no plain RRT-Connect.
 
 Columns: `env ms` the environment model (cloud -> stems, the same for every planner of a scene);
-`plan ms` the stem model -> the plan; `ctrl s` OPS's controller run closed-loop (the execution,
-computed tick by tick as the arm moves); `cycle s` environment + plan + the trajectory's duration
-(see `runner`).
+`plan ms` the stem model -> the plan (wall clock; `cpu` the same in CPU time); `ctrl s` OPS's
+controller run closed-loop (the execution, computed tick by tick as the arm moves); `cycle s`
+environment + plan + the trajectory's duration (see `runner`).
 """
 
 from __future__ import annotations
@@ -57,6 +57,7 @@ class RunRecord:
     collided: bool
     environment_time_s: float = math.nan  # the cloud to the stem model, shared by all planners of a scene
     rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run (the execution, not planning)
+    plan_cpu_s: float = math.nan  # the plan time in CPU time (the planning thread's; a baseline's worker process)
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,7 @@ class PlannerSummary:
     collisions: int
     plan_time_median_s: float
     plan_time_p95_s: float
+    plan_cpu_median_s: float
     environment_time_median_s: float
     rollout_time_median_s: float
     cycle_time_mean_s: float
@@ -103,6 +105,7 @@ def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[Pla
                 collisions=sum(r.collided for r in mine),
                 plan_time_median_s=_stat(np.median, plan_times),
                 plan_time_p95_s=_stat(lambda a: np.percentile(a, 95), plan_times),
+                plan_cpu_median_s=_stat(np.median, _finite([r.plan_cpu_s for r in planned])),
                 environment_time_median_s=_stat(np.median, _finite([r.environment_time_s for r in mine])),
                 rollout_time_median_s=_stat(np.median, _finite([r.rollout_time_s for r in planned])),
                 cycle_time_mean_s=_stat(np.mean, cycle_times),
@@ -122,7 +125,8 @@ def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[Pla
 def format_table(rows: Sequence[PlannerSummary]) -> str:
     """Table 1 side by side, with the paper's figures in brackets."""
     header = (
-        f"{'planner':<11} {'success':>16} {'coll':>4} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'[paper s]':>9} "
+        f"{'planner':<11} {'success':>16} {'coll':>4} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'cpu p50':>7} "
+        f"{'[paper s]':>9} "
         f"{'ctrl s':>6} "
         f"{'cycle s mean':>12} {'p50':>6} {'[paper]':>7} {'nodes':>7} {'[paper]':>7} {'clear mm min':>12} {'p50':>5}"
     )
@@ -133,7 +137,8 @@ def format_table(rows: Sequence[PlannerSummary]) -> str:
         lines.append(
             f"{r.planner:<11} {success:>16} {r.collisions:>4} {_f(1000 * r.environment_time_median_s, 6, 1)} "
             f"{_f(1000 * r.plan_time_median_s, 11, 1)} "
-            f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(r.paper_plan_time_s, 9, 2)} {_f(r.rollout_time_median_s, 6, 2)} "
+            f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(1000 * r.plan_cpu_median_s, 7, 1)} "
+            f"{_f(r.paper_plan_time_s, 9, 2)} {_f(r.rollout_time_median_s, 6, 2)} "
             f"{_f(r.cycle_time_mean_s, 12, 2)} {_f(r.cycle_time_median_s, 6, 2)} {_f(r.paper_cycle_time_s, 7, 2)} "
             f"{_f(r.nodes_mean, 7, 0)} {_f(r.paper_nodes, 7, 0)} "
             f"{_f(1000 * r.min_clearance_m, 12, 1)} {_f(1000 * r.min_clearance_median_m, 5, 1)}"
@@ -153,10 +158,11 @@ def _versus(rows: Sequence[PlannerSummary]) -> list[str]:
         if r is ops:
             continue
         faster = r.plan_time_median_s / ops.plan_time_median_s if ops.plan_time_median_s > 0 else math.nan
+        faster_cpu = r.plan_cpu_median_s / ops.plan_cpu_median_s if ops.plan_cpu_median_s > 0 else math.nan
         shorter_mean = 100.0 * (1.0 - ops.cycle_time_mean_s / r.cycle_time_mean_s)
         shorter_median = 100.0 * (1.0 - ops.cycle_time_median_s / r.cycle_time_median_s)
         lines.append(
-            f"ops vs {r.planner}: plan time {faster:.1f}x faster (medians); "
+            f"ops vs {r.planner}: plan time {faster:.1f}x faster (medians; CPU {faster_cpu:.1f}x); "
             f"cycle time {shorter_mean:.1f} % shorter (means), {shorter_median:.1f} % (medians)"
         )
     return lines

@@ -17,6 +17,9 @@ Times, the same way for every planner (wall clock, in the process that plans):
   waypoints. The controller is the execution: on the arm it runs tick by tick while the arm moves
   (about 1 ms of each 8 ms tick), so it is reported beside the plan time, not in it.
 - cycle time: environment + plan + the trajectory's duration.
+
+The plan time is also taken in CPU time (the planning thread's; a baseline's worker process's), which
+a busy shared machine inflates far less than the wall clock.
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ class PlannedPick:
     cycle_time_s: float  # environment + plan + the trajectory's duration
     environment_time_s: float = math.nan  # the cloud to the stem model (the scene's, shared by all planners)
     rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run
+    plan_cpu_s: float = math.nan  # the plan time in CPU time of the planning thread (process, for a baseline)
 
 
 def run_bench(
@@ -128,6 +132,7 @@ def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunR
             plan_time_s=pick.plan_time_s,
             environment_time_s=pick.environment_time_s,
             rollout_time_s=pick.rollout_time_s,
+            plan_cpu_s=pick.plan_cpu_s,
             cycle_time_s=math.nan,
             nodes=pick.nodes,
             min_clearance_m=math.nan,
@@ -145,6 +150,7 @@ def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunR
         plan_time_s=pick.plan_time_s,
         environment_time_s=pick.environment_time_s,
         rollout_time_s=pick.rollout_time_s,
+        plan_cpu_s=pick.plan_cpu_s,
         cycle_time_s=pick.cycle_time_s,
         nodes=pick.nodes,
         min_clearance_m=check.min_clearance_m,
@@ -166,6 +172,7 @@ def _from_baseline(plan: BaselinePlan, environment_time_s: float) -> PlannedPick
         phase=None if trajectory is None else trajectory.phase,
         cycle_time_s=environment_time_s + plan.cycle_time_s,
         environment_time_s=environment_time_s,
+        plan_cpu_s=plan.plan_cpu_s,
     )
 
 
@@ -185,12 +192,15 @@ def _plan_ops(config: Config, ops: OpsPlanner, scene: PickScene) -> tuple[OpsPla
     pick, plan, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config, ops)
     environment = plan.environment_time_s
     plan_time = pick.plan_time_s - environment
+    cpu = math.nan if pick.plan_cpu_s is None else pick.plan_cpu_s - plan.environment_cpu_s
     rollout_time = math.nan if pick.rollout_time_s is None else pick.rollout_time_s
     if not pick.ok or pick.trajectory is None:
         reason = pick.reason or "no plan"
-        return plan, PlannedPick("ops", False, reason, plan_time, 0, None, None, math.nan, environment, rollout_time)
+        return plan, PlannedPick(
+            "ops", False, reason, plan_time, 0, None, None, math.nan, environment, rollout_time, cpu
+        )
     trajectory = pick.trajectory
     cycle = environment + plan_time + (len(trajectory.q) - 1) * trajectory.dt
     return plan, PlannedPick(
-        "ops", True, None, plan_time, pick.nodes, trajectory.q, trajectory.phase, cycle, environment, rollout_time
+        "ops", True, None, plan_time, pick.nodes, trajectory.q, trajectory.phase, cycle, environment, rollout_time, cpu
     )

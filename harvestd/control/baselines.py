@@ -93,6 +93,7 @@ class BaselinePlan:
     nodes: int  # summed over the three queries
     trajectory: TimedTrajectory | None
     legs: tuple[LegResult, ...] = field(default=())
+    plan_cpu_s: float = math.nan  # the same work in CPU time of the worker process (less hit by a busy machine)
 
     @property
     def cycle_time_s(self) -> float:
@@ -112,7 +113,7 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
     if query.planner not in BASELINES:
         raise ValueError(f"unknown baseline planner {query.planner!r}; expected one of {', '.join(BASELINES)}")
     seed_process(query.seed)
-    started = time.perf_counter()
+    started, started_cpu = time.perf_counter(), time.process_time()
     config = query.config
     kinematics = ArmKinematics.from_config(config)
     capsules = RobotCapsules.from_tool_config(config.tool)
@@ -135,7 +136,8 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
 
     def failed(reason: str) -> BaselinePlan:
         nodes = sum(r.nodes for r in results)
-        return BaselinePlan(query.planner, False, reason, time.perf_counter() - started, nodes, None, tuple(results))
+        elapsed, cpu = time.perf_counter() - started, time.process_time() - started_cpu
+        return BaselinePlan(query.planner, False, reason, elapsed, nodes, None, tuple(results), cpu)
 
     for leg in legs:
         clearance_fn = clearance_of(leg.holding_truss)
@@ -185,7 +187,8 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
     except TrajectoryError as exc:
         return failed(f"timing: {exc}")
     nodes = sum(r.nodes for r in results)
-    return BaselinePlan(query.planner, True, None, time.perf_counter() - started, nodes, trajectory, tuple(results))
+    elapsed, cpu = time.perf_counter() - started, time.process_time() - started_cpu
+    return BaselinePlan(query.planner, True, None, elapsed, nodes, trajectory, tuple(results), cpu)
 
 
 def pick_deadline_s(config: Config) -> float:
@@ -295,4 +298,5 @@ def with_goal_time(plan: BaselinePlan, ops_plan: OpsPlan, environment: bool = Tr
     """The baseline's plan time plus the goal selection it took from OPS and (`environment`) the
     environment model."""
     shared = ops_plan.plan_time_s + (ops_plan.environment_time_s if environment else 0.0)
-    return dataclasses.replace(plan, plan_time_s=plan.plan_time_s + shared)
+    shared_cpu = ops_plan.plan_cpu_s + (ops_plan.environment_cpu_s if environment else 0.0)
+    return dataclasses.replace(plan, plan_time_s=plan.plan_time_s + shared, plan_cpu_s=plan.plan_cpu_s + shared_cpu)

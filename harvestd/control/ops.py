@@ -73,6 +73,7 @@ _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner give
 _TUCKED_WRISTS = (np.radians([-90.0, -90.0]), np.radians([90.0, 90.0]))  # q4, q5 with the tool up, the arm straight up
 _VIA_COST = 0.3  # rad of joint travel a further via of a free-space move is worth
 _LATTICE_TRIES = 40  # routes a blocked free-space move tries through the tucked posture
+_MOVE_CHECKS = 800  # free-space moves a plan checks at most before it stops searching round blocked ones
 
 
 class Phase(StrEnum):
@@ -137,6 +138,8 @@ class OpsPlan:
     plan_time_s: float  # from the stem model to the waypoints (what every planner is timed on)
     environment: EnvironmentModel | None = None
     environment_time_s: float = 0.0  # from the cloud to the stem model (before any planner)
+    plan_cpu_s: float = 0.0  # `plan_time_s` in CPU time of the planning thread (less hit by a busy machine)
+    environment_cpu_s: float = 0.0  # `environment_time_s` likewise
 
     @property
     def nodes(self) -> int:
@@ -218,17 +221,19 @@ class OpsPlanner:
     ) -> OpsPlan:
         """Cloud -> environment model (timed as `environment_time_s`) -> sub-spaces -> pose -> waypoints
         (timed as `plan_time_s`)."""
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         environment = build_environment_model(
             cloud, pick_point, self.config.environment, self.config.camera.base_from_camera_xyz
         )
-        modelled = time.perf_counter()
+        modelled, modelled_cpu = time.perf_counter(), time.thread_time()
         plan = self._plan(environment.stems, pick_point, q_init, place_point)
         return _replace(
             plan,
             plan_time_s=time.perf_counter() - modelled,
+            plan_cpu_s=time.thread_time() - modelled_cpu,
             environment=environment,
             environment_time_s=modelled - start,
+            environment_cpu_s=modelled_cpu - start_cpu,
         )
 
     def plan_with_stems(
@@ -239,9 +244,9 @@ class OpsPlanner:
         place_point: ArrayLike | None = None,
     ) -> OpsPlan:
         """The same from a known stem model (e.g. the greenhouse's ground truth)."""
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         plan = self._plan(tuple(stems), pick_point, q_init, place_point)
-        return _replace(plan, plan_time_s=time.perf_counter() - start)
+        return _replace(plan, plan_time_s=time.perf_counter() - start, plan_cpu_s=time.thread_time() - start_cpu)
 
     # The method
 
@@ -486,6 +491,8 @@ class OpsPlanner:
         for points in routes:
             if all(free(x, y) for x, y in itertools.pairwise(points)):
                 return points[1:-1]
+        if len(checked) >= _MOVE_CHECKS:
+            return None  # the plan has searched long enough: its other candidates' moves are as likely blocked
         return _lattice_route(q_a, q_b, free)
 
     def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:

@@ -59,6 +59,7 @@ class PickPlan:
     nodes: int
     trajectory: JointStream | None
     rollout_time_s: float | None = None  # the controller's closed-loop rollout, standing for execution
+    plan_cpu_s: float | None = None  # OPS: `plan_time_s` in CPU time of the planning thread
 
     @property
     def duration_s(self) -> float | None:
@@ -93,22 +94,29 @@ def plan_pick_ops(
     ops = planner.plan(cloud, pick_point, q_init, place_point)
     stems = ops.stems
     if not ops.ok or ops.chosen is None:
-        return _refusal(ops, ops.reason or "no plan", ops.environment_time_s + ops.plan_time_s, None), ops, None
+        plan_cpu = ops.environment_cpu_s + ops.plan_cpu_s
+        return (
+            _refusal(ops, ops.reason or "no plan", ops.environment_time_s + ops.plan_time_s, None, plan_cpu),
+            ops,
+            None,
+        )
 
     obstacles = StemObstacles(stems)
     q0 = np.asarray(q_init, dtype=float)
     pick = np.asarray(ops.pick_point)
     place = np.asarray(planner.params.place_point if place_point is None else place_point, dtype=float)
     plan_time, rollout_time = ops.environment_time_s + ops.plan_time_s, 0.0
+    plan_cpu = ops.environment_cpu_s + ops.plan_cpu_s
     attempts = [(ops.chosen, ops.waypoints)]
     result: RolloutResult | None = None
     failures: list[str] = []
     for index in range(1 + len(ops.alternatives)):
         if index >= len(attempts):
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.thread_time()
             candidate = ops.alternatives[index - 1]
             path = planner.path(pick, candidate, q0, place, obstacles)
             plan_time += time.perf_counter() - started
+            plan_cpu += time.thread_time() - started_cpu
             if isinstance(path, str):
                 failures.append(f"sub-space {candidate.sub_space}: {path}")
                 attempts.append((candidate, ()))
@@ -131,14 +139,15 @@ def plan_pick_ops(
                 nodes=1 + len(waypoints),
                 trajectory=result.trajectory,
                 rollout_time_s=rollout_time,
+                plan_cpu_s=plan_cpu,
             )
             return plan, ops, result
         failures.append(f"sub-space {candidate.sub_space}: {result.reason}")
     reason = "the controller did not complete the pick on the stem model (" + "; ".join(failures) + ")"
-    return _refusal(ops, reason, plan_time, rollout_time), ops, result
+    return _refusal(ops, reason, plan_time, rollout_time, plan_cpu), ops, result
 
 
-def _refusal(ops: OpsPlan, reason: str, plan_time: float, rollout_time: float | None) -> PickPlan:
+def _refusal(ops: OpsPlan, reason: str, plan_time: float, rollout_time: float | None, plan_cpu: float) -> PickPlan:
     return PickPlan(
         ok=False,
         reason=reason,
@@ -150,4 +159,5 @@ def _refusal(ops: OpsPlan, reason: str, plan_time: float, rollout_time: float | 
         nodes=0,
         trajectory=None,
         rollout_time_s=rollout_time,
+        plan_cpu_s=plan_cpu,
     )
