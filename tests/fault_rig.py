@@ -201,6 +201,7 @@ class FaultRig:
         self.listener: Listener | None = None
         self.log = DaemonLog()
         logger = logging.getLogger("harvestd.daemon")
+        self._log_level = logger.level
         logger.addHandler(self.log)
         logger.setLevel(logging.INFO)
 
@@ -247,7 +248,9 @@ class FaultRig:
     def close(self) -> None:
         if self.listener is not None:
             self.listener.close()
-        logging.getLogger("harvestd.daemon").removeHandler(self.log)
+        logger = logging.getLogger("harvestd.daemon")
+        logger.removeHandler(self.log)
+        logger.setLevel(self._log_level)
         if self.relay is not None:
             self.relay.close()
         self._control.close()

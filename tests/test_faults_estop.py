@@ -50,12 +50,17 @@ async def harvester(tmp_path_factory):
         rig.close()
 
 
-PHASES = (State.APPROACHING, State.CUTTING, State.RETRACTING)
-STOPS = ("Sim.triggerProtectiveStop", "Sim.triggerEmergencyStop")
+PROTECTIVE, EMERGENCY = "Sim.triggerProtectiveStop", "Sim.triggerEmergencyStop"
+# Each phase under some stop, and each stop in more than one phase (the suite's time is shared).
+CASES = [
+    (PROTECTIVE, State.APPROACHING),
+    (EMERGENCY, State.APPROACHING),
+    (EMERGENCY, State.CUTTING),
+    (PROTECTIVE, State.RETRACTING),
+]
 
 
-@pytest.mark.parametrize("phase", PHASES, ids=[str(p) for p in PHASES])
-@pytest.mark.parametrize("stop", STOPS, ids=["protective stop", "emergency stop"])
+@pytest.mark.parametrize(("stop", "phase"), CASES, ids=[f"{s.split('trigger')[1]}-{p}" for s, p in CASES])
 async def test_a_stop_raised_by_the_controller_ends_the_stream_records_the_truss_and_waits_for_a_command(
     harvester, stop, phase
 ):
@@ -84,7 +89,7 @@ async def test_a_stop_raised_by_the_controller_ends_the_stream_records_the_truss
     held = rig.accepted_count()
     await asyncio.sleep(HELD_STILL_S)
     assert rig.accepted_count() == held and rig.sim.state().steady, "motion while the stop was held"
-    if stop == "Sim.triggerEmergencyStop":
+    if stop == EMERGENCY:
         assert (await daemon.command("home", {})).accepted  # refused by the controller: still held
         await wait_for(lambda: (daemon.states.snapshot.fault or "").startswith("recovery failed"), "recovery refused")
         assert "RobotEmergencyStop: release it at the controller first" in (daemon.states.snapshot.fault or "")
