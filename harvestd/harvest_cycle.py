@@ -23,7 +23,9 @@ starts where the arm is; the ahead-made plan is marked as such in the truss's li
 Whether a pick worked is seen, not assumed: the next perception still showing a truss within
 `MATCH_RADIUS_M` of the last pick point makes that attempt a `cut failed` (retried within
 `harvest.max_retries`). A truss's cycle time runs from the start of its perceiving to the end of its
-release dwell. `CycleHost` is what the cycle needs of the daemon (states, motion, tools, recording).
+release dwell; `CycleClock` keeps what each step of it took (perceive, plan, approach, cut, retract, place,
+settle, release), printed in the truss's line. `CycleHost` is what the cycle needs of the daemon (states,
+motion, tools, recording).
 """
 
 from __future__ import annotations

@@ -10,7 +10,9 @@ configuration, the detector and the camera once. Requests and results are plain 
   looks at and which trusses are gone from it (ignored by a real camera);
 - `plan(PlanRequest)`: a target of the last perception, planned from `q_init` (the arm's current
   configuration) -> a `PlannedPick` (the 8 ms joint stream with its phase labels, the stems and the
-  filtered cloud) or a typed `Refusal`;
+  filtered cloud) or a typed `Refusal`. The target's obstacle cloud leaves out the other trusses seen
+  (`harvestd.hanging_trusses`), and the stream is one the servo loop sends unchanged, slowed if need
+  be (`harvestd.streamable`), clear of the joint limits;
 - `prepare(scene)`: let the simulated camera render a changed scene ahead of the next read (ray
   casting a new scene takes most of a second, a real camera none), while the arm carries the truss.
 
