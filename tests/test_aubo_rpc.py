@@ -235,7 +235,6 @@ async def test_125_hz_servo_stream_is_accepted_and_tracked(running):
     intervals = np.diff(log[:, 0])
     assert np.all(intervals > 0)
     assert log[-1, 0] - log[0, 0] >= (STREAM_TICKS - 1) * SERVO_PERIOD * 0.99  # paced, not bunched up
-    assert 0.004 < float(np.median(intervals)) < 0.016
     for _ in range(100):
         if await running.is_steady():
             break

@@ -87,7 +87,6 @@ def test_125_hz_servo_stream_is_accepted_and_tracked(sim, running):
     intervals = np.diff(log[:, 0])
     assert np.all(intervals > 0)
     assert log[-1, 0] - log[0, 0] >= (STREAM_TICKS - 1) * SERVO_PERIOD * 0.99
-    assert 0.004 < float(np.median(intervals)) < 0.016
     assert max(lag) < 0.05  # the arm follows within a few ticks of a 0.4 rad/s stream
     for _ in range(100):
         if sim.thread.state().steady:

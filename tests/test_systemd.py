@@ -7,6 +7,7 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -195,7 +196,7 @@ def test_systemd_accepts_the_unit(tmp_path):
     """`systemd-analyze verify` with ExecStart pointed at this checkout's harvestd."""
     analyze = shutil.which("systemd-analyze")
     assert analyze is not None, "systemd-analyze is part of systemd; install systemd to run this test"
-    harvestd = shutil.which("harvestd", path=str(REPO / ".venv" / "bin")) or shutil.which("harvestd")
+    harvestd = shutil.which("harvestd", path=str(Path(sys.executable).parent)) or shutil.which("harvestd")
     assert harvestd is not None
     copy = tmp_path / "harvestd.service"
     copy.write_text(UNIT.read_text().replace("/opt/harvestd/.venv/bin/harvestd", harvestd))
