@@ -262,6 +262,8 @@ class HarvestCycle:
         """Plan the best open target; on a refusal the next. Returns after one pick (or when all refused)."""
         for position, index in enumerate(candidates):
             point = perception.sightings[index].point
+            if self.book.is_closed(point):  # seen twice in this look: ended by the refusal just recorded
+                continue
             while True:
                 self._host.enter(State.PLANNING)
                 clock.mark("plan")
