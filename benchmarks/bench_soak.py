@@ -19,6 +19,15 @@ would; the run goes on. Reported:
     .venv/bin/python benchmarks/bench_soak.py [--trusses 200] [--seed 1] [--fault-seed 0] [--no-record]
 
 The machine has 2 cores shared with whatever else runs: the run's duration and cycle times depend on it.
+
+Measured (`--trusses 200 --seed 1 --fault-seed 0`, recording on; 2 cores shared with other helpers' jobs, load
+average 5-10 throughout): 202 trusses over 71 greenhouses in 45.1 min; 140 picked (the world: 139 in the bin,
+7 dropped), per-truss cycle time median 11.7 s; 52 faults injected (connection closed 11, replies delayed 11,
+replies dropped 5, stall 9, protective stop 11, emergency stop 5), all 52 detected and survived, the longest
+detection 1.32 s (replies delayed; the bound from the servo settings is 1.29 s + the VM's slack); 2 faults the
+daemon held that were not injected (a servoJoint refused as not operable, cause not found; an internal error,
+a truss recorded twice, fixed since), resumed too; unsafe commands 0; resident memory after truss 1 -> 202:
+daemon 178 -> 203 MB (+25), worker 427 -> 437 MB (+9); recording 59.6 MB.
 """
 
 from __future__ import annotations
