@@ -334,9 +334,13 @@ async def _run(daemon: Daemon, soak: Soak, log: ArrivalLog, trusses: int) -> Non
         task.result()
         return
     log.start()
-    try:
-        await soak.run(trusses)
+    soaking = asyncio.ensure_future(soak.run(trusses))
+    try:  # until the soak is done, or the daemon ends (SIGTERM, Ctrl-C)
+        await asyncio.wait({task, soaking}, return_when=asyncio.FIRST_COMPLETED)
+        if soaking.done():
+            soaking.result()
     finally:
+        soaking.cancel()
         daemon.request_shutdown()
         await task
 
