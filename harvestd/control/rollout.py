@@ -21,6 +21,10 @@ A waypoint not reached within `controller.segment_timeout_s`, or a tick where th
 truss touches a modelled stem (where the controller's collision halt stops the arm; checked for each
 segment's samples at once, which is the same and faster), ends the rollout unsuccessfully; the samples
 up to there are kept for diagnosis.
+
+A successful rollout's path is then re-timed at the joint limits (`retiming.retime`, with
+`controller.retime`): the controller walks it far below them. When no re-timed path keeps clear of
+the stems, the controller's own timing is kept.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.control.ops import Phase, Waypoint
+from harvestd.control.retiming import retime
 from harvestd.control.task_priority import (
     ControllerParams,
     ControlOutput,
@@ -49,6 +54,7 @@ from harvestd.control.task_priority import (
     control_tick,
     joint_rates,
 )
+from harvestd.control.time_parameterization import TrajectoryError
 
 FloatArray = NDArray[np.float64]
 
@@ -104,6 +110,7 @@ def rollout(
     segments: list[tuple[str, float]] = []
     pick_error, pick_tilt = math.inf, math.inf
     timeout = math.ceil(c.segment_timeout_s / dt)
+    stops: list[int] = []
 
     def finish(ok: bool, reason: str | None) -> RolloutResult:
         trajectory = Trajectory(dt, np.array(samples), tuple(phases))
@@ -154,6 +161,27 @@ def rollout(
                 q = limiter.step_stop()
                 samples.append(q)
                 phases.append(Phase.PLACE.value)
+        if waypoint.stop:
+            stops.append(len(samples) - 1)
+    if c.retime:
+        try:
+            timed = retime(
+                np.array(samples),
+                phases,
+                stops,
+                limiter.limits,
+                dt,
+                config.tool.cut_dwell_s,
+                c.retime_path_tolerance,
+                c.retime_blend_radius,
+                c.retime_clearance,
+                stems,
+                kinematics,
+                capsules,
+            )
+        except TrajectoryError:
+            return finish(True, None)  # the controller's own timing, checked above
+        samples, phases = list(timed.q), list(timed.phase)
     return finish(True, None)
 
 

@@ -102,7 +102,9 @@ def time_parameterize(
             continue
         if not np.allclose(item.waypoints[0], last_q, atol=1e-9):
             raise ValueError("a move must start where the previous one ended")
-        chunks.append(_blend_move(item, limits, dt, blend_radius, motion_is_free))
+        q, qd, qdd, labels = _blend_move(item, limits, dt, blend_radius, motion_is_free)
+        q[-1] = item.waypoints[-1]  # ruckig finishes there to rounding; the next move starts exactly there
+        chunks.append((q, qd, qdd, labels))
     return TimedTrajectory(
         dt=dt,
         q=np.concatenate([c[0] for c in chunks]),
