@@ -101,6 +101,7 @@ def killed_and_restarted(tmp_path_factory: pytest.TempPathFactory) -> dict[str, 
     config.write_text(
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n[sim]\nport = {free_port()}\n'
         "[servo]\nreply_timeout_s = 0.25\nmax_missed_replies = 4\n"  # the VM's stalls (as in test_run_sim)
+        "[record]\nchunk_size = 268435456\n"  # chunks too large to fill: only their age closes them
     )
     recording = tmp / "harvest.mcap"
     first, lines = harvestd(config, recording), []
