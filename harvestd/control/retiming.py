@@ -6,9 +6,11 @@ most of the pick creeping. The path is kept and its timing replaced by the one t
 (`time_parameterization`): each stretch between the waypoints the plan stops at (pick, lift, place)
 is thinned to the joint-space polyline within `controller.retime_path_tolerance` of the controller's
 samples, and ruckig runs it at the speed, acceleration and jerk limits, blending through the inner
-vertices within `controller.retime_blend_radius` (shrunk where the blend collides). The cut dwell
-stays at the pick configuration. Every new sample is checked against the modelled stems as the
-rollout's were (the arm, and the held truss from the first retract sample on).
+vertices within `controller.retime_blend_radius` (shrunk where the blend collides; when nothing
+passes, a smaller radius and finer polylines are tried). The cut dwell stays at the pick
+configuration. Every new sample is checked against the modelled stems as the rollout's were (the
+arm, and the held truss from the first retract sample on), and must keep `controller.retime_clearance`
+or, where the controller came nearer in that phase, as near as it came.
 """
 
 from __future__ import annotations
@@ -29,8 +31,10 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _HOLDING = (Phase.RETRACT.value, Phase.PLACE.value)
-_ATTEMPTS = 3  # path tolerances tried, each `_TIGHTEN` times finer than the last
-_TIGHTEN = 4.0
+# After the configured blend radius and path tolerance: the radius over `_TIGHTEN` with `_ATTEMPTS` path
+# tolerances, each `_TIGHTEN` times finer (a coarse polyline may cut a corner the controller went round).
+_ATTEMPTS = 3
+_TIGHTEN = 2.0
 
 
 def retime(
@@ -73,8 +77,9 @@ def retime(
             return np.ones(len(stretch), dtype=bool)
         return clearance(kinematics, stretch, stems, capsules, label in _HOLDING) >= least[label]
 
-    for attempt in range(_ATTEMPTS):
-        tolerance = path_tolerance / _TIGHTEN**attempt
+    attempts = [(blend_radius, path_tolerance)]
+    attempts += [(blend_radius / _TIGHTEN, path_tolerance / _TIGHTEN**k) for k in range(_ATTEMPTS)]
+    for radius, tolerance in attempts:
         program: list[Move | Dwell] = []
         start = 0
         for end in ends:
@@ -84,7 +89,7 @@ def retime(
                 program.append(Dwell(Phase.CUT.value, cut_dwell_s))
             start = end
         try:
-            timed = time_parameterize(program, limits, dt, blend_radius, motion_is_free)
+            timed = time_parameterize(program, limits, dt, radius, motion_is_free)
         except TrajectoryError:
             continue
         # time_parameterize's last resort (every vertex an exact stop) is not checked again: check it here.
@@ -104,13 +109,13 @@ def _thinned_move(q: FloatArray, labels: NDArray[np.str_], tolerance: float) -> 
     changes = np.flatnonzero(labels[1:] != labels[:-1]) + 1
     # A sample labelled with the phase its move belongs to: the vertex where a phase starts is its last sample before.
     bounds = [0, *(int(c) - 1 for c in changes if c - 1 > 0), len(q) - 1]
-    vertices: list[int] = [0]
+    vertices: set[int] = {0}
     for lo, hi in pairwise(bounds):
         if hi > lo:
-            vertices.extend(lo + i for i in _simplify(q[lo : hi + 1], tolerance)[1:])
-    vertices = sorted(set(vertices))
-    segment_labels = tuple(str(labels[min(b + 1, len(q) - 1)]) for b in vertices[:-1])
-    return Move(q[vertices].copy(), segment_labels)
+            vertices.update(lo + i for i in _simplify(q[lo : hi + 1], tolerance)[1:])
+    ordered = sorted(vertices)
+    segment_labels = tuple(str(labels[min(b + 1, len(q) - 1)]) for b in ordered[:-1])
+    return Move(q[ordered].copy(), segment_labels)
 
 
 def _simplify(q: FloatArray, tolerance: float) -> list[int]:
