@@ -1,28 +1,31 @@
 """Servo timing of the whole daemon at work: perception, planning, telemetry and recording running beside it.
 
-Runs `harvestd.daemon.Daemon` for `--minutes` on the simulated drivers, as `harvestd run --sim` does
-(the simulated controller in this process at SCHED_FIFO below the servo thread, the simulated D415 in the
-daemon's worker process, zenoh on loopback, and an MCAP recording unless `--no-record`), harvesting one
-greenhouse after another (seed, seed + 1, ...: a new scene when one is exhausted). Then it reports, from
-the simulated controller's arrival log of servo targets (the ground truth of `Sim.getServoLog`, read
-in-process through `SimArcsThread.servo_log` every few seconds so the ring never wraps):
+Runs `harvestd.daemon.Daemon` for `--minutes` on the simulated drivers as `harvestd run --sim` does: the
+servo loop in a process of its own, the simulated controller `harvestd sim-arm --world` in another at
+SCHED_FIFO below it with the world on its tool outputs, the simulated D415 in the daemon's worker
+process, zenoh on loopback, and an MCAP recording unless `--no-record`; harvesting one greenhouse after
+another (seed, seed + 1, ...: a new scene when one is exhausted). Then it reports, from the simulated
+controller's arrival log of servo targets (the ground truth of `Sim.getServoLog`, paged out every few
+seconds so the ring never wraps):
 
 - lateness of each arrival against the ideal 8 ms grid (phase of the earliest arrivals): median,
   p99, max. A tick later than one period takes the next slot (the loop never carries lateness into
   the next tick), so its own slot stays empty: the empty slots are the ticks later than 8 ms, counted
   here, and the gaps of two periods or more between arrivals are listed (the VM host stalls now and
   then for 10-18 ms: those ticks are counted, not hidden);
+- the time the VM's host took from this machine's cores over the run (steal, from /proc/stat);
 - the per-truss cycle time (perceiving to release) median, and what the world says was harvested.
 
 A fault (the controller refusing a target, say) is answered as an operator would: `resume`, so the run
 goes on; faults are counted in the report.
 
     .venv/bin/python benchmarks/bench_daemon_timing.py [--minutes 10] [--seed 1] [--no-record]
-        [--worker process|thread] [--simulator fifo|other]
+        [--servo process|thread] [--worker process|thread] [--simulator subprocess|fifo|other]
 
-Goals: lateness p99 <= 1 ms, no tick later than 8 ms. The machine has 2 cores shared with whatever
-else runs; say so when quoting the figures. To tell the daemon's lateness from the machine's, a bare
-SCHED_FIFO thread is timed for 10 s before and after the run (the machine baseline).
+`--servo thread`, `--worker thread` and the in-process simulators are there to measure what each
+process buys. Goals: lateness p99 <= 1 ms, no tick later than 8 ms. The machine has 2 cores shared with
+whatever else runs; say so when quoting the figures. To tell the daemon's lateness from the machine's,
+a bare SCHED_FIFO thread is timed for 10 s before and after the run (the machine baseline).
 """
 
 from __future__ import annotations
@@ -34,19 +37,18 @@ import dataclasses
 import os
 import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-from harvestd.commands.run import SIMULATOR_PRIORITY, start_realtime
+from harvestd.commands.run import SIMULATOR_PRIORITY, simulator_process, start_realtime
 from harvestd.config import Config, HarvestConfig, RecordConfig, ZenohConfig
 from harvestd.daemon import Daemon
 from harvestd.drivers.aubo_sync import AuboSyncClient
@@ -57,34 +59,79 @@ from harvestd.states import State
 from harvestd.worker import SimScene
 from sim_drivers.arcs import SimArcsThread
 from sim_drivers.greenhouse import generate_greenhouse
-from sim_drivers.world import SimWorld, WorldEventKind
+from sim_drivers.world import SimWorld, WorldEvent, WorldEventKind
+from sim_drivers.world_rpc import WorldState, read_world
 
 LOG_READ_INTERVAL_S = 5.0
 BASELINE_S = 10.0
 STALL_MS = 8.0
 
 
+class LocalWorld:
+    """The world in this process, on the in-process simulator's tool outputs."""
+
+    def __init__(self, world: SimWorld, config: Config) -> None:
+        self._world = world
+        self._config = config
+
+    def scene(self) -> SimScene:
+        return SimScene(self._world.greenhouse.seed, self._world.removed)
+
+    def replace(self, seed: int) -> None:
+        self._world.replace_greenhouse(generate_greenhouse(seed, self._config.scene.trusses, self._config))
+
+    def events(self) -> list[WorldEvent]:
+        return self._world.events()
+
+
+class RemoteWorld:
+    """The world beside `harvestd sim-arm --world` in its own process (`Sim.getWorld`, `Sim.setWorld`)."""
+
+    def __init__(self, control: AuboSyncClient) -> None:
+        self._control = control
+        self._lock = threading.Lock()  # the daemon's loop asks for scenes, the report for events
+
+    def scene(self) -> SimScene:
+        world = self._read()
+        return SimScene(world.seed, world.removed)
+
+    def replace(self, seed: int) -> None:
+        with self._lock:
+            self._control.call("Sim.setWorld", [seed])
+        deadline = time.monotonic() + 30.0
+        while self._read().seed != seed:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the simulator did not build greenhouse {seed} within 30 s")
+            time.sleep(0.05)
+
+    def events(self) -> list[WorldEvent]:
+        return list(self._read().events)
+
+    def _read(self) -> WorldState:
+        with self._lock:
+            return read_world(self._control.call)
+
+
 class RotatingScene:
     """One greenhouse after another until the time is up (then the daemon homes and idles)."""
 
-    def __init__(self, world: SimWorld, config: Config) -> None:
+    def __init__(self, world: LocalWorld | RemoteWorld, seed: int) -> None:
         self.world = world
-        self._config = config
         self._deadline = float("inf")
-        self.seeds = [world.greenhouse.seed]
+        self.seeds = [seed]
 
     def until(self, deadline: float) -> None:
         """No new greenhouse within 30 s of `deadline` (monotonic)."""
         self._deadline = deadline
 
     def scene(self) -> SimScene:
-        return SimScene(self.world.greenhouse.seed, self.world.removed)
+        return self.world.scene()
 
     def next_scene(self) -> bool:
         if time.monotonic() > self._deadline - 30.0:
             return False
         seed = self.seeds[-1] + 1
-        self.world.replace_greenhouse(generate_greenhouse(seed, self._config.scene.trusses, self._config))
+        self.world.replace(seed)
         self.seeds.append(seed)
         return True
 
@@ -157,25 +204,8 @@ def lateness_against_grid(arrivals: np.ndarray, period: float) -> tuple[np.ndarr
 SIMULATORS = {
     "fifo": "a thread of the daemon's process at SCHED_FIFO",
     "other": "a thread of the daemon's process at SCHED_OTHER",
-    "subprocess": "`harvestd sim-arm`, a process of its own at SCHED_FIFO",
+    "subprocess": "`harvestd sim-arm --world`, a process of its own at SCHED_FIFO",
 }
-
-
-@contextlib.contextmanager
-def simulator_process(priority: int) -> Iterator[tuple[str, int]]:
-    port = free_port()
-    command = [sys.executable, "-m", "harvestd", "sim-arm", "--port", str(port)]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
-    try:
-        assert process.stdout is not None
-        if "listening" not in process.stdout.readline():
-            raise SystemExit("sim-arm did not start")
-        with contextlib.suppress(PermissionError):
-            os.sched_setscheduler(process.pid, os.SCHED_FIFO, os.sched_param(priority))
-        yield "127.0.0.1", port
-    finally:
-        process.terminate()
-        process.wait(10)
 
 
 def machine_baseline(seconds: float, period: float, priority: int) -> str:
@@ -206,6 +236,17 @@ def machine_baseline(seconds: float, period: float, priority: int) -> str:
     )
 
 
+def cpu_times() -> list[int]:
+    """The machine's cumulative CPU times (/proc/stat `cpu` line: user ... steal), in clock ticks."""
+    with open("/proc/stat") as stat:
+        return [int(v) for v in stat.readline().split()[1:9]]
+
+
+def steal_fraction(start: list[int], end: list[int]) -> float:
+    spent = [b - a for a, b in zip(start, end, strict=True)]
+    return spent[7] / sum(spent) if sum(spent) else 0.0
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -224,16 +265,23 @@ def main() -> None:
         help="where perception and planning run (thread: in the daemon's process, to measure what the process buys)",
     )
     parser.add_argument(
+        "--servo",
+        choices=("process", "thread"),
+        default="process",
+        help="where the servo loop runs (thread: in the daemon's process, to measure what its own process buys)",
+    )
+    parser.add_argument(
         "--simulator",
-        choices=("fifo", "other", "subprocess"),
-        default="fifo",
-        help="the simulator in this process at SCHED_FIFO below the servo thread or at SCHED_OTHER, or "
-        "`harvestd sim-arm` in a process of its own at SCHED_FIFO (no world there: every cut misses; timing only)",
+        choices=("subprocess", "fifo", "other"),
+        default="subprocess",
+        help="`harvestd sim-arm --world` in a process of its own at SCHED_FIFO (as `harvestd run --sim` runs it), "
+        "or the simulator in this process at SCHED_FIFO below the servo loop or at SCHED_OTHER",
     )
     args = parser.parse_args()
     run_seconds = args.minutes * 60.0
     period = 1.0 / Config().servo.rate_hz
     before = machine_baseline(BASELINE_S, period, Config().servo.realtime_priority)
+    steal_start = cpu_times()
 
     with tempfile.TemporaryDirectory() as tmp:
         record = "" if args.no_record else str(Path(tmp) / "bench.mcap")
@@ -245,32 +293,40 @@ def main() -> None:
             zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)),
             record=dataclasses.replace(RecordConfig(), path=record),
         )
-        world = SimWorld.from_seed(args.seed, config)
         with contextlib.ExitStack() as stack:
+            world: LocalWorld | RemoteWorld
             if args.simulator == "subprocess":
-                host, port = stack.enter_context(simulator_process(SIMULATOR_PRIORITY))
+                host, port = stack.enter_context(simulator_process(config, None))
                 control = stack.enter_context(AuboSyncClient(host, port, timeout=5.0))
+                world = RemoteWorld(stack.enter_context(AuboSyncClient(host, port, timeout=5.0)))
                 read = remote_log(control)
             else:
-                sim = SimArcsThread(model=config.arm.model, on_tool_output=world.on_tool_output)
+                local = SimWorld.from_seed(args.seed, config)
+                sim = SimArcsThread(model=config.arm.model, on_tool_output=local.on_tool_output)
                 host, port = start_realtime(sim, SIMULATOR_PRIORITY) if args.simulator == "fifo" else sim.start()
                 stack.callback(sim.stop)
+                world = LocalWorld(local, config)
                 read = in_process_log(sim)
             config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, host=host, port=port))
             started = time.monotonic()
-            scenes = RotatingScene(world, config)
-            daemon = Daemon(config, scene_source=scenes, say=_print, worker_placement=args.worker)
+            scenes = RotatingScene(world, args.seed)
+            daemon = Daemon(
+                config, scene_source=scenes, say=_print, worker_placement=args.worker, servo_placement=args.servo
+            )
             log = ArrivalLog(read)
             asyncio.run(_run(daemon, log, scenes, run_seconds))
             arrivals = log.stop()
             wall = time.monotonic() - started
+            world_events = world.events()
         recorded = Path(record).stat().st_size if record else 0
 
+    steal = steal_fraction(steal_start, cpu_times())
     after = machine_baseline(BASELINE_S, period, config.servo.realtime_priority)
-    print(f"\nworker in a {args.worker}, simulator: {SIMULATORS[args.simulator]}")
+    print(f"\nservo loop in a {args.servo}, worker in a {args.worker}, simulator: {SIMULATORS[args.simulator]}")
     print(f"before the run, {before}")
     print(f"after the run, {after}")
-    report(daemon, world, scenes, arrivals, period, wall, recorded)
+    print(f"VM steal over the run: {100 * steal:.1f} % of the cores' time")
+    report(daemon, world_events, scenes, arrivals, period, wall, recorded)
 
 
 def _print(line: str) -> None:
@@ -320,7 +376,7 @@ async def _resume_after_faults(daemon: Daemon) -> None:
 
 def report(
     daemon: Daemon,
-    world: SimWorld,
+    world_events: list[WorldEvent],
     scenes: RotatingScene,
     arrivals: np.ndarray,
     period: float,
@@ -374,7 +430,7 @@ def report(
         ahead = sum(r.planned_ahead for r in results if r.ok)
         print(f"per-step medians of the picked trusses (s): {medians}; planned ahead {ahead} of {len(cycles)}")
     print("outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())) + f"; faults {daemon.faults}")
-    kinds = [e.kind for e in world.events()]
+    kinds = [e.kind for e in world_events]
     print(
         f"the world's ground truth: {kinds.count(WorldEventKind.HARVESTED)} trusses in the bin, "
         f"{kinds.count(WorldEventKind.DROPPED)} dropped, {kinds.count(WorldEventKind.MISSED)} cuts that missed"

@@ -54,7 +54,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim_arm = command("sim-arm", "the simulated AUBO ARCS controller alone")
     sim_arm.add_argument("--host", default="127.0.0.1")
-    sim_arm.add_argument("--port", type=_port, default=30004)
+    sim_arm.add_argument("--port", type=_port_or_any, default=30004, help="0: any free port")
+    sim_arm.add_argument(
+        "--world",
+        type=_non_negative_int,
+        default=None,
+        metavar="SEED",
+        help="the greenhouse of SEED on its tool outputs",
+    )
+    sim_arm.add_argument("--parent", type=_positive_int, default=None, metavar="PID", help="exit when PID exits")
 
     monitor = command("monitor", "print live telemetry from zenoh")
     monitor.add_argument("--robot", default=None, metavar="ID", help="robot_id to watch (default from config)")
@@ -99,6 +107,10 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
     return value
+
+
+def _port_or_any(text: str) -> int:
+    return 0 if text.strip() == "0" else _port(text)
 
 
 def _port(text: str) -> int:

@@ -15,23 +15,22 @@ with its reason, no motion, until `resume` or `home` brings the controller back 
 protective stop unlocked, powered), homes with moveJoint and re-arms the servo loop.
 
 Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, figures in its report):
-- the servo loop: a SCHED_FIFO thread with its own blocking controller connection
-  (`harvestd.servo_loop`); nothing else in the process sends servo targets or holds it up for long;
+- the servo loop: a process of its own (`harvestd.servo_process`), its SCHED_FIFO thread on its own
+  blocking controller connection (`harvestd.servo_loop`); nothing in this process can hold its GIL.
+  With the loop as a thread here, py-spy found the recorder and telemetry holding the GIL 5 % of the
+  time, and the thread woke up as much as 33 ms late in a quiet 3-minute run;
 - this event loop: the state machine, commands, the asyncio arm driver (power, homing, tool outputs),
   the harvest cycle's bookkeeping and the 10 Hz frame transforms for the recording;
 - the worker process (`harvestd.worker`): camera reads, the detector (torch), the environment model,
   OPS and its rollout. In this process they would hold the GIL for tens of milliseconds at a time;
-  there they cost the servo thread nothing but a share of the second core;
-- threads of the telemetry publisher, the recorder's writer, zenoh and the systemd watchdog, each
-  draining bounded buffers the servo thread only appends to;
-- once the servo loop runs, every thread of this process but the servo thread (and the simulator's) runs at
-  SCHED_FIFO `servo.realtime_priority // 2`: the servo thread waits for whichever thread holds the GIL
-  to hand it over, and a holder preempted by some other process (the worker, anything else on the
-  machine) would hand it over only when next scheduled, tens of milliseconds later on a busy machine.
-  The worker process is started before that and stays SCHED_OTHER;
-- the simulated controller (`--sim`): `SimArcsThread` in this process, started at SCHED_FIFO just
-  below the servo thread, so its replies and its arrival log time the sender, as a real controller's
-  real-time core would (see `harvestd.commands.run`).
+- threads of the telemetry publisher, the recorder's writer, zenoh, the systemd watchdog and the servo
+  process's receiver, each draining bounded buffers or the pipe; once the servo loop runs they are
+  SCHED_FIFO `servo.realtime_priority // 2` (the worker process, started before, stays SCHED_OTHER), so
+  a GIL holder here is never preempted by the worker for long: the samples, events and replies of the
+  servo process reach the event loop on time;
+- the simulated controller (`--sim`): `harvestd sim-arm --world` in a process of its own at SCHED_FIFO
+  below the servo loop, as a real controller answers from its own real-time core (see
+  `harvestd.commands.run`).
 """
 
 from __future__ import annotations
@@ -45,7 +44,7 @@ import signal
 import time
 from collections.abc import Awaitable, Callable, Coroutine, Mapping
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,7 +60,7 @@ from harvestd.drivers.aubo_types import AuboConnectionError, AuboError, AuboStat
 from harvestd.errors import ControllerError
 from harvestd.harvest_cycle import CycleFault, HarvestCycle, joint_move
 from harvestd.outcomes import Summary, TrussResult
-from harvestd.realtime import configure_interpreter
+from harvestd.realtime import configure_interpreter, set_process_threads
 from harvestd.recording import Recorder
 from harvestd.sd_notify import Notifier, WatchdogFeeder
 from harvestd.servo_loop import (
@@ -78,6 +77,7 @@ from harvestd.servo_loop import (
     ServoStateError,
     StreamTrajectory,
 )
+from harvestd.servo_process import ServoProcess
 from harvestd.states import CommandContext, Snapshot, State, StateMachine, Verb, decide
 from harvestd.telemetry import CommandReply, DaemonState, PickReport, Telemetry, from_asyncio
 from harvestd.vision.deproject import base_from_camera
@@ -92,6 +92,9 @@ TF_INTERVAL_S = 0.1  # frame transforms (and the held truss) in the recording
 SERVO_CALL_TIMEOUT_S = 10.0  # arming, holding, disarming: answered within a tick or a brake
 SETTLE_TOLERANCE_RAD = 5e-4  # measured joints this close to the last target: the arm is there (~0.3 mm at the TCP)
 REST_STEP_RAD = 1e-6  # successive targets this close: the stream is at rest
+
+
+ServoPlacement = Literal["process", "thread"]  # thread: only to measure what the process buys
 
 
 class SceneSource(Protocol):
@@ -110,9 +113,11 @@ class Daemon:
         exit_when_done: bool = False,
         say: Callable[[str], None] | None = None,
         worker_placement: WorkerPlacement = "process",
+        servo_placement: ServoPlacement = "process",
     ) -> None:
         self.config = config
         self._worker_placement = worker_placement
+        self._servo_placement = servo_placement
         self._scene_source = scene_source
         self._exit_when_done = exit_when_done
         self._say = say or _print
@@ -126,7 +131,7 @@ class Daemon:
         )
         self._period = 1.0 / config.servo.rate_hz
         self._arm: AuboRpcClient | None = None
-        self._servo: ServoLoop | None = None
+        self._servo: ServoProcess | ServoLoop | None = None
         self._samples: SampleRing | None = None
         self._latest: ServoSample | None = None
         self._telemetry: Telemetry | None = None
@@ -229,7 +234,7 @@ class Daemon:
         self.states.enter(State.IDLE)
         self._say(f"homed to {list(config.arm.home_deg)} deg in {seconds:.1f} s")
         await self._start_servo(stack)
-        self._raise_daemon_threads(stack)  # from now on the servo thread must not wait on a preempted GIL holder
+        self._raise_daemon_threads(stack)  # from now on no thread here waits long on a preempted GIL holder
         self._telemetry = Telemetry(config, handler=from_asyncio(asyncio.get_running_loop(), self.command))
         self._telemetry.open()
         stack.callback(self._telemetry.close)
@@ -256,7 +261,7 @@ class Daemon:
         self._say(f"ready: servo loop {realtime}, detector {Path(source).name}{record}")
 
     def _raise_daemon_threads(self, stack: contextlib.AsyncExitStack) -> None:
-        """Every other thread of this process to SCHED_FIFO below the servo thread (see the module docstring),
+        """Every thread of this process to SCHED_FIFO below the servo loop (see the module docstring),
         back to SCHED_OTHER on the way out (the process may go on, as a test's does)."""
         priority = self.config.servo.realtime_priority // 2
         raised, why = set_process_threads(os.SCHED_OTHER, os.SCHED_FIFO, priority)
@@ -277,12 +282,17 @@ class Daemon:
 
     async def _start_servo(self, stack: contextlib.AsyncExitStack) -> None:
         config = self.config
-        client = AuboSyncClient.from_config(config.arm, timeout=config.servo.reply_timeout_s)
-        servo = ServoLoop(client, self._limits, ServoSettings.from_config(config), on_event=self._on_servo_event)
+        settings = ServoSettings.from_config(config)
+        servo: ServoProcess | ServoLoop
+        if self._servo_placement == "thread":
+            client = AuboSyncClient.from_config(config.arm, timeout=config.servo.reply_timeout_s)
+            servo = ServoLoop(client, self._limits, settings, on_event=self._on_servo_event)
+        else:
+            servo = ServoProcess(config.arm, self._limits, settings, on_event=self._on_servo_event)
         self._samples = servo.subscribe(256)
         try:
             await asyncio.to_thread(servo.start)
-        except AuboError as exc:
+        except (AuboError, ServoStateError) as exc:
             raise ControllerError(f"servo connection: {exc}") from None
         stack.callback(servo.stop)
         self._servo = servo
@@ -699,32 +709,6 @@ async def _cancel(task: asyncio.Task[Any]) -> None:
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await task
-
-
-def set_process_threads(
-    policy_from: int, policy_to: int, priority: int, *, only_priority: int | None = None
-) -> tuple[int, str]:
-    """Every thread of this process scheduled `policy_from` (at `only_priority`, if given) to `policy_to` at
-    `priority`; threads started later inherit the policy of the thread that starts them. Returns how many
-    changed, and why none did ("" when they did): no real-time priority configured, or no permission (root,
-    CAP_SYS_NICE or systemd's LimitRTPRIO is needed)."""
-    if policy_to == os.SCHED_FIFO and priority <= 0:
-        return 0, "servo.realtime_priority is 0"
-    changed = 0
-    for name in os.listdir("/proc/self/task"):
-        tid = int(name)
-        try:
-            if os.sched_getscheduler(tid) != policy_from:
-                continue
-            if only_priority is not None and os.sched_getparam(tid).sched_priority != only_priority:
-                continue
-            os.sched_setscheduler(tid, policy_to, os.sched_param(priority))
-            changed += 1
-        except PermissionError:
-            return 0, "SCHED_FIFO not permitted"
-        except ProcessLookupError:
-            continue  # the thread ended meanwhile
-    return changed, ""
 
 
 def _fault_text(exc: Exception) -> str:

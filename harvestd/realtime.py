@@ -92,3 +92,29 @@ def lock_memory() -> str:
     if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
         return f"memory not locked: mlockall: {os.strerror(ctypes.get_errno())}"
     return ""
+
+
+def set_process_threads(
+    policy_from: int, policy_to: int, priority: int, *, only_priority: int | None = None
+) -> tuple[int, str]:
+    """Every thread of this process scheduled `policy_from` (at `only_priority`, if given) to `policy_to` at
+    `priority`; threads started later inherit the policy of the thread that starts them. Returns how many
+    changed, and why none did ("" when they did): no real-time priority configured, or no permission (root,
+    CAP_SYS_NICE or systemd's LimitRTPRIO is needed)."""
+    if policy_to == os.SCHED_FIFO and priority <= 0:
+        return 0, "servo.realtime_priority is 0"
+    changed = 0
+    for name in os.listdir("/proc/self/task"):
+        tid = int(name)
+        try:
+            if os.sched_getscheduler(tid) != policy_from:
+                continue
+            if only_priority is not None and os.sched_getparam(tid).sched_priority != only_priority:
+                continue
+            os.sched_setscheduler(tid, policy_to, os.sched_param(priority))
+            changed += 1
+        except PermissionError:
+            return 0, "SCHED_FIFO not permitted"
+        except ProcessLookupError:
+            continue  # the thread ended meanwhile
+    return changed, ""

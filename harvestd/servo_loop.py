@@ -233,6 +233,26 @@ class SampleRing:
         return out
 
 
+class SampleFanout:
+    """Every sample to every sink registered (from any thread): the servo loop's observers."""
+
+    def __init__(self) -> None:
+        self._sinks: tuple[SampleSink, ...] = ()
+
+    def add_sink(self, sink: SampleSink) -> None:
+        self._sinks = (*self._sinks, sink)
+
+    def subscribe(self, capacity: int = 1024) -> SampleRing:
+        """A new ring that receives every sample from now on."""
+        ring = SampleRing(capacity)
+        self.add_sink(ring)
+        return ring
+
+    def _offer(self, sample: ServoSample) -> None:
+        for sink in self._sinks:
+            sink.offer(sample)
+
+
 class FaultReason(enum.StrEnum):
     NO_REPLY = "no_reply"  # more than servo.max_missed_replies late replies in a row
     CONNECTION_LOST = "connection_lost"
@@ -252,6 +272,9 @@ class ServoFault(Exception):
         self.reason = reason
         self.detail = detail
         self.t = t
+
+    def __reduce__(self) -> tuple[type[ServoFault], tuple[FaultReason, str, float]]:
+        return ServoFault, (self.reason, self.detail, self.t)  # across the servo process's pipe
 
 
 class ServoStateError(RuntimeError):
@@ -387,10 +410,11 @@ class _State(enum.Enum):
 
 @dataclass
 class _Command:
-    verb: str  # arm, execute, hold, disarm, shutdown
+    verb: str  # arm, execute, hold, disarm, abort, shutdown
     future: concurrent.futures.Future[Any] = field(default_factory=concurrent.futures.Future)
     trajectory: StreamTrajectory | None = None
     motion_id: int = 0
+    detail: str = ""
 
 
 @dataclass
@@ -402,7 +426,7 @@ class _Motion:
     phase: str | None = None
 
 
-class ServoLoop:
+class ServoLoop(SampleFanout):
     """Owns the servo thread and its controller connection; every other thread talks to it by commands.
 
     Events go to `on_event` (called on the servo thread: it must not block, e.g. `call_soon_threadsafe`),
@@ -416,13 +440,13 @@ class ServoLoop:
         settings: ServoSettings | None = None,
         on_event: Callable[[ServoEvent], None] | None = None,
     ) -> None:
+        super().__init__()
         self.settings = settings or ServoSettings()
         self._client = client
         self._limits = limits
         self.events: queue.SimpleQueue[ServoEvent] = queue.SimpleQueue()
         self._emit = on_event or self.events.put
         self._commands: queue.SimpleQueue[_Command] = queue.SimpleQueue()
-        self._sinks: tuple[SampleSink, ...] = ()
         self._timing = RollingTiming(max(2, round(STATS_WINDOW_S / self.settings.period_s)))
         self._thread: threading.Thread | None = None
         self._started: concurrent.futures.Future[RealtimeStatus] = concurrent.futures.Future()
@@ -493,6 +517,10 @@ class ServoLoop:
         """Brake to rest and leave servo mode (before a moveJoint, say)."""
         return self._send(_Command("disarm"))
 
+    def abort(self, detail: str) -> concurrent.futures.Future[None]:
+        """Stop the arm as a fault (`internal_error`): a consumer of the stream failed and cannot be trusted."""
+        return self._send(_Command("abort", detail=detail))
+
     def _send(self, command: _Command) -> concurrent.futures.Future[Any]:
         thread = self._thread
         if thread is not None and thread.is_alive():
@@ -503,15 +531,6 @@ class ServoLoop:
         return command.future
 
     # --- observation (any thread) --------------------------------------------------------------------------
-
-    def add_sink(self, sink: SampleSink) -> None:
-        self._sinks = (*self._sinks, sink)
-
-    def subscribe(self, capacity: int = 1024) -> SampleRing:
-        """A new ring that receives every sample from now on."""
-        ring = SampleRing(capacity)
-        self.add_sink(ring)
-        return ring
 
     def statistics(self) -> LoopStats:
         return self._timing.snapshot(self._realtime.describe())
@@ -656,6 +675,11 @@ class ServoLoop:
             return
         self._on_hold(command)
 
+    def _on_abort(self, command: _Command) -> None:
+        if self._state is not _State.FAULTED:
+            self._enter_fault(ServoFault(FaultReason.INTERNAL_ERROR, command.detail, time.monotonic()))
+        command.future.set_result(None)
+
     # --- one tick while armed ------------------------------------------------------------------------------
 
     def _stream_tick(self) -> float | None:
@@ -687,9 +711,7 @@ class ServoLoop:
             return None
         if reply is not None:
             self._read_back(sent)
-        sample = ServoSample(sent, self._q_measured.copy(), limiter.qd, q_cmd)
-        for sink in self._sinks:
-            sink.offer(sample)
+        self._offer(ServoSample(sent, self._q_measured.copy(), limiter.qd, q_cmd))
         if self._state is _State.ARMED:
             self._after_send(sent, limiter)
         return reply

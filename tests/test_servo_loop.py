@@ -1,6 +1,8 @@
 """The servo loop against the simulated ARCS controller over real sockets.
 
-What the controller received (its servo log of accepted targets) is the ground truth: a stream within
+Every test of a running loop runs twice: on `ServoLoop` (the thread) and on `ServoProcess` (the same loop
+in a process of its own, as the daemon runs it), which must behave the same seen from outside. What the
+controller received (its servo log of accepted targets) is the ground truth: a stream within
 limits arrives unchanged, phases are announced as their first sample goes out, and every fault stops
 the stream, gets stopJoint through and leaves servo mode. No timing is asserted here; the timing
 figures come from `benchmarks/bench_servo_timing.py`.
@@ -16,7 +18,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from harvestd.config import Config
+from harvestd.config import ArmConfig, Config
 from harvestd.control.limiter import JointLimits
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.servo_loop import (
@@ -35,6 +37,7 @@ from harvestd.servo_loop import (
     ServoStateError,
     StreamTrajectory,
 )
+from harvestd.servo_process import ServoProcess
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 CONFIG = Config()
@@ -104,12 +107,22 @@ def events() -> EventLog:
     return EventLog()
 
 
-@pytest.fixture
-def loop(controller: Controller, events: EventLog) -> Iterator[ServoLoop]:
-    servo = ServoLoop(AuboSyncClient(controller.host, controller.port), LIMITS, SETTINGS, on_event=events)
+@pytest.fixture(params=["thread", "process"])
+def loop(
+    request: pytest.FixtureRequest, controller: Controller, events: EventLog
+) -> Iterator[ServoLoop | ServoProcess]:
+    servo: ServoLoop | ServoProcess
+    if request.param == "thread":
+        servo = ServoLoop(AuboSyncClient(controller.host, controller.port), LIMITS, SETTINGS, on_event=events)
+    else:
+        servo = ServoProcess(arm_at(controller), LIMITS, SETTINGS, on_event=events)
     servo.start()
     yield servo
     servo.stop()
+
+
+def arm_at(controller: Controller) -> ArmConfig:
+    return replace(CONFIG.arm, host=controller.host, port=controller.port)
 
 
 def _wait_for(condition: Callable[[], bool], timeout: float = WAIT_S) -> None:
@@ -208,7 +221,7 @@ def test_a_protective_stop_faults_the_stream_and_rearming_waits_for_the_unlock(c
     accepted = controller.sim.state().counters["servo_accepted"]
     with pytest.raises(ServoFault, match="safety mode is ProtectiveStop"):
         loop.arm().result(WAIT_S)
-    assert loop.fault is fault and not loop.armed
+    assert _same_fault(loop.fault, fault) and not loop.armed
 
     controller.control.call("rob1.RobotManage.setUnlockProtectiveStop")
     loop.arm().result(WAIT_S)
@@ -324,6 +337,13 @@ def test_a_plan_trajectory_becomes_a_stream_with_derivatives():
         StreamTrajectory.from_samples([[float("nan")] * 6])
 
 
+def _same_fault(a: ServoFault | None, b: ServoEvent) -> bool:
+    """The same fault (across the servo process's pipe each message brings its own copy)."""
+    if not (isinstance(a, ServoFault) and isinstance(b, ServoFault)):
+        return False
+    return (a.reason, a.detail, a.t) == (b.reason, b.detail, b.t)
+
+
 def _drain(events: EventLog) -> list[ServoEvent]:
     out = []
     while True:
@@ -361,7 +381,9 @@ def test_an_unexpected_error_in_a_tick_stops_the_arm_and_reports_why(controller,
     with pytest.raises(ServoFault):
         motion.result(WAIT_S)
     events.wait_for(ArmStopped)
-    _wait_for(lambda: not loop.alive)
+    assert not loop.armed
+    if isinstance(loop, ServoLoop):  # the tick's error ended the thread; in the process it was the daemon's sink
+        _wait_for(lambda: not loop.alive)
     count = len(controller.servo_log())
     time.sleep(0.1)
     assert len(controller.servo_log()) == count  # nothing streamed after the fault

@@ -8,6 +8,9 @@ drives the world through the simulated controller's real hook, over a socket.
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -20,6 +23,7 @@ from harvestd.drivers.aubo_sync import AuboSyncClient
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.greenhouse import generate_greenhouse
 from sim_drivers.world import CUT_TOLERANCE_M, SimWorld, WorldEventKind
+from sim_drivers.world_rpc import read_world
 
 CONFIG = Config()
 GRIPPER, CUTTER = CONFIG.tool.gripper_output, CONFIG.tool.cutter_output
@@ -177,3 +181,42 @@ def _wait(condition, timeout: float = 10.0) -> None:
         if time.monotonic() > deadline:
             raise AssertionError("condition not reached")
         time.sleep(0.01)
+
+
+def test_sim_arm_with_a_world_reports_what_the_cuts_did_and_builds_the_next_greenhouse():
+    """`harvestd sim-arm --world 1` in its own process, as `run --sim` starts it: a cut and a release over the
+    wire, read back with `Sim.getWorld`; `Sim.setWorld` answers at once and the new greenhouse follows."""
+    index, point, theta = ripe_truss()
+    command = [sys.executable, "-m", "harvestd", "sim-arm", "--port", "0", "--world", "1", "--parent", str(os.getpid())]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
+    try:
+        assert process.stdout is not None
+        line = process.stdout.readline()
+        assert f"({CONFIG.arm.model}, greenhouse 1) listening on 127.0.0.1:" in line
+        port = int(line.rsplit(":", 1)[1])
+        with AuboSyncClient("127.0.0.1", port, timeout=5.0) as client:
+            client.call("rob1.RobotManage.poweron")
+            _wait(lambda: client.call("rob1.RobotState.getRobotModeType") == "Idle")
+            client.call("rob1.RobotManage.startup")
+            _wait(lambda: client.call("rob1.RobotState.getRobotModeType") == "Running")
+            assert read_world(client.call).removed == frozenset()
+            for q, outputs in ((pick_q(point, theta), [(GRIPPER, True), (CUTTER, True)]), (place_q(), [])):
+                assert client.call("rob1.MotionControl.moveJoint", [q.tolist(), 8.0, 3.0, 0.0, 0.0]) == 0
+                _wait(lambda: client.call("rob1.RobotState.isSteady"))
+                for output, value in outputs:
+                    assert client.call("rob1.IoControl.setToolDigitalOutput", [output, value]) == 0
+            held = read_world(client.call)
+            assert held.held == index and held.removed == {index} and held.seed == 1
+            assert client.call("rob1.IoControl.setToolDigitalOutput", [GRIPPER, False]) == 0
+            world = read_world(client.call)
+            assert world.harvested == {index} and [e.kind for e in world.events] == [
+                WorldEventKind.HELD,
+                WorldEventKind.HARVESTED,
+            ]
+
+            assert client.call("Sim.setWorld", [2]) == 0
+            _wait(lambda: read_world(client.call).seed == 2)
+            assert read_world(client.call).removed == frozenset()
+    finally:
+        process.terminate()
+        assert process.wait(10.0) == 0

@@ -17,7 +17,7 @@ import contextlib
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from harvestd.drivers.json_stream import JsonParseError, JsonStreamDecoder, JsonStreamOverflow
 from sim_drivers.arcs.faults import ReplyFaults
 from sim_drivers.arcs.methods import build_methods
-from sim_drivers.arcs.protocol import Dispatcher
+from sim_drivers.arcs.protocol import Dispatcher, Method
 from sim_drivers.arcs.robot import RobotSnapshot, SimArmParams, SimRobot, ToolOutputCallback
 
 log = logging.getLogger(__name__)
@@ -98,6 +98,7 @@ class SimArcsServer:
         *,
         arm: SimArmParams | None = None,
         on_tool_output: ToolOutputCallback | None = None,
+        extra_methods: Mapping[str, Method] | None = None,
         max_message_bytes: int = 1 << 20,
         max_pending_replies: int = 4096,
     ) -> None:
@@ -105,7 +106,7 @@ class SimArcsServer:
         self._requested_port = port
         self.robot = SimRobot(model, cycle_s, arm or SimArmParams(), time.monotonic, on_tool_output)
         self.faults = ReplyFaults()
-        self._dispatcher = Dispatcher(build_methods(self.robot, self))
+        self._dispatcher = Dispatcher({**build_methods(self.robot, self), **(extra_methods or {})})
         self._max_message_bytes = max_message_bytes
         self._max_pending = max_pending_replies
         self._connections: set[_Connection] = set()
