@@ -17,10 +17,11 @@ ripe band every point has IK solutions for at least 9 of those 19 yaws; unripe t
 above 0.45 m may have none, as on a real plant.
 
 A truss records the yaws at which the arm reaches its pick point and, of those, the ways in and out
-that are physically free for the configured gripper and the held truss (`Exit`): the gripper capsule
+that are free for the configured gripper and the held truss (`Exit`, `free_exits`): the gripper capsule
 swept in along the approach axis, then the truss capsule lifted by 0-`planner.max_lift` and withdrawn
-0.30 m along -a(theta), all at least `CONTACT_MARGIN` from every stem surface. Every greenhouse has at
-least one ripe truss with such an exit, so `pick_scene` always has a feasible target.
+along -a(theta), keeping the planner's clearances (`planner.arm_clearance`, `planner.d2`) from every
+true stem surface, as the planner's own W_C test finds them. Every greenhouse has at least one ripe
+truss with such an exit, so `pick_scene` always has a target the planner accepts on exact stems.
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ from numpy.typing import NDArray
 
 from harvestd.config import Config
 from harvestd.control.kinematics import ArmKinematics
-from harvestd.control.transforms import approach_axis, approach_pose
+from harvestd.control.subspaces import SweepGeometry, Sweeps, lift_heights
+from harvestd.control.transforms import approach_pose
 from harvestd.vision.stems import StemCurve
 from sim_drivers.stem_cloud import sample_stem_cloud
 
@@ -57,10 +59,7 @@ MAX_NEAR_STEMS = 4
 FRUITS = (4, 10)
 FRUIT_RADIUS = (0.015, 0.030)
 TRUSS_CLEARANCE = 0.005  # fruits to any stem surface, at least
-CONTACT_MARGIN = 0.005  # an exit keeps gripper and truss this far from every stem surface
 YAWS = tuple(math.radians(d) for d in range(-45, 46, 5))  # the approach yaws considered
-LIFTS = (0.0, 0.05, 0.10, 0.15)  # lifts tried before withdrawing, capped by planner.max_lift
-WITHDRAW = 0.30  # how far an exit withdraws the truss along -a(theta): out of the row
 RIPENESS_RIPE = 0.7  # trusses at or above this are ripe (harvest targets)
 
 _Z_REF = 0.25  # the stems' reference height, in the pick band
@@ -504,47 +503,30 @@ def free_exits(
 ) -> tuple[Exit, ...]:
     """The yaws of `yaws` with a free way in and out at `pick`, each with the least lift that frees it.
 
-    Free: the gripper capsule swept in along a(theta) from beyond the entry waypoint, then the held truss
-    (the tool's vertical capsule under the TCP) lifted straight up by the lift and withdrawn `WITHDRAW`
-    along -a(theta), together with the gripper, all keep `CONTACT_MARGIN` from every stem surface.
+    Free as the configured planner's own swept-volume test (`subspaces.Sweeps`, the W_C filter) finds it
+    on the true stems: the gripper capsule swept in along a(theta) from `planner.max_transfer_distance`
+    back keeps `planner.arm_clearance`; the held truss lifted by the least of the planner's lifts and
+    withdrawn `max_transfer_distance` along -a(theta) keeps `planner.d2` (or half the clearance it hangs
+    at, if less) and the gripper `arm_clearance`. Those are the planner's clearances, and the test never
+    overstates a clearance (it looks at the stems sampled every few millimetres, less half the spacing),
+    so a truss called feasible here is one the planner accepts on exact stems: the same thresholds, and
+    the planner's entry and exit never lie further back than `max_transfer_distance`.
+
+    No allowance for the error of the stem model is added. Feasibility is a fact of the plant, the tool
+    and the planner's configured clearances, not of the camera: a truss the planner refuses because
+    its fitted stems come nearer than the true ones (0.6 mm median, 1.2 mm p90 at pick height) is a
+    failure of the system the benchmark should count, not a target it should leave out.
     """
-    tool, lifts = config.tool, [h for h in LIFTS if h <= config.planner.max_lift + 1e-9]
-    axis = stem_points(stems, pick[2] - tool.truss_bottom - 0.05, pick[2] + max(lifts) + 0.05)
-    exits = []
-    for theta in yaws:
-        a = approach_axis(theta)
-        back = tool.length + config.planner.entry_distance + WITHDRAW
-        gripper_in = _swept_clearance(axis, pick, pick - back * a, pick[2], pick[2])
-        if gripper_in < tool.radius + CONTACT_MARGIN:
-            continue
-        for lift in lifts:
-            raised = pick + np.array([0.0, 0.0, lift])
-            bottom, top = pick[2] - tool.truss_bottom, pick[2] - tool.truss_top
-            truss_up = _swept_clearance(axis, pick, pick, bottom, top + lift)
-            truss_out = _swept_clearance(axis, raised, raised - WITHDRAW * a, bottom + lift, top + lift)
-            gripper_out = _swept_clearance(axis, raised, raised - back * a, pick[2], raised[2])
-            if (
-                min(truss_up, truss_out) >= tool.truss_radius + CONTACT_MARGIN
-                and gripper_out >= tool.radius + CONTACT_MARGIN
-            ):
-                exits.append(Exit(theta=theta, lift=lift))
-                break
-    return tuple(exits)
-
-
-def _swept_clearance(axis: FloatArray, start: FloatArray, end: FloatArray, z_lo: float, z_hi: float) -> float:
-    """Least distance from stem surfaces to the vertical strip over the horizontal segment start-end.
-
-    The strip is what a vertical segment [z_lo, z_hi] sweeps moving horizontally from start to end; a
-    capsule of radius R sweeps the strip grown by R, so it is free when this is at least R.
-    """
-    d = (end - start)[:2]
-    rel = axis[:, :2] - start[:2]
-    length2 = float(d @ d)
-    t = np.clip(rel @ d / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(axis))
-    horizontal = np.linalg.norm(rel - t[:, None] * d, axis=1)
-    vertical = np.maximum(0.0, np.maximum(z_lo - axis[:, 2], axis[:, 2] - z_hi))
-    return float(np.min(np.hypot(horizontal, vertical) - axis[:, 3]))
+    geometry = SweepGeometry.from_config(config)
+    distance = config.planner.max_transfer_distance
+    thetas = np.array(yaws, dtype=float)
+    if not len(thetas):
+        return ()
+    sweeps = Sweeps(stems, pick, geometry, lift_heights(config))
+    gripper_in, _ = sweeps.entry_clearance(thetas, np.full(len(thetas), distance))
+    exits = sweeps.exits(thetas, np.full(len(thetas), distance))
+    free = (gripper_in >= geometry.gripper_clearance) & ~np.isnan(exits.lift)
+    return tuple(Exit(theta=float(t), lift=float(h)) for t, h, ok in zip(thetas, exits.lift, free, strict=True) if ok)
 
 
 # Leaves and light

@@ -19,7 +19,6 @@ from sim_drivers.greenhouse import (
     PICK_DISTANCE,
     RIPE_HEIGHT,
     UNRIPE_HEIGHT,
-    WITHDRAW,
     Exit,
     Greenhouse,
     free_exits,
@@ -33,6 +32,7 @@ from sim_drivers.stem_cloud import RANGE_NOISE
 SEEDS = range(10)
 CONFIG = Config()
 NO_LIFT = dataclasses.replace(CONFIG.planner, max_lift=0.0)
+WITHDRAW = CONFIG.planner.max_transfer_distance  # how far an exit withdraws the truss
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +155,7 @@ def test_stems_converging_below_the_pick_point_call_for_a_lift() -> None:
 
     own = StemCurve((0.0, 0.0, 0.0, 0.0, 0.0), (-0.64, 0.0, 0.0, 0.0, 0.0), (-0.8, 1.8), 0.006)  # behind the truss
     parallel = (own, stem(-0.09, 0.0), stem(0.09, 0.0))
-    converging = (own, stem(-0.09, -0.27), stem(0.09, 0.27))  # 36 mm either side of the way out, 0.2 m down
+    converging = (own, stem(-0.09, -0.2), stem(0.09, 0.2))  # 50 mm either side of the way out, 0.2 m down
     assert free_exits(parallel, pick, (0.0,), CONFIG) == (Exit(0.0, 0.0),)
     assert free_exits(converging, pick, (0.0,), CONFIG) == (Exit(0.0, 0.15),)
     assert free_exits(converging, pick, (0.0,), dataclasses.replace(CONFIG, planner=NO_LIFT)) == ()

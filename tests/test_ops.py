@@ -11,10 +11,12 @@ import pytest
 from stem_scenes import stem
 
 from harvestd.config import Config
-from harvestd.control.collision import StemObstacles
-from harvestd.control.ops import OpsPlanner, _lattice_route, approach_poses, manipulability, task_manipulability
+from harvestd.control.collision import StemObstacles, clearance
+from harvestd.control.joint_routes import lattice_route, sampled_route
+from harvestd.control.ops import OpsPlanner, approach_poses, manipulability, task_manipulability
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose
+from sim_drivers.greenhouse import pick_scene
 
 CONFIG = Config()
 PICK = np.array([0.0, -0.55, 0.25])
@@ -195,11 +197,64 @@ def test_a_blocked_posture_change_goes_round_through_the_arm_tucked_up():
         # Stand-in for the checks: any move that swings the elbow while the shoulder is down is blocked.
         return not (abs(x[2] - y[2]) > 1e-9 and min(abs(x[1]), abs(y[1])) > 1e-9)
 
-    vias = _lattice_route(q_a, q_b, free)
+    vias = lattice_route(q_a, q_b, free)
     assert vias is not None and len(vias) >= 2
     route = [q_a, *vias, q_b]
     for x, y in itertools.pairwise(route):
         assert free(x, y)
         assert np.count_nonzero(np.abs(x - y) > 1e-12) <= 3  # one joint group at a time
     assert any(abs(v[1]) < 1e-12 for v in vias)  # the shoulder raised straight up on the way
-    assert _lattice_route(q_a, q_b, lambda x, y: False) is None
+    assert lattice_route(q_a, q_b, lambda x, y: False) is None
+
+
+def _blocked_unless_shoulder_back(x: np.ndarray, y: np.ndarray) -> bool:
+    """Stand-in for the checks: the base may pass between -0.5 and 0.5 rad only with the shoulder below -0.3 rad
+    (the arm pulled in as it turns past the row), checked every 0.01 rad of the move."""
+    count = max(2, math.ceil(float(np.max(np.abs(y - x))) / 0.01) + 1)
+    q = x + np.linspace(0.0, 1.0, count)[:, None] * (y - x)
+    return not np.any((np.abs(q[:, 0]) < 0.5) & (q[:, 1] > -0.3))
+
+
+def test_a_turn_that_needs_the_arm_pulled_in_is_found_by_the_sampled_route():
+    q_a = np.array([-1.2, 0.2, 1.0, -0.5, 1.0, 0.0])
+    q_b = np.array([1.2, 0.3, 1.2, -0.6, 0.8, 0.0])
+    free = _blocked_unless_shoulder_back
+    assert not free(q_a, q_b)
+    assert lattice_route(q_a, q_b, free) is None  # no start, goal or tucked shoulder value lets the base pass
+    lower, upper = np.full(6, -3.0), np.full(6, 3.0)
+    vias = sampled_route(q_a, q_b, free, lower, upper)
+    assert vias is not None and len(vias) >= 1
+    route = [q_a, *vias, q_b]
+    assert all(free(x, y) for x, y in itertools.pairwise(route))
+    assert all(np.all((v >= lower) & (v <= upper)) for v in vias)
+    assert any(v[1] < -0.3 for v in vias)  # the shoulder went back on the way
+    again = sampled_route(q_a, q_b, free, lower, upper)
+    assert again is not None and all(np.array_equal(u, v) for u, v in zip(vias, again, strict=True))  # seeded
+    assert sampled_route(q_a, q_b, lambda x, y: False, lower, upper) is None
+
+
+@pytest.mark.parametrize(
+    "seed",
+    [
+        79,  # the entry's branch ends (q5 at its limit) between two line samples: its last point has a direct way in
+        92,  # the carry turns past the row with the arm pulled in (a sampled route)
+        48,  # the held truss starts over the crop box, which ends 12 mm in front of the row (less than its radius)
+    ],
+)
+def test_the_free_space_moves_of_hard_bench_scenes_are_found_and_clear_of_the_true_stems(planner, seed):
+    scene = pick_scene(seed, CONFIG)
+    plan = planner.plan(scene.cloud, scene.pick_point, scene.q_init, scene.place_point)
+    assert plan.ok, plan.reason
+    names = [w.name for w in plan.waypoints]
+    theta, q_pick = plan.chosen.theta, np.array(plan.chosen.q)
+    lift = np.array(scene.pick_point) + np.array([0.0, 0.0, plan.chosen.lift])
+    q_lift = planner._on_branch(lift, theta, q_pick)
+    q_exit = planner._on_branch(np.array(plan.waypoints[names.index("exit")].position), theta, q_lift)
+    approach = [scene.q_init] + [np.array(w.joints) for w in plan.waypoints[: names.index("entry") + 1]]
+    carry = [q_exit] + [np.array(w.joints) for w in plan.waypoints[names.index("exit") + 1 :]]
+    true_stems = StemObstacles(scene.greenhouse.stems)
+    capsules = planner.capsules
+    for moves, held in ((approach, False), (carry, True)):
+        for x, y in itertools.pairwise(moves):
+            q = x + np.linspace(0.0, 1.0, 200)[:, None] * (y - x)
+            assert clearance(planner.kinematics, q, true_stems, capsules, held, exact_below=0.001).min() > 0.0

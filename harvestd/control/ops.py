@@ -32,20 +32,21 @@ When no sub-space is feasible, the plan says which filter removed each one.
 from __future__ import annotations
 
 import dataclasses
-import heapq
 import itertools
 import math
 import time
 import weakref
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from enum import StrEnum
+from enum import IntEnum, StrEnum
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from harvestd.config import Config
 from harvestd.control.collision import RobotCapsules, StemObstacles
+from harvestd.control.joint_routes import lattice_route, sampled_route
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.subspaces import (
     ExitCheck,
@@ -53,6 +54,7 @@ from harvestd.control.subspaces import (
     Sweeps,
     body_direction,
     divide,
+    lift_heights,
     stem_bearings,
     yaw_samples,
 )
@@ -60,6 +62,7 @@ from harvestd.vision.environment import EnvironmentModel, build_environment_mode
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
+_Option = TypeVar("_Option")
 
 _PLACE_YAWS = np.radians(np.arange(-180.0, 180.0, 15.0))  # candidate approach yaws at the place point
 _PLACE_TRIED = 3  # reachable place yaws nearest the outward direction that get a full IK
@@ -69,10 +72,8 @@ _BRANCH_STEP = 1.5  # rad: a waypoint's configuration this near the pick's is on
 _TRANSFER_STEP = 0.05  # rad: samples of a joint-space move checked against the row's front
 _SINGULAR_AT_ZERO = [2]  # q3 = 0: the stretched elbow (the wrist's, q5 = 0, is crossed: see _on_branch)
 _LINE_STEP = 0.1  # m between the entry (exit) distances tried when the furthest is off the branch
+_BRANCH_END_TOLERANCE = 0.01  # m: where the branch ends along the approach line, found to within this
 _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
-_TUCKED_WRISTS = (np.radians([-90.0, -90.0]), np.radians([90.0, 90.0]))  # q4, q5 with the tool up, the arm straight up
-_VIA_COST = 0.3  # rad of joint travel a further via of a free-space move is worth
-_LATTICE_TRIES = 40  # routes a blocked free-space move tries through the tucked posture
 _MOVE_CHECKS = 800  # free-space moves a plan checks at most before it stops searching round blocked ones
 
 
@@ -169,14 +170,13 @@ class OpsParams:
 
     @classmethod
     def from_config(cls, config: Config) -> OpsParams:
-        p, tool = config.planner, config.tool
-        lifts = np.arange(0.0, p.max_lift + 1e-9, p.lift_step) if p.lift_step > 0 else np.zeros(1)
+        p = config.planner
         return cls(
             yaw_range=(math.radians(p.yaw_range_deg[0]), math.radians(p.yaw_range_deg[1])),
             yaw_step=math.radians(p.yaw_step_deg),
             mu1=p.mu1,
             mu2=p.mu2,
-            lifts=tuple(float(h) for h in lifts),
+            lifts=lift_heights(config),
             place_point=(p.place_point[0], p.place_point[1], p.place_point[2]),
             arm_clearance=p.arm_clearance,
             joint_margin=math.radians(p.joint_margin_deg),
@@ -185,16 +185,7 @@ class OpsParams:
             row_front_y=p.row_front_y,
             transfer_radius=p.transfer_radius,
             max_transfer_distance=p.max_transfer_distance,
-            sweep=SweepGeometry(
-                tool_length=tool.length,
-                gripper_radius=tool.radius,
-                truss_radius=tool.truss_radius,
-                truss_top=tool.truss_top,
-                truss_bottom=tool.truss_bottom,
-                d1=p.d1,
-                d2=p.d2,
-                gripper_clearance=p.arm_clearance,
-            ),
+            sweep=SweepGeometry.from_config(config),
         )
 
 
@@ -401,7 +392,7 @@ class OpsPlanner:
             return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()))
 
         # The entry: the nearest to the pick point (the shortest straight move) with a free way from q_init.
-        entry, why = None, "the entry waypoint is not on the pick configuration's IK branch"
+        entries, why = [], "the entry waypoint is not on the pick configuration's IK branch"
         longest = float(self._back_distance(pick, yaw, p.entry_distance)[0])
         for point, q_entry in self._on_line(pick, theta, q_pick, p.entry_distance, longest):
             tip = obstacles.nearest_stem_point(point)
@@ -412,19 +403,18 @@ class OpsPlanner:
             if self.capsules.clearances(frames, obstacles, False, p.arm_clearance).min() < p.arm_clearance:
                 why = "the arm would touch a stem at the entry waypoint"
                 continue
-            approach = self._transfer(q_init, q_entry, False, scene, turn_last=True)
-            if approach is None:
-                why = "no free way from q_init to the entry"
-                continue
-            entry = (q_entry, approach)
-            break
-        if entry is None:
+            entries.append(q_entry)
+        if not entries:
             return why
+        found = _first_routed(entries, lambda q, search: self._transfer(q_init, q, False, scene, True, search))
+        if found is None:
+            return "no free way from q_init to the entry"
+        q_entry, approach = entries[found[0]], found[1]
         q_lift = self._on_branch(raised, theta, q_pick)
         if q_lift is None:
             return "the lift waypoint is not on the pick configuration's IK branch"
         # The exit: likewise the nearest to the pick point with a free way to the place pose.
-        exit_, why = None, "the exit waypoint is not on the pick configuration's IK branch"
+        exits, why = [], "the exit waypoint is not on the pick configuration's IK branch"
         longest = float(self._back_distance(pick, yaw, p.exit_distance)[0])
         for point, q_exit in self._on_line(raised, theta, q_lift, p.exit_distance, longest):
             frames = self.kinematics.frame_poses(q_exit)
@@ -434,15 +424,13 @@ class OpsPlanner:
             q_place = self._place_configuration(place, q_exit)
             if q_place is None:
                 return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
-            carry = self._transfer(q_exit, q_place, True, scene, turn_last=False)
-            if carry is None:
-                why = "no free way from the exit to the place pose"
-                continue
-            exit_ = (point, q_exit, q_place, carry)
-            break
-        if exit_ is None:
+            exits.append((point, q_exit, q_place))
+        if not exits:
             return why
-        (q_entry, approach), (exit_point, q_exit, q_place, carry) = entry, exit_
+        found = _first_routed(exits, lambda e, search: self._transfer(e[1], e[2], True, scene, False, search))
+        if found is None:
+            return "no free way from the exit to the place pose"
+        (exit_point, q_exit, q_place), carry = exits[found[0]], found[1]
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True))
@@ -460,26 +448,28 @@ class OpsPlanner:
         return self.params.row_front_y
 
     def _transfer(
-        self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings, turn_last: bool
+        self,
+        q_a: FloatArray,
+        q_b: FloatArray,
+        holding_truss: bool,
+        scene: _Surroundings,
+        turn_last: bool,
+        search: Search | None = None,
     ) -> list[FloatArray] | None:
-        """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`): straight
-        if it is free, else in pieces that move groups of joints one after the other: the base joint
-        on its own last (q_b's posture first, at q_a's base angle; `turn_last`) or first, then orders
-        of the base, the shoulder and elbow, and the wrist; else the shortest free route of single group
-        moves through the arm tucked up (`_lattice_route`); None if there is none."""
-        if self._free(q_a, q_b, holding_truss, scene):
-            return []
-        base, arm, wrist = (0,), (1, 2), (3, 4, 5)
-        two = [(arm + wrist, base), (base, arm + wrist)] if turn_last else [(base, arm + wrist), (arm + wrist, base)]
-        orders = [*two, (wrist, arm, base), (arm, wrist, base), (base, wrist, arm), (base, arm, wrist)]
-        routes = []
-        for order in orders:
-            points, q = [q_a], q_a.copy()
-            for group in order:
-                q = q.copy()
-                q[list(group)] = q_b[list(group)]
-                points.append(q)
-            routes.append(points)
+        """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`) found by
+        one search (all of them, cheapest first, when `search` is None), or None:
+
+        - `Search.DIRECT`: straight if it is free, else in pieces that move groups of joints one after
+          the other: the base joint on its own last (q_b's posture first, at q_a's base angle;
+          `turn_last`) or first, then orders of the base, the shoulder and elbow, and the wrist;
+        - `Search.LATTICE`: the shortest free route of single group moves through the arm tucked up
+          (`joint_routes.lattice_route`);
+        - `Search.SAMPLED`: a route of moves of several joints at once (`joint_routes.sampled_route`),
+          where the arm must pull in as it turns.
+
+        The plan's move checks are shared (cached per stem model); after `_MOVE_CHECKS` of them only the
+        direct search still runs: the plan has searched long enough, its other candidates' moves are as
+        likely blocked."""
         checked = self._checked_moves.setdefault(scene.obstacles, {})
 
         def free(x: FloatArray, y: FloatArray) -> bool:
@@ -488,28 +478,43 @@ class OpsPlanner:
                 checked[key] = self._free(x, y, holding_truss, scene)
             return checked[key]
 
-        for points in routes:
-            if all(free(x, y) for x, y in itertools.pairwise(points)):
-                return points[1:-1]
-        if len(checked) >= _MOVE_CHECKS:
-            return None  # the plan has searched long enough: its other candidates' moves are as likely blocked
-        return _lattice_route(q_a, q_b, free)
+        for level in Search if search is None else (search,):
+            if level is Search.DIRECT:
+                route = _direct_route(q_a, q_b, free, turn_last)
+            elif len(checked) >= _MOVE_CHECKS:
+                return None
+            elif level is Search.LATTICE:
+                route = lattice_route(q_a, q_b, free)
+            else:
+                m = self.params.joint_margin
+                route = sampled_route(q_a, q_b, free, self.kinematics.lower + m, self.kinematics.upper - m)
+            if route is not None:
+                return route
+        return None
 
     def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:
-        """The straight joint-space move, sampled every `_TRANSFER_STEP`, is free: where a capsule end lies
-        inside the camera's crop box the arm keeps `arm_clearance` from the modelled stems; outside it,
-        where the model knows nothing, every capsule end stays in front of the row (y above `scene.wall`)."""
+        """The straight joint-space move, sampled every `_TRANSFER_STEP`, is free: every capsule stays where
+        the stems are known, and keeps `arm_clearance` from the modelled ones. Known: in front of the row
+        (y above `scene.wall`), and behind it over the camera's crop box, whose stems the model has. A
+        capsule is looked at as the discs of its radius round its ends and its middle (in plan view: the
+        stems are near vertical); each lies in front of the row, or has its part behind the row's front
+        over the crop box. So a capsule may pass out of the box towards the base where the box ends
+        less than its radius in front of the row (it used to be held inside: each end had to be over
+        the box or a radius in front of the row), but not reach beyond the box's sides behind the row."""
         count = max(2, math.ceil(float(np.max(np.abs(q_b - q_a))) / _TRANSFER_STEP) + 1)
         q = q_a + np.linspace(0.0, 1.0, count)[:, None] * (q_b - q_a)
         frames = self.kinematics.frame_poses_batch(q)
         a, b = self.capsules.segments(frames, holding_truss)
-        radii = self.capsules.radii(holding_truss)
-        ends = np.concatenate((a, b), axis=1)  # (n, 2M, 3)
-        inside = np.all(np.abs(ends[..., :2] - scene.centre[:2]) <= scene.half_extent[:2], axis=-1)
-        low = ends[..., 1] - np.concatenate((radii, radii))
-        if np.any(low[~inside] <= scene.wall):
+        discs = np.concatenate((a, 0.5 * (a + b), b), axis=1)[..., :2]  # (n, 3M, 2): plan-view disc centres
+        r = np.tile(self.capsules.radii(holding_truss), 3)
+        lo, hi = scene.centre[:2] - scene.half_extent[:2], scene.centre[:2] + scene.half_extent[:2]
+        x, y = discs[..., 0], discs[..., 1]
+        in_front = y - r > scene.wall
+        over_box = (x - r >= lo[0]) & (x + r <= hi[0]) & (y - r >= lo[1])
+        behind_over_box = over_box & (np.minimum(y + r, scene.wall) <= hi[1])
+        if not np.all(in_front | behind_over_box):
             return False
-        near = inside.any(axis=1)
+        near = np.any(np.all(np.abs(discs - scene.centre[:2]) < scene.half_extent[:2] + r[:, None], axis=-1), axis=1)
         if not near.any() or not len(scene.obstacles):
             return True
         needed = self.params.arm_clearance
@@ -527,14 +532,37 @@ class OpsPlanner:
         self, start: FloatArray, theta: float, q_ref: FloatArray, shortest: float, longest: float
     ) -> Iterator[tuple[FloatArray, FloatArray]]:
         """Points back along b(theta) from `start`, from `shortest` to `longest` in steps of `_LINE_STEP`,
-        whose configuration is on q_ref's branch and well conditioned, with that configuration."""
+        whose configuration is on q_ref's branch and well conditioned, with that configuration. Where
+        the branch ends between two steps (a wrist joint at its limit, often), its last point (to within
+        `_BRANCH_END_TOLERANCE`) comes too: the furthest back, whose moves in joint space are the easiest."""
         back = body_direction(theta)
-        count = max(1, math.ceil((longest - shortest) / _LINE_STEP))
-        for distance in np.linspace(shortest, max(shortest, longest), count + 1):
-            point = start + float(distance) * back
+
+        def on_line(distance: float) -> tuple[FloatArray, FloatArray] | None:
+            point = start + distance * back
             q = self._on_branch(point, theta, q_ref)
-            if q is not None and self._conditioned(q[None])[0]:
-                yield point, q
+            return (point, q) if q is not None and self._conditioned(q[None])[0] else None
+
+        count = max(1, math.ceil((longest - shortest) / _LINE_STEP))
+        last = None  # the distance of the last point found on the branch
+        for distance in np.linspace(shortest, max(shortest, longest), count + 1):
+            found = on_line(float(distance))
+            if found is not None:
+                last = float(distance)
+                yield found
+                continue
+            if last is None:
+                continue
+            inside, outside, end = last, float(distance), None
+            while outside - inside > _BRANCH_END_TOLERANCE:
+                middle = 0.5 * (inside + outside)
+                probe = on_line(middle)
+                if probe is None:
+                    outside = middle
+                else:
+                    inside, end = middle, probe
+            if end is not None:
+                yield end
+            last = None
 
     def _conditioned(self, q: FloatArray) -> NDArray[np.bool_]:
         """Per configuration (n, 6): far enough from singularities for the controller's straight moves, the
@@ -756,71 +784,44 @@ class _Surroundings:
     half_extent: FloatArray
 
 
-def _lattice_route(
-    q_a: FloatArray, q_b: FloatArray, free: Callable[[FloatArray, FloatArray], bool]
+class Search(IntEnum):
+    """The searches for a free joint-space move, cheapest first (`OpsPlanner._transfer`)."""
+
+    DIRECT = 0
+    LATTICE = 1
+    SAMPLED = 2
+
+
+def _direct_route(
+    q_a: FloatArray, q_b: FloatArray, free: Callable[[FloatArray, FloatArray], bool], turn_last: bool
 ) -> list[FloatArray] | None:
-    """Vias of the shortest free joint-space route from q_a to q_b that moves one joint group at a time
-    (the base; the shoulder; the elbow; the wrist), each group at its start value, its goal value or
-    tucked (shoulder and elbow at zero, the wrist in a `_TUCKED_WRISTS` posture: the arm straight up,
-    the tool pointing up, within a few centimetres of the base's axis whatever the base angle): the
-    way round an elbow flip or a base turn past the row. Lazy search: the shortest route (largest
-    joint travel per move plus `_VIA_COST` per move) is checked move by move, a blocked move removed,
-    until one is free or none is left (None), at most `_LATTICE_TRIES` times."""
-    groups = ((0,), (1,), (2,), (3, 4, 5))
-    for wrist in sorted(_TUCKED_WRISTS, key=lambda w: float(np.abs(q_a[3:5] - w).sum() + np.abs(q_b[3:5] - w).sum())):
-        tucked = np.array([q_a[0], 0.0, 0.0, wrist[0], wrist[1], q_a[5]])
-        values = [[q_a[list(g)], q_b[list(g)]] + ([tucked[list(g)]] if i else []) for i, g in enumerate(groups)]
-
-        def joints(node: tuple[int, ...], values: list[list[FloatArray]] = values) -> FloatArray:
-            return np.concatenate([values[i][v] for i, v in enumerate(node)])
-
-        start, goal = (0, 0, 0, 0), (1, 1, 1, 1)
-        blocked: set[tuple[tuple[int, ...], tuple[int, ...]]] = set()
-        for _ in range(_LATTICE_TRIES):
-            route = _shortest(start, goal, [len(v) for v in values], joints, blocked)
-            if route is None:
-                break
-            for x, y in itertools.pairwise(route):
-                if not free(joints(x), joints(y)):
-                    blocked.add((x, y))
-                    break
-            else:
-                return [joints(node) for node in route[1:-1]]
+    """Vias of the straight move (none) if it is free, else of the first free order of group moves."""
+    if free(q_a, q_b):
+        return []
+    base, arm, wrist = (0,), (1, 2), (3, 4, 5)
+    two = [(arm + wrist, base), (base, arm + wrist)] if turn_last else [(base, arm + wrist), (arm + wrist, base)]
+    for order in [*two, (wrist, arm, base), (arm, wrist, base), (base, wrist, arm), (base, arm, wrist)]:
+        points, q = [q_a], q_a.copy()
+        for group in order:
+            q = q.copy()
+            q[list(group)] = q_b[list(group)]
+            points.append(q)
+        if all(free(x, y) for x, y in itertools.pairwise(points)):
+            return points[1:-1]
     return None
 
 
-def _shortest(
-    start: tuple[int, ...],
-    goal: tuple[int, ...],
-    sizes: list[int],
-    joints: Callable[[tuple[int, ...]], FloatArray],
-    blocked: set[tuple[tuple[int, ...], tuple[int, ...]]],
-) -> list[tuple[int, ...]] | None:
-    """Dijkstra over the lattice of group values (neighbours differ in one group), blocked moves left out."""
-    cost = {start: 0.0}
-    previous: dict[tuple[int, ...], tuple[int, ...]] = {}
-    queue = [(0.0, start)]
-    while queue:
-        c, node = heapq.heappop(queue)
-        if node == goal:
-            route = [node]
-            while route[-1] != start:
-                route.append(previous[route[-1]])
-            return route[::-1]
-        if c > cost[node]:
-            continue
-        here = joints(node)
-        for group, size in enumerate(sizes):
-            for value in range(size):
-                if value == node[group]:
-                    continue
-                nxt = (*node[:group], value, *node[group + 1 :])
-                if (node, nxt) in blocked:
-                    continue
-                step = c + float(np.max(np.abs(joints(nxt) - here))) + _VIA_COST
-                if step < cost.get(nxt, math.inf):
-                    cost[nxt], previous[nxt] = step, node
-                    heapq.heappush(queue, (step, nxt))
+def _first_routed(
+    options: Sequence[_Option], route: Callable[[_Option, Search], list[FloatArray] | None]
+) -> tuple[int, list[FloatArray]] | None:
+    """The first of `options` (in their order of preference) with a route by the cheapest search that
+    finds one for any of them, and that route: a further entry with a direct move is taken before a
+    nearer one that needs the lattice."""
+    for search in Search:
+        for index, option in enumerate(options):
+            vias = route(option, search)
+            if vias is not None:
+                return index, vias
     return None
 
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from harvestd.config import Config
 from harvestd.control.collision import StemSamples, axis_points
 from harvestd.vision.stems import StemCurve
 
@@ -125,6 +126,27 @@ class SweepGeometry:
     d1: float  # the tool tip's clearance at the entry waypoint
     d2: float  # the held truss's clearance on the way out
     gripper_clearance: float  # the gripper's clearance along its straight moves
+
+    @classmethod
+    def from_config(cls, config: Config) -> SweepGeometry:
+        p, tool = config.planner, config.tool
+        return cls(
+            tool_length=tool.length,
+            gripper_radius=tool.radius,
+            truss_radius=tool.truss_radius,
+            truss_top=tool.truss_top,
+            truss_bottom=tool.truss_bottom,
+            d1=p.d1,
+            d2=p.d2,
+            gripper_clearance=p.arm_clearance,
+        )
+
+
+def lift_heights(config: Config) -> tuple[float, ...]:
+    """The lifts W_C tries, least first: 0, `lift_step`, 2 `lift_step`, ... up to `max_lift` (0 alone if no step)."""
+    p = config.planner
+    lifts = np.arange(0.0, p.max_lift + 1e-9, p.lift_step) if p.lift_step > 0 else np.zeros(1)
+    return tuple(round(float(h), 9) for h in lifts)
 
 
 @dataclass(frozen=True)
