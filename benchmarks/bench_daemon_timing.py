@@ -25,15 +25,18 @@ goes on; faults are counted in the report.
 `--servo thread`, `--worker thread` and the in-process simulators are there to measure what each
 process buys. Goals: lateness p99 <= 1 ms, no tick later than 8 ms. The machine has 2 cores shared with
 whatever else runs; say so when quoting the figures. To tell the daemon's lateness from the machine's,
-a bare SCHED_FIFO thread is timed for 10 s before and after the run (the machine baseline).
+a bare SCHED_FIFO thread is timed for 10 s before and after the run, and in a process of its own for the
+whole run (the machine baseline: when it is late, no servo loop on this machine can be on time).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import concurrent.futures
 import contextlib
 import dataclasses
+import multiprocessing
 import os
 import socket
 import statistics
@@ -282,6 +285,8 @@ def main() -> None:
     period = 1.0 / Config().servo.rate_hz
     before = machine_baseline(BASELINE_S, period, Config().servo.realtime_priority)
     steal_start = cpu_times()
+    beside = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+    during = beside.submit(machine_baseline, run_seconds + 30.0, period, Config().servo.realtime_priority)
 
     with tempfile.TemporaryDirectory() as tmp:
         record = "" if args.no_record else str(Path(tmp) / "bench.mcap")
@@ -321,10 +326,13 @@ def main() -> None:
         recorded = Path(record).stat().st_size if record else 0
 
     steal = steal_fraction(steal_start, cpu_times())
+    beside_the_run = during.result()
+    beside.shutdown()
     after = machine_baseline(BASELINE_S, period, config.servo.realtime_priority)
     print(f"\nservo loop in a {args.servo}, worker in a {args.worker}, simulator: {SIMULATORS[args.simulator]}")
     print(f"before the run, {before}")
     print(f"after the run, {after}")
+    print(f"during the run, in a process of its own beside the daemon, {beside_the_run}")
     print(f"VM steal over the run: {100 * steal:.1f} % of the cores' time")
     report(daemon, world_events, scenes, arrivals, period, wall, recorded)
 
