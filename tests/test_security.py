@@ -47,11 +47,11 @@ LISTEN = "0A"  # TCP_LISTEN in /proc/net/tcp
 # --- what this process has bound ----------------------------------------------------------------------------
 
 
-def bound_sockets() -> set[tuple[str, str, str]]:
-    """(table, local address, state) of every socket this process holds, from /proc/net."""
+def bound_sockets(pids: tuple[str, ...] = ("self",)) -> set[tuple[str, str, str]]:
+    """(table, local address, state) of every socket these processes hold (this one by default), from /proc/net."""
     inodes = set()
-    for fd in os.listdir("/proc/self/fd"):
-        with_link = f"/proc/self/fd/{fd}"
+    for pid, fd in ((p, fd) for p in pids for fd in os.listdir(f"/proc/{p}/fd")):
+        with_link = f"/proc/{pid}/fd/{fd}"
         try:
             link = os.readlink(with_link)
         except OSError:
@@ -76,8 +76,14 @@ def address_of(table: str, local: str) -> tuple[ipaddress.IPv4Address | ipaddres
     return ipaddress.IPv4Address(raw[::-1]), int(port, 16)
 
 
-def new_listeners(before: set[tuple[str, str, str]]) -> list[tuple[Any, int]]:
-    return [address_of(t, a) for t, a, state in bound_sockets() - before if t.startswith("tcp") and state == LISTEN]
+def new_listeners(before: set[tuple[str, str, str]], pids: tuple[str, ...] = ("self",)) -> list[tuple[Any, int]]:
+    now = bound_sockets(pids)
+    return [address_of(t, a) for t, a, state in now - before if t.startswith("tcp") and state == LISTEN]
+
+
+def this_process_and_its_children() -> tuple[str, ...]:
+    children = (Path(f"/proc/self/task/{tid}/children").read_text().split() for tid in os.listdir("/proc/self/task"))
+    return ("self", *(pid for pids in children for pid in pids))
 
 
 def new_udp(before: set[tuple[str, str, str]]) -> list[tuple[Any, int]]:
@@ -110,8 +116,8 @@ def test_the_simulated_controller_of_harvestd_run_sim_listens_on_loopback_only()
     from harvestd.commands.run import simulated_controller  # brings the daemon (and torch): only for this test
 
     before = bound_sockets()
-    with simulated_controller(Config().with_sim(), None) as config:
-        listeners = new_listeners(before)
+    with simulated_controller(Config().with_sim(), None) as (config, _scenes):  # `harvestd sim-arm` as a child
+        listeners = new_listeners(before, this_process_and_its_children())
         assert config.arm.host == "127.0.0.1"
         assert listeners and all(host.is_loopback for host, _ in listeners), listeners
         outside = non_loopback_address()
