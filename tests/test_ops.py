@@ -258,3 +258,16 @@ def test_the_free_space_moves_of_hard_bench_scenes_are_found_and_clear_of_the_tr
         for x, y in itertools.pairwise(moves):
             q = x + np.linspace(0.0, 1.0, 200)[:, None] * (y - x)
             assert clearance(planner.kinematics, q, true_stems, capsules, held, exact_below=0.001).min() > 0.0
+
+
+def test_batched_ik_is_ik_pose_by_pose(planner):
+    kin = planner.kinematics
+    thetas = np.radians(np.arange(-60.0, 61.0, 5.0))
+    poses = approach_poses(np.broadcast_to(PICK, (len(thetas), 3)), thetas)
+    poses[3, :3, 3] = (0.0, -1.5, 0.3)  # out of reach
+    for q_ref in (None, Q_INIT):
+        batch = kin.ik_batch(poses, q_ref)
+        assert len(batch) == len(poses) and len(batch[3]) == 0
+        for pose, solutions in zip(poses, batch, strict=True):
+            np.testing.assert_array_equal(solutions, kin.ik(pose, q_ref))
+    assert kin.ik_batch(np.zeros((0, 4, 4))) == []

@@ -354,6 +354,23 @@ class ArmKinematics:
             q = candidates[0][valid[0]]
         else:
             q = _wrap(self._refine_seeds(T, q6_free, self._flange))
+        return self._within_limits_sorted(q, reference)
+
+    def ik_batch(self, T_tcp: ArrayLike, q_ref: ArrayLike | None = None) -> list[FloatArray]:
+        """`ik` of every TCP pose of an (N, 4, 4) stack, the same reference for all: one closed-form pass
+        for the whole stack (numpy's cost is per call), where `ik` makes one per pose."""
+        T = np.asarray(T_tcp, dtype=float)
+        if T.ndim != 3 or T.shape[1:] != (4, 4):
+            raise ValueError(f"poses must be an (N, 4, 4) array, got shape {T.shape}")
+        if not self.closed_form_exact or not len(T):
+            return [self.ik(pose, q_ref) for pose in T]
+        reference = None if q_ref is None else _joints(q_ref)
+        q6_free = 0.0 if reference is None else float(reference[5])
+        candidates, valid = self._closed_form(T @ self._tool_inverse, np.full(len(T), q6_free))
+        return [self._within_limits_sorted(q[ok], reference) for q, ok in zip(candidates, valid, strict=True)]
+
+    def _within_limits_sorted(self, q: FloatArray, reference: FloatArray | None) -> FloatArray:
+        """Distinct solutions (and their representations shifted by 2 pi) within limits, nearest `reference` first."""
         q = _distinct_modulo_tau(q)
         if len(self._shift_grid) > 1:
             q = (q[:, None, :] + self._shift_grid).reshape(-1, 6)

@@ -36,7 +36,7 @@ import itertools
 import math
 import time
 import weakref
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 from typing import TypeVar
@@ -293,9 +293,8 @@ class OpsPlanner:
         )
 
         survivors = np.flatnonzero(has_exit & enters & reachable)
-        solutions = [
-            self._within_margin(self.kinematics.ik(approach_poses(pick, float(yaws[j])), q0)) for j in survivors
-        ]
+        poses = approach_poses(np.broadcast_to(pick, (len(survivors), 3)), yaws[survivors])
+        solutions = [self._within_margin(q) for q in self.kinematics.ik_batch(poses, q0)]
         which = np.concatenate([np.full(len(q), j) for j, q in zip(survivors, solutions, strict=True)] + [[]])
         q_all = np.concatenate([*solutions, np.zeros((0, 6))])
         conditioned = self._conditioned(q_all)
@@ -392,45 +391,50 @@ class OpsPlanner:
             return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()))
 
         # The entry: the nearest to the pick point (the shortest straight move) with a free way from q_init.
-        entries, why = [], "the entry waypoint is not on the pick configuration's IK branch"
-        longest = float(self._back_distance(pick, yaw, p.entry_distance)[0])
-        for point, q_entry in self._on_line(pick, theta, q_pick, p.entry_distance, longest):
-            tip = obstacles.nearest_stem_point(point)
-            if tip is not None and tip.clearance - p.sweep.gripper_radius < p.sweep.d1:
-                why = f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm"
-                continue
-            frames = self.kinematics.frame_poses(q_entry)
-            if self.capsules.clearances(frames, obstacles, False, p.arm_clearance).min() < p.arm_clearance:
-                why = "the arm would touch a stem at the entry waypoint"
-                continue
-            entries.append(q_entry)
-        if not entries:
-            return why
-        found = _first_routed(entries, lambda q, search: self._transfer(q_init, q, False, scene, True, search))
-        if found is None:
-            return "no free way from q_init to the entry"
-        q_entry, approach = entries[found[0]], found[1]
+        why, offered = "the entry waypoint is not on the pick configuration's IK branch", False
+
+        def entries() -> Iterator[FloatArray]:
+            nonlocal why, offered
+            longest = float(self._back_distance(pick, yaw, p.entry_distance)[0])
+            for point, q_entry in self._on_line(pick, theta, q_pick, p.entry_distance, longest):
+                tip = obstacles.nearest_stem_point(point)
+                if tip is not None and tip.clearance - p.sweep.gripper_radius < p.sweep.d1:
+                    why = f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm"
+                    continue
+                frames = self.kinematics.frame_poses(q_entry)
+                if self.capsules.clearances(frames, obstacles, False, p.arm_clearance).min() < p.arm_clearance:
+                    why = "the arm would touch a stem at the entry waypoint"
+                    continue
+                offered = True
+                yield q_entry
+
+        entry = _first_routed(entries(), lambda q, search: self._transfer(q_init, q, False, scene, True, search))
+        if entry is None:
+            return "no free way from q_init to the entry" if offered else why
+        q_entry, approach = entry
         q_lift = self._on_branch(raised, theta, q_pick)
         if q_lift is None:
             return "the lift waypoint is not on the pick configuration's IK branch"
+        if not len(self._place_solutions(_vec3(place))):
+            return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
         # The exit: likewise the nearest to the pick point with a free way to the place pose.
-        exits, why = [], "the exit waypoint is not on the pick configuration's IK branch"
-        longest = float(self._back_distance(pick, yaw, p.exit_distance)[0])
-        for point, q_exit in self._on_line(raised, theta, q_lift, p.exit_distance, longest):
-            frames = self.kinematics.frame_poses(q_exit)
-            if self.capsules.clearances(frames, obstacles, True, p.arm_clearance)[:4].min() < p.arm_clearance:
-                why = "the arm would touch a stem at the exit waypoint"
-                continue
-            q_place = self._place_configuration(place, q_exit)
-            if q_place is None:
-                return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
-            exits.append((point, q_exit, q_place))
-        if not exits:
-            return why
-        found = _first_routed(exits, lambda e, search: self._transfer(e[1], e[2], True, scene, False, search))
-        if found is None:
-            return "no free way from the exit to the place pose"
-        (exit_point, q_exit, q_place), carry = exits[found[0]], found[1]
+        why, offered = "the exit waypoint is not on the pick configuration's IK branch", False
+
+        def exits() -> Iterator[tuple[FloatArray, FloatArray, FloatArray]]:
+            nonlocal why, offered
+            longest = float(self._back_distance(pick, yaw, p.exit_distance)[0])
+            for point, q_exit in self._on_line(raised, theta, q_lift, p.exit_distance, longest):
+                frames = self.kinematics.frame_poses(q_exit)
+                if self.capsules.clearances(frames, obstacles, True, p.arm_clearance)[:4].min() < p.arm_clearance:
+                    why = "the arm would touch a stem at the exit waypoint"
+                    continue
+                offered = True
+                yield point, q_exit, self._place_configuration(place, q_exit)
+
+        exit_ = _first_routed(exits(), lambda e, search: self._transfer(e[1], e[2], True, scene, False, search))
+        if exit_ is None:
+            return "no free way from the exit to the place pose" if offered else why
+        (exit_point, _, q_place), carry = exit_
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True))
@@ -710,11 +714,9 @@ class OpsPlanner:
             return "W_U: the arm would touch a stem at every reachable pick pose"
         return None
 
-    def _place_configuration(self, place: FloatArray, q_pick: FloatArray) -> FloatArray | None:
-        """The best-scoring (eq. 5, from q_pick) horizontal-approach pose at the place point."""
+    def _place_configuration(self, place: FloatArray, q_pick: FloatArray) -> FloatArray:
+        """The best-scoring (eq. 5, from q_pick) horizontal-approach pose at the place point (which has some)."""
         solutions = self._place_solutions(_vec3(place))
-        if not len(solutions):
-            return None
         return solutions[int(np.argmax(self._scores(q_pick, solutions)))]
 
     def _place_solutions(self, place: tuple[float, float, float]) -> FloatArray:
@@ -812,16 +814,22 @@ def _direct_route(
 
 
 def _first_routed(
-    options: Sequence[_Option], route: Callable[[_Option, Search], list[FloatArray] | None]
-) -> tuple[int, list[FloatArray]] | None:
+    options: Iterable[_Option], route: Callable[[_Option, Search], list[FloatArray] | None]
+) -> tuple[_Option, list[FloatArray]] | None:
     """The first of `options` (in their order of preference) with a route by the cheapest search that
     finds one for any of them, and that route: a further entry with a direct move is taken before a
-    nearer one that needs the lattice."""
-    for search in Search:
-        for index, option in enumerate(options):
+    nearer one that needs the lattice. The options are drawn as the direct search needs them."""
+    drawn: list[_Option] = []
+    for option in options:
+        drawn.append(option)
+        vias = route(option, Search.DIRECT)
+        if vias is not None:
+            return option, vias
+    for search in (Search.LATTICE, Search.SAMPLED):
+        for option in drawn:
             vias = route(option, search)
             if vias is not None:
-                return index, vias
+                return option, vias
     return None
 
 
