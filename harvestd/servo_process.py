@@ -5,11 +5,12 @@ samples to non-blocking sinks, events to a callback, statistics, `alive`) and ru
 `ServoLoop` in a spawned child with its own controller connection. Why: in the daemon's process the
 servo thread, though SCHED_FIFO, has to take the GIL from whichever thread holds it (the event loop,
 telemetry, the recorder, zenoh's callbacks), and `benchmarks/bench_daemon_timing.py` measured it
-waking up to 30-50 ms late for that on a quiet machine while a bare SCHED_FIFO thread was at most one
-period late; in its own process it competes only with the two forwarding threads below.
+waking up as much as 33 ms late for that in a quiet 3-minute run while a bare SCHED_FIFO thread was at
+most 14.6 ms late, once; in its own process it competes only with the two forwarding threads below.
 
-The child: the servo thread (SCHED_FIFO `servo.realtime_priority`), its main thread reading commands
-from the pipe, and a sender thread that alone writes the pipe: events and replies in the order the
+The child, its memory locked when the limit allows (mlockall: no page fault in a tick): the servo
+thread (SCHED_FIFO `servo.realtime_priority`), its main thread reading commands from the pipe, and a
+sender thread that alone writes the pipe: events and replies in the order the
 servo thread produced them, samples in batches every `SEND_INTERVAL_S`, the loop's statistics at
 `STATS_INTERVAL_S`. Both forwarders run at SCHED_FIFO below the servo thread when permitted (a GIL
 holder preempted by another process would hold the servo thread up). When the pipe ends (the daemon
@@ -44,7 +45,7 @@ from numpy.typing import NDArray
 from harvestd.config import ArmConfig
 from harvestd.control.limiter import JointLimits
 from harvestd.drivers.aubo_sync import AuboSyncClient
-from harvestd.realtime import RealtimeStatus, name_current_thread, set_process_threads
+from harvestd.realtime import RealtimeStatus, lock_memory, name_current_thread, set_process_threads
 from harvestd.servo_loop import (
     FaultReason,
     LoopStats,
@@ -309,6 +310,9 @@ def _serve(conn: Connection, arm: ArmConfig, limits: JointLimits, settings: Serv
     """The child's main: start the loop, forward commands until the pipe ends, then brake and leave servo mode."""
     name_current_thread("harvestd-servo")
     _follow_parent(parent)
+    unlocked = lock_memory()  # no page fault in a tick: the unit grants LimitMEMLOCK=infinity
+    if unlocked:
+        log.warning("servo process: %s", unlocked)
     outbox: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
     samples = SampleRing(256)
     loop: ServoLoop | None = None
