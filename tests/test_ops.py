@@ -13,7 +13,7 @@ from stem_scenes import stem
 from harvestd.config import Config
 from harvestd.control.collision import StemObstacles, clearance
 from harvestd.control.joint_routes import lattice_route, sampled_route
-from harvestd.control.ops import OpsPlanner, approach_poses, manipulability, task_manipulability
+from harvestd.control.ops import OpsPlanner, _Surroundings, approach_poses, manipulability, task_manipulability
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose
 from sim_drivers.greenhouse import pick_scene
@@ -271,3 +271,23 @@ def test_batched_ik_is_ik_pose_by_pose(planner):
         for pose, solutions in zip(poses, batch, strict=True):
             np.testing.assert_array_equal(solutions, kin.ik(pose, q_ref))
     assert kin.ik_batch(np.zeros((0, 4, 4))) == []
+
+
+def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
+    q = np.radians([-141.0, -7.0, 89.0, -84.0, -166.0, 0.0])  # holding the truss, the TCP about (-0.16, -0.39)
+    frames = planner.kinematics.frame_poses(q)
+    tcp = frames[6, :3, 3] + CONFIG.tool.length * frames[6, :3, 2]
+    half = np.array([0.25, 0.25, 0.3])
+    wall = tcp[1] - 0.02  # the truss (60 mm radius) reaches 40 mm behind the row's front
+
+    def free(centre_x: float, box_top: float) -> bool:
+        centre = np.array([centre_x, box_top - half[1], tcp[2]])
+        return planner._free(q, q, True, _Surroundings(StemObstacles([]), wall, centre, half))
+
+    assert free(tcp[0], tcp[1] + 0.3)  # over the box
+    # The box ends 10 mm short of the TCP, less than the truss's radius behind it: the part of the truss
+    # behind the row's front is over the box, so it is known (it used to be refused: a capsule end just
+    # beyond the box had to be a whole radius in front of the row, and a held truss could not leave the box).
+    assert free(tcp[0], tcp[1] - 0.01)
+    assert not free(tcp[0] + half[0] - 0.03, tcp[1] + 0.3)  # the truss reaches past the box's side, behind the row
+    assert not free(tcp[0], tcp[1] - 0.05)  # the box ends before the row's front does: unknown between the two

@@ -22,9 +22,10 @@ Steps, each a typed value:
    any; the exit on the line at the lift height (likewise); the place pose, the TCP at `place_point`
    with the approach axis horizontal at the reachable yaw that scores best against the exit (eq. 5
    again), reached in joint space. The joint-space moves are checked free: clear of the modelled stems
-   inside the camera's crop box, in front of the row (`row_front_y`) outside it; split in two (the
-   base joint turned on its own) when the straight move is not. A candidate without such a path gives
-   way to the next best.
+   over the camera's crop box, in front of the row (`row_front_y`) beyond it; when the straight move
+   is not, in pieces found by the cheapest search that finds any (group moves one after the other,
+   then a lattice through the arm tucked up, then a sampled route: `_transfer`). A candidate without
+   such a path gives way to the next best.
 
 When no sub-space is feasible, the plan says which filter removed each one.
 """
@@ -373,10 +374,11 @@ class OpsPlanner:
         -> exit; each waypoint's IK solution nearest q_pick must lie on q_pick's branch (`_on_branch`)
         and be well conditioned, so the controller can follow the straight lines. Outside, the moves
         are in joint space and free (`_free`: clear of the modelled stems where the camera looked, in
-        front of the row elsewhere), straight when they are, else split in two with the base joint
-        turned on its own. The entry and the exit are the points on the approach line nearest the pick
-        point (from `entry_distance`, `exit_distance`) whose joint-space moves are free: the shortest
-        Cartesian moves, which are the slow ones.
+        front of the row elsewhere), straight when they are, else through vias (`_transfer`). The
+        entry and the exit are the points on the approach line nearest the pick point (from
+        `entry_distance`, `exit_distance`, and the branch's end where it ends before the line does)
+        whose joint-space moves are free by the cheapest search that frees any of them: the shortest
+        Cartesian moves, which are the slow ones, unless a nearer point needs a longer detour.
         """
         theta, q_pick = candidate.theta, np.array(candidate.q)
         p = self.params
@@ -777,8 +779,8 @@ def _jacobian_columns(frames: ArrayLike, tool_length: float) -> FloatArray:
 
 @dataclass(frozen=True)
 class _Surroundings:
-    """What the free-space moves keep clear of: the modelled stems inside the camera's crop box, the row's
-    front outside it."""
+    """What the free-space moves keep clear of: the modelled stems over the camera's crop box, the row's
+    front beyond it."""
 
     obstacles: StemObstacles
     wall: float
