@@ -308,7 +308,7 @@ class _ParentGone(Exception):
 
 def _serve(conn: Connection, arm: ArmConfig, limits: JointLimits, settings: ServoSettings, parent: int) -> None:
     """The child's main: start the loop, forward commands until the pipe ends, then brake and leave servo mode."""
-    name_current_thread("harvestd-servo")
+    name_current_thread("servo-commands")  # `harvestd-servo` is the servo thread itself
     _follow_parent(parent)
     unlocked = lock_memory()  # no page fault in a tick: the unit grants LimitMEMLOCK=infinity
     if unlocked:
