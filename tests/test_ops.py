@@ -13,7 +13,14 @@ from stem_scenes import stem
 from harvestd.config import Config
 from harvestd.control.collision import StemObstacles, clearance
 from harvestd.control.joint_routes import lattice_route, sampled_route
-from harvestd.control.ops import OpsPlanner, _Surroundings, approach_poses, manipulability, task_manipulability
+from harvestd.control.ops import (
+    OpsPlanner,
+    _behind_the_row_over_the_box,
+    _Surroundings,
+    approach_poses,
+    manipulability,
+    task_manipulability,
+)
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose
 from sim_drivers.greenhouse import pick_scene
@@ -291,3 +298,18 @@ def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
     assert free(tcp[0], tcp[1] - 0.01)
     assert not free(tcp[0] + half[0] - 0.03, tcp[1] + 0.3)  # the truss reaches past the box's side, behind the row
     assert not free(tcp[0], tcp[1] - 0.05)  # the box ends before the row's front does: unknown between the two
+
+
+def test_a_capsule_cutting_the_corner_between_the_box_and_the_row_front_is_not_over_known_ground():
+    box = _Surroundings(StemObstacles([]), -0.4, np.array([0.0, -0.6, 0.2]), np.array([0.25, 0.25, 0.3]))
+    r = np.array([0.03])
+
+    def over_known_ground(a: tuple[float, float], b: tuple[float, float]) -> bool:
+        return bool(_behind_the_row_over_the_box(np.array([[a]]), np.array([[b]]), r, box)[0, 0])
+
+    assert over_known_ground((0.0, -0.6), (0.1, -0.5))  # over the box
+    assert over_known_ground((0.5, -0.3), (-0.5, -0.3))  # in front of the row, past both sides of the box
+    # From over the box to in front of the row past its side: its surface passes the side 30 mm behind the front.
+    assert not over_known_ground((0.15, -0.5), (0.35, -0.3))
+    assert over_known_ground((0.15, -0.5), (0.15, -0.2))  # straight out towards the base: its ends were both fine
+    assert not over_known_ground((0.23, -0.5), (0.23, -0.2))  # as near the side as that, it reaches past it

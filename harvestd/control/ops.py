@@ -63,6 +63,7 @@ from harvestd.vision.environment import EnvironmentModel, build_environment_mode
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 _Option = TypeVar("_Option")
 
 _PLACE_YAWS = np.radians(np.arange(-180.0, 180.0, 15.0))  # candidate approach yaws at the place point
@@ -500,27 +501,23 @@ class OpsPlanner:
 
     def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:
         """The straight joint-space move, sampled every `_TRANSFER_STEP`, is free: every capsule stays where
-        the stems are known, and keeps `arm_clearance` from the modelled ones. Known: in front of the row
-        (y above `scene.wall`), and behind it over the camera's crop box, whose stems the model has. A
-        capsule is looked at as the discs of its radius round its ends and its middle (in plan view: the
-        stems are near vertical); each lies in front of the row, or has its part behind the row's front
-        over the crop box. So a capsule may pass out of the box towards the base where the box ends
-        less than its radius in front of the row (it used to be held inside: each end had to be over
-        the box or a radius in front of the row), but not reach beyond the box's sides behind the row."""
+        the stems are known, and keeps `arm_clearance` from the modelled ones. Known, in plan view (the
+        stems are near vertical): in front of the row (y above `scene.wall`), and behind it over the
+        camera's crop box, whose stems the model has. So the part of a capsule behind the row's front
+        must lie over the box (`_behind_the_row_over_the_box`). A capsule may then leave the box towards
+        the base where the box ends less than its radius in front of the row (it used to be held inside:
+        each capsule end had to be over the box or a whole radius in front of the row), and may not reach
+        past the box's sides behind the row (which ends over the box used to)."""
         count = max(2, math.ceil(float(np.max(np.abs(q_b - q_a))) / _TRANSFER_STEP) + 1)
         q = q_a + np.linspace(0.0, 1.0, count)[:, None] * (q_b - q_a)
         frames = self.kinematics.frame_poses_batch(q)
         a, b = self.capsules.segments(frames, holding_truss)
-        discs = np.concatenate((a, 0.5 * (a + b), b), axis=1)[..., :2]  # (n, 3M, 2): plan-view disc centres
-        r = np.tile(self.capsules.radii(holding_truss), 3)
-        lo, hi = scene.centre[:2] - scene.half_extent[:2], scene.centre[:2] + scene.half_extent[:2]
-        x, y = discs[..., 0], discs[..., 1]
-        in_front = y - r > scene.wall
-        over_box = (x - r >= lo[0]) & (x + r <= hi[0]) & (y - r >= lo[1])
-        behind_over_box = over_box & (np.minimum(y + r, scene.wall) <= hi[1])
-        if not np.all(in_front | behind_over_box):
+        r = self.capsules.radii(holding_truss)
+        if not np.all(_behind_the_row_over_the_box(a[..., :2], b[..., :2], r, scene)):
             return False
-        near = np.any(np.all(np.abs(discs - scene.centre[:2]) < scene.half_extent[:2] + r[:, None], axis=-1), axis=1)
+        lo, hi = np.minimum(a[..., :2], b[..., :2]) - r[:, None], np.maximum(a[..., :2], b[..., :2]) + r[:, None]
+        box_lo, box_hi = scene.centre[:2] - scene.half_extent[:2], scene.centre[:2] + scene.half_extent[:2]
+        near = np.any(np.all((hi > box_lo) & (lo < box_hi), axis=-1), axis=1)  # a capsule's bounding box meets it
         if not near.any() or not len(scene.obstacles):
             return True
         needed = self.params.arm_clearance
@@ -786,6 +783,29 @@ class _Surroundings:
     wall: float
     centre: FloatArray
     half_extent: FloatArray
+
+
+def _behind_the_row_over_the_box(a: FloatArray, b: FloatArray, radius: FloatArray, scene: _Surroundings) -> BoolArray:
+    """Per capsule (plan-view axis ends a, b (..., M, 2), radii (M,)): its part behind the row's front lies
+    over the crop box, or there is none. The part is bounded by the stretch of the axis whose discs reach
+    behind the front (y at most `wall` + radius, an interval of the segment) grown by the radius and cut
+    at the front; inside the box when that bounding box is."""
+    limit = scene.wall + radius
+    dy = b[..., 1] - a[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossing = (limit - a[..., 1]) / dy
+    rising, falling = dy > 0.0, dy < 0.0
+    t0 = np.where(falling, np.maximum(crossing, 0.0), 0.0)
+    t1 = np.where(rising, np.minimum(crossing, 1.0), 1.0)
+    level = ~rising & ~falling
+    behind = np.where(level, a[..., 1] <= limit, t0 <= t1)
+    p0 = a + np.where(level, 0.0, t0)[..., None] * (b - a)
+    p1 = a + np.where(level, 1.0, t1)[..., None] * (b - a)
+    lo = np.minimum(p0, p1) - radius[:, None]
+    hi = np.maximum(p0, p1) + radius[:, None]
+    hi[..., 1] = np.minimum(hi[..., 1], scene.wall)
+    box_lo, box_hi = scene.centre[:2] - scene.half_extent[:2], scene.centre[:2] + scene.half_extent[:2]
+    return ~behind | np.all((lo >= box_lo) & (hi <= box_hi), axis=-1)
 
 
 class Search(IntEnum):
