@@ -352,6 +352,7 @@ def _initialize(config: Config, dh: DHParams | None) -> None:
     daemon = multiprocessing.parent_process()
     if daemon is not None:  # the worker process, not the thread placement
         _die_with_the_daemon(daemon.pid)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the daemon's to handle: it ends this process
     # Spawned from a real-time thread of the daemon: back to SCHED_OTHER, at the default nice value. The
     # daemon's threads are SCHED_FIFO and preempt it whatever its nice value; a higher one would only make
     # it lose the cores to every other process on the machine (planning took 5-10x as long on a busy one).

@@ -113,7 +113,10 @@ def simulator_process(config: Config, config_file: str | None) -> Iterator[tuple
     command += ["--world", str(config.scene.seed), "--parent", str(os.getpid())]
     if config_file is not None:
         command += ["--config", config_file]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A session of its own: Ctrl-C reaches the daemon, which stops the arm before the controller goes.
+    process = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     try:
         assert process.stdout is not None and process.stderr is not None
         line = process.stdout.readline()
