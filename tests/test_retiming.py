@@ -14,7 +14,7 @@ from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.ops import OpsPlanner
 from harvestd.control.pick_plan import plan_pick_ops
-from harvestd.control.retiming import _simplify
+from harvestd.control.retiming import RowFront, _simplify, retime
 from harvestd.control.time_parameterization import limit_violation
 from harvestd.streamable import make_streamable
 from sim_drivers.greenhouse import pick_scene
@@ -83,15 +83,83 @@ def test_the_retimed_pick_runs_at_the_limits_and_the_servo_loop_can_send_it(both
     assert len(streams[1].q) < 0.95 * len(streams[0].q)
 
 
+def _with_steps(q: np.ndarray, per_step: int = 16) -> np.ndarray:
+    """The samples and the straight steps between them, `per_step` points each: the path the arm walked."""
+    t = np.linspace(0.0, 1.0, per_step, endpoint=False)
+    return np.concatenate(
+        [(q[:-1, None, :] + t[None, :, None] * np.diff(q, axis=0)[:, None, :]).reshape(-1, 6), q[-1:]]
+    )
+
+
 def test_the_retimed_path_keeps_as_clear_of_the_modelled_stems_as_the_controller(both):
     kin = ArmKinematics.from_config(CONFIG)
     capsules = RobotCapsules.from_tool_config(CONFIG.tool)
     stems = StemObstacles(both[True][1].stems)
+    walked, retimed = both[False][2].trajectory, both[True][2].trajectory
     for phase in ("approach", "retract", "place"):
-        walked, retimed = both[False][2].trajectory, both[True][2].trajectory
+        rows = np.flatnonzero(np.isin(walked.phase, (phase, "cut") if phase == "approach" else (phase,)))
+        path = _with_steps(walked.q[max(rows[0] - 1, 0) : rows[-1] + 1])
         floor = min(
-            CONFIG.controller.retime_clearance,
-            clearance(kin, walked.q[np.array(walked.phase) == phase], stems, capsules, phase != "approach").min(),
+            CONFIG.controller.retime_clearance, clearance(kin, path, stems, capsules, phase != "approach").min()
         )
-        rows = np.array(retimed.phase) == phase
-        assert clearance(kin, retimed.q[rows], stems, capsules, phase != "approach").min() >= floor
+        timed = retimed.q[np.array(retimed.phase) == phase]
+        assert clearance(kin, timed, stems, capsules, phase != "approach").min() >= floor - 5e-5  # the steps' sampling
+
+
+def _staged_pick(
+    start: np.ndarray, vias: list[np.ndarray], pick: np.ndarray, joint_space_move: bool
+) -> tuple[np.ndarray, list[str], list[bool], list[int]]:
+    """A pick: a move from `start` through `vias` to `pick`, one joint group after another as the controller
+    follows OPS's free-space vias (joint-space or not), the cut, a short retract. Stops at the pick and the end."""
+    corners = [start, *vias, pick]
+    legs = [np.linspace(a, b, 80)[1:] for a, b in pairwise(corners)]
+    approach = np.concatenate([start[None], *legs])
+    end = pick + np.array([0.0, -0.1, 0.05, 0.0, 0.0, 0.0])
+    q = np.concatenate([approach, np.repeat(pick[None], 62, axis=0), np.linspace(pick, end, 40)[1:]])
+    n = len(approach)
+    phase = ["approach"] * n + ["cut"] * 62 + ["retract"] * 39
+    joint_space = [joint_space_move] * n + [False] * 101
+    return q, phase, joint_space, [n - 1 + 62, len(q) - 1]
+
+
+def _retime_without_stems(pick, row_front=None):
+    c = CONFIG.controller
+    return retime(
+        *pick[:3], pick[3], LIMITS, 0.008, 0.5, c.retime_path_tolerance, 0.0, c.retime_clearance,
+        StemObstacles([]), row_front, ArmKinematics.from_config(CONFIG), RobotCapsules.from_tool_config(CONFIG.tool),
+    )  # fmt: skip
+
+
+START = np.array([0.8, -0.3, 1.2, -1.0, 0.5, 0.0])
+CORNER = START + np.array([-0.9, 0.0, 0.0, 0.0, 0.0, 0.0])  # the base turned, then the shoulder
+PICK = CORNER + np.array([0.0, 0.5, 0.0, 0.0, 0.0, 0.0])
+
+
+def test_a_joint_space_move_goes_straight_past_its_vias_where_free_and_a_cartesian_one_keeps_them():
+    straight = _retime_without_stems(_staged_pick(START, [CORNER], PICK, True))
+    kept = _retime_without_stems(_staged_pick(START, [CORNER], PICK, False))
+    # No blends (radius 0): kept, the corner is an exact stop; gone straight past, it is far off.
+    assert np.min(np.linalg.norm(kept.q - CORNER, axis=1)) < 1e-9
+    assert np.min(np.linalg.norm(straight.q - CORNER, axis=1)) > 0.2
+    assert straight.duration_s < kept.duration_s - 0.2
+    assert limit_violation(straight.q, straight.dt, LIMITS) is None
+
+
+def test_outside_the_crop_box_the_retimed_path_stays_in_front_of_the_row():
+    """Folding the arm up to turn the base keeps it in front of a row front that turning it outstretched,
+    straight, would cross: that shortcut is refused."""
+    start, goal = np.array([-0.6, 0.6, 1.2, -1.57, -1.57, 0.0]), np.array([-2.4, 0.6, 1.2, -1.57, -1.57, 0.0])
+    folded = [start * [1, 0, 0, 1, 1, 1], goal * [1, 0, 0, 1, 1, 1]]
+    pick = _staged_pick(start, folded, goal, True)
+    kin, capsules = ArmKinematics.from_config(CONFIG), RobotCapsules.from_tool_config(CONFIG.tool)
+
+    def lowest(q: np.ndarray) -> float:
+        """The lowest y of any capsule's surface (no crop box anywhere near)."""
+        a, b = capsules.segments(kin.frame_poses_batch(q), False)
+        return float((np.concatenate((a, b), axis=1)[..., 1] - np.tile(capsules.radii(False), 2)).min())
+
+    row = RowFront(lowest(pick[0]) - 0.005, np.array([10.0, 10.0, 0.0]), np.array([0.1, 0.1, 0.1]))
+    assert lowest(_retime_without_stems(pick).q) < row.y  # the shortcut crosses it
+    fenced = _retime_without_stems(pick, row)
+    assert lowest(fenced.q) >= row.y - 1e-9
+    assert limit_violation(fenced.q, fenced.dt, LIMITS) is None

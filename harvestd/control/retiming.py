@@ -4,42 +4,160 @@ The task-priority controller finds a good path (around the stems, onto the appro
 yaw aligned) but walks it slowly: its sigmoid gains and its convergence onto each waypoint spend
 most of the pick creeping. The path is kept and its timing replaced by the one the baselines get
 (`time_parameterization`): each stretch between the waypoints the plan stops at (pick, lift, place)
-is thinned to the joint-space polyline within `controller.retime_path_tolerance` of the controller's
-samples, and ruckig runs it at the speed, acceleration and jerk limits, blending through the inner
-vertices within `controller.retime_blend_radius` (shrunk where the blend collides; when nothing
-passes, a smaller radius and finer polylines are tried). The cut dwell stays at the pick
-configuration. Every new sample is checked against the modelled stems as the rollout's were (the
-arm, and the held truss from the first retract sample on), and must keep `controller.retime_clearance`
-or, where the controller came nearer in that phase, as near as it came.
+becomes a joint-space polyline and ruckig runs it at the speed, acceleration and jerk limits, blending
+through the inner vertices within `controller.retime_blend_radius` (shrunk, corner by corner, where
+the blend is not free). The polyline:
+
+- keeps every controller sample within `controller.retime_path_tolerance` (Ramer-Douglas-Peucker),
+  with a vertex at each change of phase;
+- is split further (at the sample farthest from it) wherever a segment is not free, so that it is
+  free itself and the exact stops the repairs fall back on are too;
+- in the joint-space moves (to the entry, from the exit to the place pose: where the controller
+  follows OPS's free-space vias one joint group after another) drops every vertex it can go
+  straight past, freely: the Cartesian moves (onto the pick, the lift, the way out) keep their shape.
+
+Free means what it meant for the controller's walk, for every sample (of the polyline, densely, and
+of the timed motion, every tick): the arm, and the held truss from the first retract sample on, keep
+`controller.retime_clearance` from the modelled stems or, where the controller came nearer in that
+phase, as near as it came; and outside the camera's crop box, where the model knows nothing, every
+capsule stays in front of the row (`planner.row_front_y`, as OPS's free-space moves do; or no further
+behind it than the controller went in that phase). The cut dwell stays at the pick configuration.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
 from numpy.typing import NDArray
 
-from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
+from harvestd.control.collision import RobotCapsules, StemObstacles
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.ops import Phase
-from harvestd.control.time_parameterization import Dwell, Move, TimedTrajectory, TrajectoryError, time_parameterize
+from harvestd.control.time_parameterization import (
+    Dwell,
+    Move,
+    TimedTrajectory,
+    TrajectoryError,
+    rest_to_rest,
+    time_parameterize,
+)
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+ChordCheck = Callable[[FloatArray, FloatArray, str], bool]
 
 _HOLDING = (Phase.RETRACT.value, Phase.PLACE.value)
-# After the configured blend radius and path tolerance: the radius over `_TIGHTEN` with `_ATTEMPTS` path
-# tolerances, each `_TIGHTEN` times finer (a coarse polyline may cut a corner the controller went round).
+_CHORD_STEP = 0.005  # rad: a polyline segment is checked at samples at most this far apart (any joint)
+# m: the steps between the controller's samples within this of a floor are checked too (where its margins
+# have kinks, minima over capsules and stems, they dip between two 8 ms samples by a millimetre or two).
+_STEP_DIP = 0.003
+_ROUNDING = 1e-9  # m: the same configuration's margins, computed in another batch, may differ by rounding
+# When no timing passes (an exact stop's motion dipping between two of the controller's samples): the
+# blend radius over `_TIGHTEN` with `_ATTEMPTS` path tolerances, each `_TIGHTEN` times finer.
 _ATTEMPTS = 3
 _TIGHTEN = 2.0
+
+
+@dataclass(frozen=True)
+class RowFront:
+    """The row's front line (`planner.row_front_y`) and the camera's crop box around the pick point, inside
+    which the stem model holds: outside it a capsule must stay in front of (above) the line."""
+
+    y: float
+    crop_centre: FloatArray  # (3,)
+    crop_half_extent: FloatArray  # (3,)
+
+
+@dataclass(frozen=True)
+class _Margins:
+    """Per configuration: the smallest clearance to the modelled stems, and how far every capsule end stays
+    from where the stem model does not hold and the row begins (the larger of its distance in front of the
+    row front and its depth inside the crop box; negative: behind the row, outside the box)."""
+
+    stems: FloatArray
+    row: FloatArray
+
+
+class _Surroundings:
+    """The free-space test of the re-timed path: stems and the row's front, each with a floor per phase."""
+
+    def __init__(
+        self,
+        stems: StemObstacles,
+        row_front: RowFront | None,
+        kinematics: ArmKinematics,
+        capsules: RobotCapsules,
+        limits: JointLimits,
+        dt: float,
+    ) -> None:
+        self.stems = stems
+        self.limits = limits
+        self.dt = dt
+        self.row_front = row_front
+        self.kinematics = kinematics
+        self.capsules = capsules
+        self.floor: dict[str, tuple[float, float]] = {}  # label -> (stem clearance, row margin) to keep
+
+    def margins(self, q: FloatArray, holding_truss: bool, exact_below: float = np.inf) -> _Margins:
+        frames = self.kinematics.frame_poses_batch(q)
+        if len(self.stems):
+            per_capsule = self.capsules.clearances(frames, self.stems, holding_truss, exact_below)
+            stems = per_capsule.min(axis=-1)
+        else:
+            stems = np.full(len(q), np.inf)
+        row = np.full(len(q), np.inf)
+        if self.row_front is not None:
+            a, b = self.capsules.segments(frames, holding_truss)
+            radii = self.capsules.radii(holding_truss)
+            ends = np.concatenate((a, b), axis=1)  # (n, 2M, 3)
+            centre, half = self.row_front.crop_centre[:2], self.row_front.crop_half_extent[:2]
+            # Continuous in q (a test of "inside the box" is not, and slivers slip between samples checked).
+            inside = np.min(half - np.abs(ends[..., :2] - centre), axis=-1)
+            front = ends[..., 1] - np.concatenate((radii, radii)) - self.row_front.y
+            row = np.maximum(inside, front).min(axis=-1)
+        return _Margins(stems, row)
+
+    def keep(self, label: str, walked: FloatArray, keep_clearance: float) -> None:
+        """The floors of a phase whose samples are `walked` (n, 6): `keep_clearance` or as near as the
+        controller came; in front of the row or as far behind it as the controller went. The controller
+        passes the straight steps between its samples too (as checked here: `chord_points`), so where it
+        came near a floor they count as well, and the steps of its own path are free."""
+        holding = label in _HOLDING
+        at = self.margins(walked, holding, exact_below=keep_clearance)
+        stem_floor, row_floor = min(keep_clearance, float(at.stems.min())), min(0.0, float(at.row.min()))
+        near = (at.stems < stem_floor + _STEP_DIP) | (at.row < row_floor + _STEP_DIP)
+        steps = np.flatnonzero(near[:-1] | near[1:])
+        if steps.size:
+            between = np.concatenate([self.chord_points(walked[i], walked[i + 1]) for i in steps])
+            on = self.margins(between, holding, exact_below=keep_clearance)
+            stem_floor, row_floor = min(stem_floor, float(on.stems.min())), min(row_floor, float(on.row.min()))
+        self.floor[label] = (stem_floor - _ROUNDING, row_floor - _ROUNDING)
+
+    def free(self, q: FloatArray, label: str) -> BoolArray:
+        stem_floor, row_floor = self.floor[label]
+        margins = self.margins(q, label in _HOLDING, exact_below=stem_floor)
+        return (margins.stems >= stem_floor) & (margins.row >= row_floor)
+
+    def chord_points(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        """The configurations a segment a-b is checked at: densely, and at the samples of an exact stop's
+        motion along it (the margins have kinks, where a minimum between the dense samples can hide)."""
+        count = max(2, math.ceil(float(np.max(np.abs(b - a))) / _CHORD_STEP) + 1)
+        dense = a + np.linspace(0.0, 1.0, count)[:, None] * (b - a)
+        return np.concatenate([dense, rest_to_rest(a, b, self.limits, self.dt)])
+
+    def chord_is_free(self, a: FloatArray, b: FloatArray, label: str) -> bool:
+        return bool(self.free(self.chord_points(a, b), label).all())
 
 
 def retime(
     q: FloatArray,
     phase: Sequence[str],
+    joint_space: Sequence[bool],
     stops: Sequence[int],
     limits: JointLimits,
     dt: float,
@@ -48,13 +166,16 @@ def retime(
     blend_radius: float,
     keep_clearance: float,
     stems: StemObstacles,
+    row_front: RowFront | None,
     kinematics: ArmKinematics,
     capsules: RobotCapsules,
 ) -> TimedTrajectory:
     """The path of the samples `q` (N, 6) re-timed, resting at the sample indices `stops` (the last included).
 
-    The cut samples (the controller braking at the pick pose) become a dwell of `cut_dwell_s` at the
-    last of them. Raises `TrajectoryError` when no timing keeps clear of the stems.
+    `joint_space` flags the samples of the controller's joint-space moves (toward a waypoint given in
+    joints), whose vertices may be gone straight past. The cut samples (the controller braking at the
+    pick pose) become a dwell of `cut_dwell_s` at the last of them. Raises `TrajectoryError` when no
+    timing keeps clear of the stems.
     """
     labels = np.asarray(phase)
     cut = np.flatnonzero(labels == Phase.CUT.value)
@@ -62,20 +183,15 @@ def retime(
         raise ValueError("the path has no cut")
     # The pick is passed on the way to where the braking ends (a fraction of a millimetre on).
     ends = sorted({*(int(s) for s in stops if s < cut[0] - 1 or s > cut[-1]), int(cut[-1]), len(q) - 1})
-    # Cutting the controller's corners must not bring the arm nearer the stems than the controller came
-    # in that phase, or than `keep_clearance` where it stayed farther: the model is only a model.
-    holding = np.isin(labels, _HOLDING)
-    walked = clearance(kinematics, q, stems, capsules, holding) if len(stems) else np.full(len(q), np.inf)
+    # Cutting the controller's corners must not bring the arm nearer the stems (or further behind the row
+    # front) than the controller came in that phase, or than `keep_clearance` where it stayed farther.
+    surroundings = _Surroundings(stems, row_front, kinematics, capsules, limits, dt)
     labels_for_check = np.where(labels == Phase.CUT.value, Phase.APPROACH.value, labels)
-    least = {
-        str(label): min(keep_clearance, float(walked[labels_for_check == label].min()))
-        for label in np.unique(labels_for_check)
-    }
-
-    def motion_is_free(stretch: FloatArray, label: str) -> BoolArray:
-        if not len(stems):
-            return np.ones(len(stretch), dtype=bool)
-        return clearance(kinematics, stretch, stems, capsules, label in _HOLDING) >= least[label]
+    for label in np.unique(labels_for_check):
+        rows = np.flatnonzero(labels_for_check == label)
+        # A phase's segments leave from the sample before its first (the previous phase's last).
+        surroundings.keep(str(label), q[max(int(rows[0]) - 1, 0) : int(rows[-1]) + 1], keep_clearance)
+    shortcuts = np.asarray(joint_space, dtype=bool)
 
     attempts = [(blend_radius, path_tolerance)]
     attempts += [(blend_radius / _TIGHTEN, path_tolerance / _TIGHTEN**k) for k in range(_ATTEMPTS)]
@@ -84,38 +200,96 @@ def retime(
         start = 0
         for end in ends:
             if end > start:
-                program.append(_thinned_move(q[start : end + 1], labels[start : end + 1], tolerance))
+                stretch = slice(start, end + 1)
+                polyline = _polyline(
+                    q[stretch], labels_for_check[stretch], shortcuts[stretch], tolerance, surroundings.chord_is_free
+                )
+                program.append(polyline)
             if end == cut[-1]:
                 program.append(Dwell(Phase.CUT.value, cut_dwell_s))
             start = end
         try:
-            timed = time_parameterize(program, limits, dt, radius, motion_is_free)
+            return time_parameterize(program, limits, dt, radius, surroundings.free)
         except TrajectoryError:
             continue
-        # time_parameterize's last resort (every vertex an exact stop) is not checked again: check it here.
-        timed_labels = np.where(np.asarray(timed.phase) == Phase.CUT.value, Phase.APPROACH.value, timed.phase)
-        if all(motion_is_free(timed.q[timed_labels == label], str(label)).all() for label in np.unique(timed_labels)):
-            return timed
     raise TrajectoryError(f"no re-timed path down to {tolerance:g} rad keeps clear of the stems")
 
 
-def _thinned_move(q: FloatArray, labels: NDArray[np.str_], tolerance: float) -> Move:
-    """The polyline through `q` within `tolerance` (rad) of every sample, a vertex at each change of phase.
+def _polyline(
+    q: FloatArray,
+    labels: NDArray[np.str_],
+    joint_space: BoolArray,
+    tolerance: float,
+    chord_is_free: ChordCheck,
+) -> Move:
+    """The free polyline through samples of `q` (see the module's docstring), a vertex at each change of phase
+    and of the kind of move.
 
-    A segment takes the label of the samples it replaces (their phase after its start vertex); the cut's
-    braking samples, ending the approach, count as approach.
+    A segment takes the label of the samples it replaces (their phase after its start vertex).
     """
-    labels = np.where(labels == Phase.CUT.value, Phase.APPROACH.value, labels)
-    changes = np.flatnonzero(labels[1:] != labels[:-1]) + 1
-    # A sample labelled with the phase its move belongs to: the vertex where a phase starts is its last sample before.
+    changes = np.flatnonzero((labels[1:] != labels[:-1]) | (joint_space[1:] != joint_space[:-1])) + 1
+    # A sample labelled with the phase (and the kind of move) it belongs to: the vertex where one starts is
+    # its last sample before (the entry, the exit: where the Cartesian moves begin and end).
     bounds = [0, *(int(c) - 1 for c in changes if c - 1 > 0), len(q) - 1]
     vertices: set[int] = {0}
     for lo, hi in pairwise(bounds):
         if hi > lo:
             vertices.update(lo + i for i in _simplify(q[lo : hi + 1], tolerance)[1:])
-    ordered = sorted(vertices)
-    segment_labels = tuple(str(labels[min(b + 1, len(q) - 1)]) for b in ordered[:-1])
+    ordered = _split_until_free(q, labels, sorted(vertices), chord_is_free)
+    ordered = _shortcut(q, labels, joint_space, ordered, chord_is_free)
+    segment_labels = tuple(str(labels[b + 1]) for b in ordered[:-1])
     return Move(q[ordered].copy(), segment_labels)
+
+
+def _split_until_free(
+    q: FloatArray, labels: NDArray[np.str_], vertices: list[int], chord_is_free: ChordCheck
+) -> list[int]:
+    """`vertices` with samples added (each at the farthest from its segment) until every segment is free.
+
+    Neighbouring samples are free (the controller walked them), so this ends.
+    """
+    result = [vertices[0]]
+    pending = list(reversed(vertices[1:]))
+    while pending:
+        lo, hi = result[-1], pending[-1]
+        if hi - lo < 2 or chord_is_free(q[lo], q[hi], str(labels[lo + 1])):
+            result.append(pending.pop())
+            continue
+        pending.append(lo + 1 + int(np.argmax(_distances(q[lo : hi + 1]))))
+    return result
+
+
+def _shortcut(
+    q: FloatArray, labels: NDArray[np.str_], joint_space: BoolArray, vertices: list[int], chord_is_free: ChordCheck
+) -> list[int]:
+    """`vertices` without those inside a joint-space stretch of one phase that a free segment goes past:
+    from each vertex kept, straight to the farthest vertex it can reach."""
+    kept = [vertices[0]]
+    i = 0
+    while i < len(vertices) - 1:
+        j = i + 1
+        for far in range(len(vertices) - 1, i + 1, -1):
+            lo, hi = vertices[i], vertices[far]
+            span = slice(lo + 1, hi + 1)
+            if not joint_space[span].all() or np.any(labels[span] != labels[lo + 1]):
+                continue
+            if chord_is_free(q[lo], q[hi], str(labels[lo + 1])):
+                j = far
+                break
+        kept.append(vertices[j])
+        i = j
+    return kept
+
+
+def _distances(q: FloatArray) -> FloatArray:
+    """Joint-space distance of the inner samples of `q` (n, 6) from the chord between its ends."""
+    chord = q[-1] - q[0]
+    inner = q[1:-1] - q[0]
+    length2 = float(chord @ chord)
+    if length2 > 0.0:
+        t = np.clip(inner @ chord / length2, 0.0, 1.0)
+        return np.linalg.norm(inner - t[:, None] * chord, axis=1)
+    return np.linalg.norm(inner, axis=1)
 
 
 def _simplify(q: FloatArray, tolerance: float) -> list[int]:
@@ -127,14 +301,7 @@ def _simplify(q: FloatArray, tolerance: float) -> list[int]:
         lo, hi = stack.pop()
         if hi - lo < 2:
             continue
-        chord = q[hi] - q[lo]
-        inner = q[lo + 1 : hi] - q[lo]
-        length2 = float(chord @ chord)
-        if length2 > 0.0:
-            t = np.clip(inner @ chord / length2, 0.0, 1.0)
-            distance = np.linalg.norm(inner - t[:, None] * chord, axis=1)
-        else:
-            distance = np.linalg.norm(inner, axis=1)
+        distance = _distances(q[lo : hi + 1])
         worst = int(np.argmax(distance))
         if distance[worst] > tolerance:
             middle = lo + 1 + worst

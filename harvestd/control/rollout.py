@@ -45,7 +45,7 @@ from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.control.ops import Phase, Waypoint
-from harvestd.control.retiming import retime
+from harvestd.control.retiming import RowFront, retime
 from harvestd.control.task_priority import (
     ControllerParams,
     ControlOutput,
@@ -106,6 +106,7 @@ def rollout(
     q = limiter.q
     samples: list[FloatArray] = [q]
     phases: list[str] = [Phase.APPROACH.value]
+    joint_space: list[bool] = [True]  # per sample: on a move toward a waypoint given in joints
     statuses: Counter[str] = Counter()
     segments: list[tuple[str, float]] = []
     pick_error, pick_tilt = math.inf, math.inf
@@ -142,6 +143,7 @@ def rollout(
             q = limiter.step_velocity(out.qd)
             samples.append(q)
             phases.append(waypoint.phase.value)
+            joint_space.append(waypoint.joints is not None)
         touching = _first_touching(np.array(samples[first:]), waypoint.holding_truss, stems, kinematics, capsules)
         if touching is not None:
             del samples[first + touching :], phases[first + touching :]
@@ -156,11 +158,13 @@ def rollout(
                 q = limiter.step_stop()
                 samples.append(q)
                 phases.append(Phase.CUT.value)
+                joint_space.append(False)
         if waypoint.phase == Phase.PLACE and waypoint.stop:
             while not limiter.at_rest:
                 q = limiter.step_stop()
                 samples.append(q)
                 phases.append(Phase.PLACE.value)
+                joint_space.append(waypoint.joints is not None)
         if waypoint.stop:
             stops.append(len(samples) - 1)
     if c.retime:
@@ -168,6 +172,7 @@ def rollout(
             timed = retime(
                 np.array(samples),
                 phases,
+                joint_space,
                 stops,
                 limiter.limits,
                 dt,
@@ -176,6 +181,7 @@ def rollout(
                 c.retime_blend_radius,
                 c.retime_clearance,
                 stems,
+                _row_front(waypoints, config),
                 kinematics,
                 capsules,
             )
@@ -183,6 +189,18 @@ def rollout(
             return finish(True, None)  # the controller's own timing, checked above
         samples, phases = list(timed.q), list(timed.phase)
     return finish(True, None)
+
+
+def _row_front(waypoints: Sequence[Waypoint], config: Config) -> RowFront | None:
+    """The row's front and the camera's crop box around the pick point, as OPS's free-space moves keep them."""
+    pick = next((w for w in waypoints if w.name == "pick"), None)
+    if pick is None:
+        return None
+    return RowFront(
+        config.planner.row_front_y,
+        np.asarray(pick.position, dtype=float),
+        np.asarray(config.environment.crop_half_extent, dtype=float),
+    )
 
 
 @dataclass(frozen=True)

@@ -1,14 +1,15 @@
-"""Time-parameterization of joint-space via-point paths, for the sampling-based baselines.
+"""Time-parameterization of joint-space via-point paths, for the sampling-based baselines and OPS's re-timing.
 
 A sampling planner returns a polyline in joint space whose straight segments were collision-checked.
 To compare cycle times fairly with OPS, the polyline is executed the way a robot controller executes
 `moveJoint` with a blend radius, under the same speed, acceleration and jerk limits the servo stream
 obeys: ruckig drives the arm time-optimally toward the next via point and, once within the blend
 radius of it, already toward the one after, so the arm sweeps around inner via points instead of
-stopping at each. Blending leaves the checked segments near the corners, so every sample (and the
-straight line between consecutive samples) is checked again; a corner whose blend collides gets a
-quarter of its radius, down to an exact stop. Moving from rest to rest with ruckig's phase synchronization
-is a straight line in joint space, so with all radii zero the motion lies on the checked polyline.
+stopping at each. Blending leaves the checked segments near the corners, so every sample is checked
+again; a segment that collides gives the corner it starts at a quarter of its radius (down to an exact
+stop) and only that stretch is sampled again. Moving from rest to rest with ruckig's phase
+synchronization is a straight line in joint space, so from an exact stop the motion lies on the checked
+polyline.
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ MotionCheck = Callable[[FloatArray, str], BoolArray]
 # trajectory is timed at 99 % of them: the servo loop's limiter then passes it through unchanged.
 LIMIT_MARGIN = 0.99
 _SHRINK = 4.0  # a colliding corner's blend radius is divided by this per repair
-_MAX_REPAIRS = 4  # repairs before every corner becomes an exact stop (each re-checks the whole move)
 _MIN_BLEND_RAD = 0.01
+_AT_REST = 1e-9  # rad/s, rad/s^2: ruckig's arrival, to rounding
 
 
 @dataclass(frozen=True)
@@ -117,75 +118,133 @@ def time_parameterize(
 def _blend_move(
     move: Move, limits: JointLimits, dt: float, blend_radius: float, motion_is_free: MotionCheck
 ) -> tuple[FloatArray, FloatArray, FloatArray, list[str]]:
-    """The move sampled after the start sample; corner radii shrink where the blend collides."""
-    inner = len(move.waypoints) - 2
-    radii = np.full(inner, blend_radius)
-    for _ in range(_MAX_REPAIRS + 1):
-        q, qd, qdd, segment = _track(move.waypoints, radii, limits, dt)
-        previous = np.concatenate([move.waypoints[:1], q[:-1]])
-        colliding = np.zeros(len(q), dtype=bool)
-        for index, label in enumerate(move.phases):
-            rows = np.flatnonzero(segment == index)
-            if rows.size:
-                stretch = np.concatenate([previous[rows[:1]], q[rows]])
-                colliding[rows] = ~motion_is_free(stretch, label)[1:]
-        outside = (q < np.asarray(limits.lower)) | (q > np.asarray(limits.upper))
-        colliding |= outside.any(axis=1)
-        if not colliding.any():
-            return q, qd, qdd, [move.phases[i] for i in segment]
-        if not radii.any():
+    """The move sampled after the start sample, each corner blended within its radius as far as that is free.
+
+    Segment k (toward waypoint k + 1) is sampled from the state in which the arm entered it, so only the
+    blend of the corner it starts at (and of the corners before, through that state) can make it collide:
+    a colliding segment shrinks the radius of its own start corner and is sampled again, with the previous
+    segment run on to the new switching point (and checked again, backing up further if that collides).
+    A corner at radius zero is an exact stop, from which the segment runs straight along the checked
+    polyline: the repairs end, each touching only the corners that need it.
+    """
+    waypoints = move.waypoints
+    radii = np.full(len(waypoints) - 2, blend_radius)
+    tracker = _Tracker(limits, dt)
+    lower, upper = np.asarray(limits.lower), np.asarray(limits.upper)
+    rest = (waypoints[0].copy(), np.zeros(6), np.zeros(6))
+    # segments[k]: the samples (q, qd, qdd) of segment k, after the state it starts from.
+    segments: list[tuple[FloatArray, FloatArray, FloatArray]] = []
+    k = 0
+    while k < len(waypoints) - 1:
+        start = rest if k == 0 else tuple(part[-1] for part in segments[k - 1])
+        last = k + 1 == len(waypoints) - 1
+        samples = tracker.run(start, waypoints[k + 1], 0.0 if last else radii[k])
+        stretch = np.concatenate([start[0][None, :], samples[0]])
+        free = motion_is_free(stretch, move.phases[k])[1:]
+        free &= np.all((samples[0] >= lower) & (samples[0] <= upper), axis=1)
+        if free.all():
+            del segments[k:]
+            segments.append(samples)
+            k += 1
+            continue
+        # The corner this segment starts at blends too widely (or, at radius zero, the polyline collides).
+        if k == 0 or radii[k - 1] == 0.0:
             raise TrajectoryError("the via-point path itself is not collision-free")
-        for index in np.unique(segment[colliding]):
-            # Segment `index` runs from via `index` to via `index + 1`; inner via k is waypoint k + 1.
-            for corner in (index - 1, index):
-                if 0 <= corner < inner:
-                    radii[corner] = radii[corner] / _SHRINK if radii[corner] / _SHRINK >= _MIN_BLEND_RAD else 0.0
-    radii[:] = 0.0
-    q, qd, qdd, segment = _track(move.waypoints, radii, limits, dt)
-    return q, qd, qdd, [move.phases[i] for i in segment]
+        shrunk = radii[k - 1] / _SHRINK
+        radii[k - 1] = shrunk if shrunk >= _MIN_BLEND_RAD else 0.0
+        k -= 1  # the previous segment runs on to the new switching point, and is checked again
+    q = np.concatenate([s[0] for s in segments])
+    qd = np.concatenate([s[1] for s in segments])
+    qdd = np.concatenate([s[2] for s in segments])
+    labels = [label for label, s in zip(move.phases, segments, strict=True) for _ in range(len(s[0]))]
+    return q, qd, qdd, labels
 
 
-def _track(
-    waypoints: FloatArray, radii: FloatArray, limits: JointLimits, dt: float
-) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.int64]]:
-    """Ruckig toward each via point in turn, switching to the next within its blend radius."""
-    otg = Ruckig(6, dt)
-    inp = InputParameter(6)
-    out = OutputParameter(6)
-    inp.max_velocity = [LIMIT_MARGIN * v for v in limits.max_velocity]
-    inp.max_acceleration = [LIMIT_MARGIN * a for a in limits.max_acceleration]
-    inp.max_jerk = [LIMIT_MARGIN * j for j in limits.max_jerk]
-    inp.synchronization = Synchronization.Phase
-    inp.current_position = [float(x) for x in waypoints[0]]
-    inp.current_velocity = [0.0] * 6
-    inp.current_acceleration = [0.0] * 6
-    inp.target_velocity = [0.0] * 6
-    inp.target_acceleration = [0.0] * 6
-    last = len(waypoints) - 1
-    target = 1
-    inp.target_position = [float(x) for x in waypoints[target]]
-    qs: list[list[float]] = []
-    qds: list[list[float]] = []
-    qdds: list[list[float]] = []
-    segment: list[int] = []
-    while True:
-        result = otg.update(inp, out)
-        if result not in (Result.Working, Result.Finished):
-            raise TrajectoryError(f"ruckig: {result}")
-        qs.append(list(out.new_position))
-        qds.append(list(out.new_velocity))
-        qdds.append(list(out.new_acceleration))
-        segment.append(target - 1)
-        out.pass_to_input(inp)
-        if target == last and result == Result.Finished:
-            break
-        if target < last and (
-            result == Result.Finished
-            or np.linalg.norm(np.asarray(out.new_position) - waypoints[target]) <= radii[target - 1]
-        ):
-            target += 1
-            inp.target_position = [float(x) for x in waypoints[target]]
-    return np.array(qs), np.array(qds), np.array(qdds), np.array(segment)
+class _Tracker:
+    """Ruckig at the servo period toward one via point from a given state, at the limits less the margin.
+
+    From rest the motion is a one-dimensional profile along the straight segment, at the limits of the
+    joint that limits it: ruckig's phase synchronization falls back to time synchronization (off the
+    segment, by milliradians) when some joint moves next to nothing.
+    """
+
+    def __init__(self, limits: JointLimits, dt: float) -> None:
+        self._max = tuple(
+            LIMIT_MARGIN * np.asarray(bound)
+            for bound in (limits.max_velocity, limits.max_acceleration, limits.max_jerk)
+        )
+        self._otg = Ruckig(6, dt)
+        self._inp = InputParameter(6)
+        self._out = OutputParameter(6)
+        self._inp.max_velocity, self._inp.max_acceleration, self._inp.max_jerk = (
+            [float(x) for x in m] for m in self._max
+        )
+        self._inp.synchronization = Synchronization.Phase
+        self._inp.target_velocity = [0.0] * 6
+        self._inp.target_acceleration = [0.0] * 6
+        self._line_otg = Ruckig(1, dt)
+        self._line_inp = InputParameter(1)
+        self._line_out = OutputParameter(1)
+        self._line_inp.current_position = [0.0]
+        self._line_inp.target_position = [1.0]
+        self._line_inp.target_velocity = [0.0]
+        self._line_inp.target_acceleration = [0.0]
+
+    def run(
+        self, start: tuple[FloatArray, FloatArray, FloatArray], target: FloatArray, radius: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Samples (q, qd, qdd) from `start` toward `target` (to rest there), up to the first within `radius`
+        of it (where the next segment takes over) or the arrival."""
+        if np.max(np.abs(start[1])) < _AT_REST and np.max(np.abs(start[2])) < _AT_REST:
+            return self._run_line(start[0], target, radius)
+        inp, out = self._inp, self._out
+        inp.current_position, inp.current_velocity, inp.current_acceleration = ([float(x) for x in v] for v in start)
+        inp.target_position = [float(x) for x in target]
+        self._otg.reset()
+        qs: list[list[float]] = []
+        qds: list[list[float]] = []
+        qdds: list[list[float]] = []
+        while True:
+            result = self._otg.update(inp, out)
+            if result not in (Result.Working, Result.Finished):
+                raise TrajectoryError(f"ruckig: {result}")
+            qs.append(list(out.new_position))
+            qds.append(list(out.new_velocity))
+            qdds.append(list(out.new_acceleration))
+            out.pass_to_input(inp)
+            if result == Result.Finished or np.linalg.norm(np.asarray(out.new_position) - target) <= radius:
+                return np.array(qs), np.array(qds), np.array(qdds)
+
+    def _run_line(self, q0: FloatArray, target: FloatArray, radius: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        chord = target - q0
+        longest = float(np.max(np.abs(chord)))
+        if longest < _AT_REST:
+            return target[None, :].copy(), np.zeros((1, 6)), np.zeros((1, 6))
+        moving = np.abs(chord) > 1e-6 * longest  # the others move next to nothing and limit nothing
+        inp, out = self._line_inp, self._line_out
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = (
+            [float(np.min(m[moving] / np.abs(chord[moving])))] for m in self._max
+        )
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+        self._line_otg.reset()
+        s: list[tuple[float, float, float]] = []
+        length = float(np.linalg.norm(chord))
+        while True:
+            result = self._line_otg.update(inp, out)
+            if result not in (Result.Working, Result.Finished):
+                raise TrajectoryError(f"ruckig: {result}")
+            s.append((out.new_position[0], out.new_velocity[0], out.new_acceleration[0]))
+            out.pass_to_input(inp)
+            if result == Result.Finished or (1.0 - out.new_position[0]) * length <= radius:
+                profile = np.array(s)
+                return q0 + profile[:, :1] * chord, profile[:, 1:2] * chord, profile[:, 2:3] * chord
+
+
+def rest_to_rest(start: FloatArray, goal: FloatArray, limits: JointLimits, dt: float) -> FloatArray:
+    """The samples (n, 6) after `start` of the motion from rest at `start` to rest at `goal` as
+    `time_parameterize` times it (a straight segment): a polyline whose segments pass at these samples
+    too can always be timed, with exact stops where blends are not free."""
+    return _Tracker(limits, dt).run((start, np.zeros(6), np.zeros(6)), goal, 0.0)[0]
 
 
 def limit_violation(q: FloatArray, dt: float, limits: JointLimits, tolerance: float = 1e-6) -> str | None:
