@@ -1,4 +1,4 @@
-"""How punctually servo targets reach the controller: an asyncio task vs the dedicated servo thread.
+"""How punctually servo targets reach the controller: an asyncio task, the servo thread, the servo process.
 
 Starts `harvestd sim-arm` (a separate process) on a free loopback port, powers the simulated arm up,
 and streams the same slow in-limit trajectory (through the same `JointLimiter`, one servoJoint and
@@ -7,8 +7,11 @@ one getJointPositions per tick, absolute deadlines that skip whole late periods)
 - `asyncio`: a task on the daemon's asyncio client (`AuboRpcClient`), `asyncio.sleep` to each deadline;
 - `thread SCHED_OTHER` / `thread SCHED_FIFO`: `harvestd.servo_loop.ServoLoop` on its own blocking
   connection, at realtime priority 0 and at `servo.realtime_priority`;
+- `process`: the same loop in a process of its own (`harvestd.servo_process.ServoProcess`), as the
+  daemon runs it;
 
-each idle and with a thread beside it running pure-Python work (as planning or telemetry would). The
+each idle and with a thread beside it in this process running pure-Python work (as the daemon's
+telemetry, recorder and event loop would). The
 switch interval is `servo.switch_interval_s` in every run (the daemon sets it process-wide).
 
 Figures come from the controller's servo log (`Sim.getServoLog`: each accepted target with its arrival
@@ -16,7 +19,8 @@ time on the shared monotonic clock): lateness of each arrival against the ideal 
 earliest arrivals (median, p99, max), the spacing of arrivals, and the deadlines missed, i.e. ticks
 later than one period (by the loop's design such a tick takes the next slot and its own is skipped).
 
-    .venv/bin/python benchmarks/bench_servo_timing.py [--seconds 20] [--rounds 4] [--variants asyncio,other,fifo]
+    .venv/bin/python benchmarks/bench_servo_timing.py [--seconds 20] [--rounds 4]
+        [--variants asyncio,other,fifo,process]
 
 The variants take turns in short rounds so that a change in the machine's load hits them alike. The
 machine has 2 cores shared with the simulator process and whatever else runs, and a virtual machine's
@@ -48,6 +52,7 @@ from harvestd.drivers.aubo_rpc import AuboRpcClient
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.drivers.aubo_types import ServoMode
 from harvestd.servo_loop import ServoLoop, ServoSettings, StreamTrajectory
+from harvestd.servo_process import ServoProcess
 
 CONFIG = Config()
 SETTINGS = ServoSettings.from_config(CONFIG)
@@ -159,10 +164,15 @@ async def stream_asyncio(port: int, trajectory: StreamTrajectory) -> None:
         await client.set_servo_mode(ServoMode.OFF)
 
 
-def stream_thread(port: int, trajectory: StreamTrajectory, priority: int) -> str:
-    """Stream through `ServoLoop`; returns its scheduling and its own view (wake lateness, reply times)."""
+def stream_thread(port: int, trajectory: StreamTrajectory, priority: int, own_process: bool = False) -> str:
+    """Stream through `ServoLoop` (in this process, or in its own as `ServoProcess`); returns its scheduling and
+    its own view (wake lateness, reply times)."""
     settings = dataclasses.replace(SETTINGS, realtime_priority=priority)
-    loop = ServoLoop(AuboSyncClient("127.0.0.1", port), LIMITS, settings)
+    loop: ServoLoop | ServoProcess
+    if own_process:
+        loop = ServoProcess(dataclasses.replace(CONFIG.arm, host="127.0.0.1", port=port), LIMITS, settings)
+    else:
+        loop = ServoLoop(AuboSyncClient("127.0.0.1", port), LIMITS, settings)
     status = loop.start()
     wake_max = reply_max = 0.0
     try:
@@ -232,7 +242,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="streaming time of each variant, in all")
     parser.add_argument("--rounds", type=int, default=4, help="interleave the variants in this many rounds")
-    parser.add_argument("--variants", default="asyncio,other,fifo", help="comma-separated: asyncio, other, fifo")
+    parser.add_argument(
+        "--variants", default="asyncio,other,fifo,process", help="comma-separated: asyncio, other, fifo, process"
+    )
     args = parser.parse_args()
     sys.setswitchinterval(SETTINGS.switch_interval_s)
     port = free_port()
@@ -248,6 +260,10 @@ def main() -> None:
                 "asyncio": lambda: (asyncio.run(stream_asyncio(port, trajectory)), "asyncio task|")[1],
                 "other": lambda: "thread SCHED_OTHER|" + stream_thread(port, trajectory, 0).split("|")[1],
                 "fifo": lambda: "thread " + stream_thread(port, trajectory, SETTINGS.realtime_priority),
+                "process": lambda: (
+                    "own process, thread "
+                    + stream_thread(port, trajectory, SETTINGS.realtime_priority, own_process=True)
+                ),
             }
             for round_ in range(args.rounds):
                 for variant in args.variants.split(","):
