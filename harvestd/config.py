@@ -181,7 +181,8 @@ class ControllerConfig:
     segment_timeout_s: float = _opt(6.0, POSITIVE, 600.0)
     retime: bool = True
     retime_path_tolerance: float = _opt(0.05, POSITIVE, 0.5)
-    retime_blend_radius: float = _opt(1.6, 0.0, 3.0)
+    retime_blend_radius: float = _opt(0.8, 0.0, 3.0)
+    retime_joint_blend_radius: float = _opt(1.6, 0.0, 3.0)
     retime_clearance: float = _opt(0.01, 0.0, 0.5)
 
 

@@ -125,7 +125,7 @@ def _staged_pick(
 def _retime_without_stems(pick, row_front=None):
     c = CONFIG.controller
     return retime(
-        *pick[:3], pick[3], LIMITS, 0.008, 0.5, c.retime_path_tolerance, 0.0, c.retime_clearance,
+        *pick[:3], pick[3], LIMITS, 0.008, 0.5, c.retime_path_tolerance, 0.0, 0.0, c.retime_clearance,
         StemObstacles([]), row_front, ArmKinematics.from_config(CONFIG), RobotCapsules.from_tool_config(CONFIG.tool),
     )  # fmt: skip
 

@@ -5,11 +5,11 @@ yaw aligned) but walks it slowly: its sigmoid gains and its convergence onto eac
 most of the pick creeping. The path is kept and its timing replaced by the one the baselines get
 (`time_parameterization`): each stretch between the waypoints the plan stops at (pick, lift, place)
 becomes a joint-space polyline and ruckig runs it at the speed, acceleration and jerk limits, blending
-through the inner vertices within `controller.retime_blend_radius` (shrunk, corner by corner, where
-the blend is not free). The polyline:
+through the inner vertices within `controller.retime_blend_radius` (`retime_joint_blend_radius` in the
+joint-space moves; shrunk, corner by corner, where the blend is not free). The polyline:
 
 - keeps every controller sample within `controller.retime_path_tolerance` (Ramer-Douglas-Peucker),
-  with a vertex at each change of phase;
+  with a vertex at each change of phase and where a joint-space move meets a Cartesian one;
 - is split further (at the sample farthest from it) wherever a segment is not free, so that it is
   free itself and the exact stops the repairs fall back on are too;
 - in the joint-space moves (to the entry, from the exit to the place pose: where the controller
@@ -164,6 +164,7 @@ def retime(
     cut_dwell_s: float,
     path_tolerance: float,
     blend_radius: float,
+    joint_blend_radius: float,
     keep_clearance: float,
     stems: StemObstacles,
     row_front: RowFront | None,
@@ -173,9 +174,10 @@ def retime(
     """The path of the samples `q` (N, 6) re-timed, resting at the sample indices `stops` (the last included).
 
     `joint_space` flags the samples of the controller's joint-space moves (toward a waypoint given in
-    joints), whose vertices may be gone straight past. The cut samples (the controller braking at the
-    pick pose) become a dwell of `cut_dwell_s` at the last of them. Raises `TrajectoryError` when no
-    timing keeps clear of the stems.
+    joints), whose vertices may be gone straight past and are blended within `joint_blend_radius`
+    (`blend_radius` elsewhere: the Cartesian moves keep nearer their lines). The cut samples (the
+    controller braking at the pick pose) become a dwell of `cut_dwell_s` at the last of them. Raises
+    `TrajectoryError` when no timing keeps clear of the stems.
     """
     labels = np.asarray(phase)
     cut = np.flatnonzero(labels == Phase.CUT.value)
@@ -193,9 +195,9 @@ def retime(
         surroundings.keep(str(label), q[max(int(rows[0]) - 1, 0) : int(rows[-1]) + 1], keep_clearance)
     shortcuts = np.asarray(joint_space, dtype=bool)
 
-    attempts = [(blend_radius, path_tolerance)]
-    attempts += [(blend_radius / _TIGHTEN, path_tolerance / _TIGHTEN**k) for k in range(_ATTEMPTS)]
-    for radius, tolerance in attempts:
+    attempts = [(1.0, path_tolerance)]
+    attempts += [(1.0 / _TIGHTEN, path_tolerance / _TIGHTEN**k) for k in range(_ATTEMPTS)]
+    for share, tolerance in attempts:
         program: list[Move | Dwell] = []
         start = 0
         for end in ends:
@@ -204,12 +206,15 @@ def retime(
                 polyline = _polyline(
                     q[stretch], labels_for_check[stretch], shortcuts[stretch], tolerance, surroundings.chord_is_free
                 )
-                program.append(polyline)
+                vertices, joint_corners = polyline
+                radii = share * np.where(joint_corners, joint_blend_radius, blend_radius)
+                segment_labels = tuple(str(labels_for_check[stretch][b + 1]) for b in vertices[:-1])
+                program.append(Move(q[stretch][vertices].copy(), segment_labels, radii))
             if end == cut[-1]:
                 program.append(Dwell(Phase.CUT.value, cut_dwell_s))
             start = end
         try:
-            return time_parameterize(program, limits, dt, radius, surroundings.free)
+            return time_parameterize(program, limits, dt, blend_radius, surroundings.free)
         except TrajectoryError:
             continue
     raise TrajectoryError(f"no re-timed path down to {tolerance:g} rad keeps clear of the stems")
@@ -221,11 +226,13 @@ def _polyline(
     joint_space: BoolArray,
     tolerance: float,
     chord_is_free: ChordCheck,
-) -> Move:
+) -> tuple[list[int], BoolArray]:
     """The free polyline through samples of `q` (see the module's docstring), a vertex at each change of phase
     and of the kind of move.
 
-    A segment takes the label of the samples it replaces (their phase after its start vertex).
+    Returns the vertices (indices into `q`) and, per inner vertex, whether both its segments are
+    joint-space moves. A segment takes the label of the samples it replaces (their phase after its start
+    vertex).
     """
     changes = np.flatnonzero((labels[1:] != labels[:-1]) | (joint_space[1:] != joint_space[:-1])) + 1
     # A sample labelled with the phase (and the kind of move) it belongs to: the vertex where one starts is
@@ -237,8 +244,8 @@ def _polyline(
             vertices.update(lo + i for i in _simplify(q[lo : hi + 1], tolerance)[1:])
     ordered = _split_until_free(q, labels, sorted(vertices), chord_is_free)
     ordered = _shortcut(q, labels, joint_space, ordered, chord_is_free)
-    segment_labels = tuple(str(labels[b + 1]) for b in ordered[:-1])
-    return Move(q[ordered].copy(), segment_labels)
+    inner = np.asarray(ordered[1:-1], dtype=int)
+    return ordered, joint_space[inner] & joint_space[inner + 1]
 
 
 def _split_until_free(

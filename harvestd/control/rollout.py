@@ -179,6 +179,7 @@ def rollout(
                 config.tool.cut_dwell_s,
                 c.retime_path_tolerance,
                 c.retime_blend_radius,
+                c.retime_joint_blend_radius,
                 c.retime_clearance,
                 stems,
                 _row_front(waypoints, config),

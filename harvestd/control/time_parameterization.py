@@ -44,12 +44,15 @@ class Move:
 
     waypoints: FloatArray  # (n, 6); the first is where the arm is when the move starts
     phases: tuple[str, ...]  # the label of each of the n - 1 segments
+    radii: FloatArray | None = None  # (n - 2,) rad: each inner via's blend radius; None: the program's
 
     def __post_init__(self) -> None:
         if self.waypoints.ndim != 2 or self.waypoints.shape[1] != 6 or len(self.waypoints) < 2:
             raise ValueError(f"a move needs at least two 6-joint waypoints, got shape {self.waypoints.shape}")
         if len(self.phases) != len(self.waypoints) - 1:
             raise ValueError(f"{len(self.waypoints) - 1} segments but {len(self.phases)} phase labels")
+        if self.radii is not None and np.shape(self.radii) != (len(self.waypoints) - 2,):
+            raise ValueError(f"{len(self.waypoints) - 2} inner via points but radii of shape {np.shape(self.radii)}")
 
 
 @dataclass(frozen=True)
@@ -86,7 +89,8 @@ def time_parameterize(
     blend_radius: float,
     motion_is_free: MotionCheck,
 ) -> TimedTrajectory:
-    """Sample the whole program at `dt` within `limits`, blending inner via points of each move."""
+    """Sample the whole program at `dt` within `limits`, blending inner via points of each move (within
+    `blend_radius`, or the move's own radii)."""
     first = next((item for item in program if isinstance(item, Move)), None)
     if first is None:
         raise ValueError("a program needs at least one move")
@@ -128,7 +132,7 @@ def _blend_move(
     polyline: the repairs end, each touching only the corners that need it.
     """
     waypoints = move.waypoints
-    radii = np.full(len(waypoints) - 2, blend_radius)
+    radii = np.full(len(waypoints) - 2, blend_radius) if move.radii is None else np.array(move.radii, dtype=float)
     tracker = _Tracker(limits, dt)
     lower, upper = np.asarray(limits.lower), np.asarray(limits.upper)
     rest = (waypoints[0].copy(), np.zeros(6), np.zeros(6))
