@@ -8,8 +8,8 @@ modelled stems where the camera looked, the row's front elsewhere). Two searches
 - `sampled_route`: RRT-Connect (Kuffner and LaValle, 2000) between the two configurations, then
   shortcut: found where the arm must pull in while it turns (moves of several groups at once), which
   the lattice cannot express. Hand-written rather than OMPL's: a seeded generator per call keeps a
-  plan a pure function of its inputs (OMPL seeds once per process), and a Python loop lets the servo
-  loop's thread run between checks (OMPL's `solve()` holds the GIL for its whole run).
+  plan a pure function of its inputs (OMPL seeds once per process), and the move checks are OPS's own
+  vectorised ones, called with whole segments rather than one state at a time.
 """
 
 from __future__ import annotations
