@@ -65,7 +65,7 @@ from sim_drivers.greenhouse import generate_greenhouse
 from sim_drivers.world import SimWorld, WorldEvent, WorldEventKind
 from sim_drivers.world_rpc import WorldState, read_world
 
-LOG_READ_INTERVAL_S = 5.0
+LOG_READ_INTERVAL_S = 1.0  # small pages: encoding one holds the simulator's loop up
 BASELINE_S = 10.0
 STALL_MS = 8.0
 

@@ -5,14 +5,16 @@ its plants beside its controller; a daemon or a benchmark in another process ask
 
 - `Sim.getWorld` -> `{"seed", "removed", "held", "harvested", "dropped", "events": [{"t", "kind",
   "truss", "tcp", "detail"}]}` (trusses by index in the greenhouse of `seed`);
-- `Sim.setWorld(seed)` -> 0 at once; the greenhouse of `seed` (150-300 ms to generate) is built on a
-  thread and replaces the current one when ready, so the controller never stops answering the stream.
-  `Sim.getWorld` reports the new seed from then on.
+- `Sim.setWorld(seed)` -> 0 at once; the greenhouse of `seed` (150-300 ms to generate) is built in a
+  process of its own and replaces the current one when ready: built on a thread here, it held the
+  controller's GIL in stretches of ~29 ms and the servo stream's targets waited. `Sim.getWorld`
+  reports the new seed from then on.
 """
 
 from __future__ import annotations
 
-import threading
+import concurrent.futures
+import multiprocessing
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -26,11 +28,13 @@ from sim_drivers.world import SimWorld, WorldEvent, WorldEventKind
 def world_methods(world: SimWorld, config: Config) -> dict[str, Method]:
     """The `Sim.*` methods of a world, to add to the simulated controller's method table."""
 
-    def set_world(seed: int) -> int:
-        def build() -> None:
-            world.replace_greenhouse(generate_greenhouse(seed, config.scene.trusses, config))
+    builder: list[concurrent.futures.ProcessPoolExecutor] = []  # started at the first Sim.setWorld
 
-        threading.Thread(target=build, name="sim-world", daemon=True).start()
+    def set_world(seed: int) -> int:
+        if not builder:
+            builder.append(concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")))
+        built = builder[0].submit(generate_greenhouse, seed, config.scene.trusses, config)
+        built.add_done_callback(lambda done: world.replace_greenhouse(done.result()))
         return 0
 
     return {

@@ -24,7 +24,7 @@ from sim_drivers.world import SimWorld
 from sim_drivers.world_rpc import world_methods
 
 _PR_SET_PDEATHSIG = 1
-SWITCH_INTERVAL_S = 0.0005  # the world's greenhouse is built on a thread: the controller's loop takes the GIL back soon
+SWITCH_INTERVAL_S = 0.0005  # a thread of this process (the world's builder's results) gives the GIL back soon
 
 
 def main(args: argparse.Namespace, config: Config) -> int:
