@@ -6,9 +6,10 @@ its plants beside its controller; a daemon or a benchmark in another process ask
 - `Sim.getWorld` -> `{"seed", "removed", "held", "harvested", "dropped", "events": [{"t", "kind",
   "truss", "tcp", "detail"}]}` (trusses by index in the greenhouse of `seed`);
 - `Sim.setWorld(seed)` -> 0 at once; the greenhouse of `seed` (150-300 ms to generate) is built in a
-  process of its own and replaces the current one when ready: built on a thread here, it held the
-  controller's GIL in stretches of ~29 ms and the servo stream's targets waited. `Sim.getWorld`
-  reports the new seed from then on.
+  process of its own and replaces the current one when ready: built on a thread here, it would take
+  the controller's GIL for stretches of milliseconds while servo targets wait (the likely cause of 30
+  gaps of 28-29 ms in a 10-minute timing run over 35 greenhouses; not proven). `Sim.getWorld` reports
+  the new seed from then on.
 """
 
 from __future__ import annotations
