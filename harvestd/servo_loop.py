@@ -2,7 +2,9 @@
 
 Each tick, on an absolute deadline (`start + k * period`: sleep, then a short spin; a late tick is
 counted, never carried into the next one), takes the active motion (a planned joint trajectory, or
-hold), passes its sample through the ruckig `JointLimiter` and sends `servoJoint` with `t = period`.
+hold), passes its sample through the ruckig `JointLimiter` and sends `servoJoint` with `t = period`,
+followed in the same write by `getJointPositions` (and, when the mode poll is due, the safety and robot
+mode queries): one round trip a tick instead of one per call, whose replies are then handled in order.
 The thread never waits on perception, planning, telemetry or disk: commands reach it through a
 `SimpleQueue` and each answers with a `concurrent.futures.Future` (the daemon awaits them with
 `asyncio.wrap_future`); its samples go to non-blocking sinks (`SampleRing`) that others drain; its
@@ -46,7 +48,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -54,6 +56,7 @@ from scipy.interpolate import CubicSpline
 
 from harvestd.config import Config
 from harvestd.control.limiter import JointLimiter, JointLimits, LimiterError
+from harvestd.drivers.aubo_sync import Outcome, Replies, Request
 from harvestd.drivers.aubo_types import (
     AuboCallError,
     AuboConnectionError,
@@ -78,15 +81,20 @@ STATS_WINDOW_S = 1.0  # the rolling window of the statistics: each 1 Hz `loop` m
 
 
 class ServoClient(Protocol):
-    """What the loop needs of `harvestd.drivers.aubo_sync.AuboSyncClient` (one blocking call at a time)."""
+    """What the loop needs of `harvestd.drivers.aubo_sync.AuboSyncClient`: blocking calls, and each tick's
+    calls as one batch (`exchange`)."""
 
     timeout: float
 
     def connect(self) -> None: ...
     def close(self) -> None: ...
-    def servo_joint(
+    def exchange(self, *requests: Request[Any], timeout: float | None = None) -> Replies: ...
+    def servo_joint_request(
         self, q: Any, a: float = 0.0, v: float = 0.0, t: float = 0.008, lookahead_time: float = 0.05, gain: float = 150
-    ) -> int: ...
+    ) -> Request[int]: ...
+    def joint_positions_request(self) -> Request[FloatArray]: ...
+    def safety_mode_request(self) -> Request[SafetyMode]: ...
+    def robot_mode_request(self) -> Request[RobotMode]: ...
     def stop_joint(self, acc: float) -> int: ...
     def set_servo_mode(self, mode: int) -> int: ...
     def robot_mode(self) -> RobotMode: ...
@@ -417,6 +425,13 @@ class _Command:
     detail: str = ""
 
 
+class _ModePoll(NamedTuple):
+    """The mode queries of a poll tick, batched after its target: safety first, as it is checked first."""
+
+    safety: Request[SafetyMode]
+    robot: Request[RobotMode]
+
+
 @dataclass
 class _Motion:
     motion_id: int
@@ -683,7 +698,7 @@ class ServoLoop(SampleFanout):
     # --- one tick while armed ------------------------------------------------------------------------------
 
     def _stream_tick(self) -> float | None:
-        """Send this tick's target; returns the reply time (None when the reply was missed)."""
+        """Send this tick's target and its read-back in one batch; returns the reply time (None when missed)."""
         limiter = self._limiter
         assert limiter is not None
         try:
@@ -691,30 +706,38 @@ class ServoLoop(SampleFanout):
         except LimiterError as exc:
             self._enter_fault(ServoFault(FaultReason.LIMITER, str(exc), time.monotonic()))
             return None
+        client = self._client
+        servo = client.servo_joint_request(
+            q_cmd, t=self.settings.period_s, lookahead_time=self.settings.lookahead_s, gain=self.settings.gain
+        )
+        joints = client.joint_positions_request()
         sent = time.monotonic()
-        reply: float | None = None
-        try:
-            self._client.servo_joint(
-                q_cmd, t=self.settings.period_s, lookahead_time=self.settings.lookahead_s, gain=self.settings.gain
-            )
-        except AuboTimeoutError as exc:  # the target went out and will most likely act: the stream moves on
-            self._missed_reply(exc, sent)
-        except QueueFullWarning:
-            reply = time.monotonic() - sent  # not taken; the next tick's target supersedes it
-        except AuboError as exc:
-            self._enter_fault(_fault_for(exc, sent))
-            return None
-        else:
-            reply = time.monotonic() - sent
-            self._missed_replies = 0
+        poll = _ModePoll(client.safety_mode_request(), client.robot_mode_request()) if sent >= self._next_poll else None
+        replies = client.exchange(servo, joints, *(poll or ()))
+        reply = self._servo_reply(replies[servo], sent)
         if self._state is not _State.ARMED:
             return None
         if reply is not None:
-            self._read_back(sent)
+            self._read_back(replies, joints, poll, sent)
         self._offer(ServoSample(sent, self._q_measured.copy(), limiter.qd, q_cmd))
         if self._state is _State.ARMED:
             self._after_send(sent, limiter)
         return reply
+
+    def _servo_reply(self, outcome: Outcome[int], sent: float) -> float | None:
+        """The time from the send to servoJoint's reply; None when it was missed or refused."""
+        try:
+            outcome.result()
+        except AuboTimeoutError as exc:  # the target went out and will most likely act: the stream moves on
+            self._missed_reply(exc, sent)
+            return None
+        except QueueFullWarning:
+            return _reply_time(outcome, sent)  # not taken; the next tick's target supersedes it
+        except AuboError as exc:
+            self._enter_fault(_fault_for(exc, sent))
+            return None
+        self._missed_replies = 0
+        return _reply_time(outcome, sent)
 
     def _next_target(self, limiter: JointLimiter) -> FloatArray:
         motion = self._motion
@@ -741,26 +764,33 @@ class ServoLoop(SampleFanout):
             self._braking = False
             self._answer_rest_waiters()
 
-    def _read_back(self, sent: float) -> None:
-        """Measured joints for the sample, then the mode poll when due; both after the target is out."""
+    def _read_back(self, replies: Replies, joints: Request[FloatArray], poll: _ModePoll | None, sent: float) -> None:
+        """Measured joints for the sample, then the mode poll when due: both asked right after the target."""
         try:
-            self._q_measured = self._client.joint_positions()
-            if sent >= self._next_poll:
-                self._next_poll = sent + 1.0 / self.settings.state_poll_hz
-                self._check_modes(sent)
+            self._q_measured = replies[joints].result()
         except AuboTimeoutError as exc:
             self._missed_reply(exc, sent)
+            return
         except AuboError as exc:
             self._enter_fault(_fault_for(exc, sent))
-
-    def _check_modes(self, now: float) -> None:
-        safety = self._client.safety_mode()
-        if not safety.allows_motion:
-            self._enter_fault(ServoFault(FaultReason.SAFETY_MODE, f"safety mode is {safety.value}", now))
             return
-        robot = self._client.robot_mode()
-        if robot is not RobotMode.RUNNING:
-            self._enter_fault(ServoFault(FaultReason.ROBOT_MODE, f"robot mode is {robot.value}", now))
+        if poll is not None:
+            self._next_poll = sent + 1.0 / self.settings.state_poll_hz
+            self._check_modes(replies, poll, sent)
+
+    def _check_modes(self, replies: Replies, poll: _ModePoll, now: float) -> None:
+        try:
+            safety = replies[poll.safety].result()
+            if not safety.allows_motion:
+                self._enter_fault(ServoFault(FaultReason.SAFETY_MODE, f"safety mode is {safety.value}", now))
+                return
+            robot = replies[poll.robot].result()
+            if robot is not RobotMode.RUNNING:
+                self._enter_fault(ServoFault(FaultReason.ROBOT_MODE, f"robot mode is {robot.value}", now))
+        except AuboTimeoutError as exc:
+            self._missed_reply(exc, now)
+        except AuboError as exc:
+            self._enter_fault(_fault_for(exc, now))
 
     def _missed_reply(self, exc: AuboTimeoutError, now: float) -> None:
         self._timing.late_replies += 1
@@ -869,6 +899,10 @@ class ServoLoop(SampleFanout):
             yield
         finally:
             self._client.timeout = self.settings.reply_timeout_s
+
+
+def _reply_time(outcome: Outcome[Any], sent: float) -> float | None:
+    return None if outcome.replied_at is None else outcome.replied_at - sent
 
 
 def _fault_for(exc: AuboError, now: float) -> ServoFault:

@@ -2,10 +2,15 @@
 
 The servo thread must not depend on an event loop that planning or telemetry can keep busy, so it owns
 this client and its own socket (TCP_NODELAY: a 200-byte servoJoint must leave at once, not wait for
-Nagle). One call is in flight at a time; the wire rules, errors and result checks are those of
-`aubo_types`, shared with the asyncio client. There is no automatic reconnect: a servo stream that loses
-its controller must stop and say so, and the thread's owner decides when to `connect()` again.
-Per call it does one send, usually one receive into a preallocated buffer, and one small JSON parse.
+Nagle). One exchange is in flight at a time: a batch of requests written back to back in one send (one
+TCP segment), whose replies are then taken by id, in whatever order they come, until one deadline. A
+servo tick asks four things (servoJoint, getJointPositions, the two modes); one round trip for all of
+them instead of one each keeps the tick's wait to a fraction of the 8 ms period on a real controller.
+A single call is a batch of one. The wire rules, errors and result checks are those of `aubo_types`,
+shared with the asyncio client. There is no automatic reconnect: a servo stream that loses its
+controller must stop and say so, and the thread's owner decides when to `connect()` again.
+Per exchange it does one send, usually one receive into a preallocated buffer, and one small JSON parse
+per reply.
 """
 
 from __future__ import annotations
@@ -14,14 +19,16 @@ import socket
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Self, TypeVar
+from typing import Any, Generic, Self, TypeVar, cast
 
 import numpy as np
 
 from harvestd.config import ArmConfig
 from harvestd.drivers.aubo_types import (
     AuboConnectionError,
+    AuboError,
     AuboProtocolError,
     AuboTimeoutError,
     DriverHealth,
@@ -48,8 +55,54 @@ _T = TypeVar("_T")
 _RECV_SIZE = 1 << 16
 
 
+def _unchecked(method: str, result: Any) -> Any:
+    return result
+
+
+@dataclass(frozen=True, eq=False, slots=True)
+class Request(Generic[_T]):
+    """One call ready to go: full method name, positional params, and the check its result must pass.
+
+    Built by the client's `*_request` methods, which check the arguments, so that a bad target raises
+    before anything of its batch is sent. Compared by identity: it is the key of its outcome in `Replies`.
+    """
+
+    method: str
+    params: Sequence[Any]
+    check: Callable[[str, Any], _T]
+
+
+@dataclass(frozen=True, slots=True)
+class Outcome(Generic[_T]):
+    """What became of one call of a batch: its checked value or its error, and when its reply was taken.
+
+    `result()` returns the value or raises what the single call would have raised, so that a caller
+    handles a batched call exactly as a blocking one (e.g. `QueueFullWarning` stays its own error).
+    """
+
+    method: str
+    value: _T | None
+    error: AuboError | None
+    replied_at: float | None  # time.monotonic() when its reply was taken; None when none came
+
+    def result(self) -> _T:
+        if self.error is not None:
+            raise self.error
+        return cast(_T, self.value)
+
+
+class Replies:
+    """The outcomes of one exchange, each looked up by the request that asked for it."""
+
+    def __init__(self, outcomes: dict[Request[Any], Outcome[Any]]) -> None:
+        self._outcomes = outcomes
+
+    def __getitem__(self, request: Request[_T]) -> Outcome[_T]:
+        return cast(Outcome[_T], self._outcomes[request])
+
+
 class AuboSyncClient:
-    """One blocking connection to an ARCS controller, one call at a time."""
+    """One blocking connection to an ARCS controller, one exchange (a call or a batch) at a time."""
 
     def __init__(
         self,
@@ -131,58 +184,102 @@ class AuboSyncClient:
     ) -> None:
         self.close()
 
-    # --- calls ----------------------------------------------------------------------------------------------
+    # --- exchanges ------------------------------------------------------------------------------------------
 
     def call(self, method: str, params: Sequence[Any] = (), timeout: float | None = None) -> Any:
         """One request with its full method name; returns the raw result (RpcError for an error reply)."""
+        request = Request(method, params, _unchecked)
+        return self.exchange(request, timeout=timeout)[request].result()
+
+    def exchange(self, *requests: Request[Any], timeout: float | None = None) -> Replies:
+        """Send `requests` in one write, then take their replies by id until `timeout` after the send.
+
+        Never raises an `AuboError`: each call's own error is in its outcome. When the stream fails (the
+        connection is lost, a reply is malformed or answers no call), every call still waiting gets that
+        error, named after it; when the deadline passes, every call still waiting times out. Either way
+        their ids are abandoned, so that a reply coming later is counted late, never taken as hostile.
+        """
+        if len({id(request) for request in requests}) != len(requests):
+            raise ValueError("the same request twice in one batch")
+        limit = self.timeout if timeout is None else timeout
+        waiting: dict[int, Request[Any]] = {}
+        for request in requests:
+            waiting[self._next_id] = request
+            self._next_id += 1
+        data = b"".join(encode_request(i, request.method, request.params) for i, request in waiting.items())
+        outcomes: dict[Request[Any], Outcome[Any]] = {}
         sock = self._sock
         if sock is None:
-            raise AuboConnectionError(f"{method}: not connected to {self.address}")
-        request_id = self._next_id
-        self._next_id += 1
-        data = encode_request(request_id, method, params)
-        limit = self.timeout if timeout is None else timeout
+            self._fail(waiting, outcomes, AuboConnectionError(f"not connected to {self.address}"))
+            return Replies(outcomes)
         try:
             sock.settimeout(limit)
             sock.sendall(data)
         except OSError as exc:
             self.close()
-            raise AuboConnectionError(f"{method}: {self.address}: {os_error_text(exc)}") from None
-        return result_of(method, self._await_reply(sock, request_id, method, limit))
-
-    def _await_reply(self, sock: socket.socket, request_id: int, method: str, timeout: float) -> Reply:
-        deadline = time.monotonic() + timeout
-        while True:
-            while self._inbox:
-                reply = self._take_reply(request_id, method)
-                if reply is not None:
-                    return reply
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                self._timeouts += 1
-                self._abandoned.add(request_id)
-                raise AuboTimeoutError(method, timeout)
-            self._receive(sock, remaining, method)
-
-    def _take_reply(self, request_id: int, method: str) -> Reply | None:
-        """The next inbox item if it answers `request_id`; None for a late reply to an earlier call."""
+            self._fail(waiting, outcomes, AuboConnectionError(f"{self.address}: {os_error_text(exc)}"))
+            return Replies(outcomes)
+        deadline = time.monotonic() + limit
         try:
-            reply = parse_reply(self._inbox.popleft())
+            while True:
+                self._take_replies(waiting, outcomes)
+                if not waiting:
+                    break
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    self._time_out(waiting, outcomes, limit)
+                    break
+                self._receive(sock, remaining)
+        except AuboError as cause:  # no later reply on this stream can be trusted to answer this batch
+            self._fail(waiting, outcomes, cause)
+        return Replies(outcomes)
+
+    def _take_replies(self, waiting: dict[int, Request[Any]], outcomes: dict[Request[Any], Outcome[Any]]) -> None:
+        """Settle the waiting calls the inbox answers; drop late replies to abandoned calls; raise on any other."""
+        while waiting and self._inbox:
+            try:
+                reply = parse_reply(self._inbox.popleft())
+            except AuboProtocolError:
+                self._malformed += 1
+                raise
+            now = self._last_reply = time.monotonic()
+            request = waiting.pop(reply.id, None) if reply.id is not None else None
+            if request is not None:
+                outcomes[request] = self._outcome(request, reply, now)
+            elif reply.id is not None and self._abandoned.take(reply.id):
+                self._late += 1
+            else:
+                self._malformed += 1
+                raise unmatched_reply_error(reply)
+
+    def _outcome(self, request: Request[_T], reply: Reply, replied_at: float) -> Outcome[_T]:
+        try:
+            value = request.check(request.method, result_of(request.method, reply))
         except AuboProtocolError as exc:
             self._malformed += 1
-            self._abandoned.add(request_id)
-            raise AuboProtocolError(f"{method}: {exc}") from None
-        self._last_reply = time.monotonic()
-        if reply.id == request_id:
-            return reply
-        if reply.id is not None and self._abandoned.take(reply.id):
-            self._late += 1
-            return None
-        self._malformed += 1
-        self._abandoned.add(request_id)
-        raise for_call(unmatched_reply_error(reply), method)
+            return Outcome(request.method, None, exc, replied_at)
+        except AuboError as exc:
+            return Outcome(request.method, None, exc, replied_at)
+        return Outcome(request.method, value, None, replied_at)
 
-    def _receive(self, sock: socket.socket, wait: float, method: str) -> None:
+    def _time_out(
+        self, waiting: dict[int, Request[Any]], outcomes: dict[Request[Any], Outcome[Any]], timeout: float
+    ) -> None:
+        for request_id, request in waiting.items():
+            self._timeouts += 1
+            self._abandoned.add(request_id)
+            outcomes[request] = Outcome(request.method, None, AuboTimeoutError(request.method, timeout), None)
+        waiting.clear()
+
+    def _fail(
+        self, waiting: dict[int, Request[Any]], outcomes: dict[Request[Any], Outcome[Any]], cause: AuboError
+    ) -> None:
+        for request_id, request in waiting.items():
+            self._abandoned.add(request_id)
+            outcomes[request] = Outcome(request.method, None, for_call(cause, request.method), None)
+        waiting.clear()
+
+    def _receive(self, sock: socket.socket, wait: float) -> None:
         try:
             sock.settimeout(wait)
             count = sock.recv_into(self._buffer)
@@ -190,30 +287,25 @@ class AuboSyncClient:
             return
         except OSError as exc:
             self.close()
-            raise AuboConnectionError(f"{method}: {self.address}: {os_error_text(exc)}") from None
+            raise AuboConnectionError(f"{self.address}: {os_error_text(exc)}") from None
         if count == 0:
             self.close()
-            raise AuboConnectionError(f"{method}: {self.address}: the controller closed the connection")
+            raise AuboConnectionError(f"{self.address}: the controller closed the connection")
         try:
             self._inbox.extend(self._decoder.feed(self._view[:count]))
         except JsonStreamOverflow as exc:
             self._malformed += 1
             self.close()
-            raise AuboProtocolError(f"{method}: {exc}; connection dropped") from None
+            raise AuboProtocolError(f"{exc}; connection dropped") from None
 
-    def _checked(self, method: str, params: Sequence[Any], check: Callable[[str, Any], _T]) -> _T:
-        result = self.call(method, params)
-        try:
-            return check(method, result)
-        except AuboProtocolError:
-            self._malformed += 1
-            raise
+    def _single(self, request: Request[_T]) -> _T:
+        return self.exchange(request)[request].result()
 
-    # --- the servo loop's calls -----------------------------------------------------------------------------
+    # --- the servo loop's calls, as requests to batch -------------------------------------------------------
 
-    def servo_joint(
+    def servo_joint_request(
         self, q: Any, a: float = 0.0, v: float = 0.0, t: float = 0.008, lookahead_time: float = 0.05, gain: float = 150
-    ) -> int:
+    ) -> Request[int]:
         """One servo target; QueueFullWarning (code 2) is raised, never retried: the next tick supersedes it."""
         params = [
             joint_argument(q),
@@ -223,19 +315,41 @@ class AuboSyncClient:
             finite_argument(lookahead_time, "lookahead_time"),
             finite_argument(gain, "gain"),
         ]
-        return self._checked(self._servo_joint, params, as_code)
+        return Request(self._servo_joint, params, as_code)
+
+    def stop_joint_request(self, acc: float) -> Request[int]:
+        return Request(self._stop_joint, [finite_argument(acc, "acc")], as_code)
+
+    def set_servo_mode_request(self, mode: int) -> Request[int]:
+        return Request(self._set_servo_mode, [int(mode)], as_code)
+
+    def robot_mode_request(self) -> Request[RobotMode]:
+        return Request(self._robot_mode, (), as_robot_mode)
+
+    def safety_mode_request(self) -> Request[SafetyMode]:
+        return Request(self._safety_mode, (), as_safety_mode)
+
+    def joint_positions_request(self) -> Request[np.ndarray]:
+        return Request(self._joint_positions, (), as_vector)
+
+    # --- the same calls one at a time (homing, arming, stopping) --------------------------------------------
+
+    def servo_joint(
+        self, q: Any, a: float = 0.0, v: float = 0.0, t: float = 0.008, lookahead_time: float = 0.05, gain: float = 150
+    ) -> int:
+        return self._single(self.servo_joint_request(q, a, v, t, lookahead_time, gain))
 
     def stop_joint(self, acc: float) -> int:
-        return self._checked(self._stop_joint, [finite_argument(acc, "acc")], as_code)
+        return self._single(self.stop_joint_request(acc))
 
     def set_servo_mode(self, mode: int) -> int:
-        return self._checked(self._set_servo_mode, [int(mode)], as_code)
+        return self._single(self.set_servo_mode_request(mode))
 
     def robot_mode(self) -> RobotMode:
-        return self._checked(self._robot_mode, (), as_robot_mode)
+        return self._single(self.robot_mode_request())
 
     def safety_mode(self) -> SafetyMode:
-        return self._checked(self._safety_mode, (), as_safety_mode)
+        return self._single(self.safety_mode_request())
 
     def joint_positions(self) -> np.ndarray:
-        return self._checked(self._joint_positions, (), as_vector)
+        return self._single(self.joint_positions_request())
