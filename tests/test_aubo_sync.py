@@ -1,12 +1,21 @@
-"""The blocking servo-thread client against the simulated ARCS controller over real sockets."""
+"""The blocking servo-thread client against the simulated ARCS controller over real sockets.
+
+Batches (`exchange`) are checked against a scripted TCP server on loopback that sees each read's requests
+and decides what to answer and when: replies out of order, one missing, all late, a hostile id, the
+connection closed half-way through.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import json
 import math
+import socket
+import threading
 import time
-from collections.abc import Iterator
-from typing import NamedTuple
+from collections.abc import Callable, Iterator
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
@@ -21,11 +30,13 @@ from harvestd.drivers.aubo_types import (
     InvalidArgumentError,
     MethodNotFoundError,
     NotInServoModeError,
+    QueueFullWarning,
     RobotMode,
     RobotNotRunningError,
     SafetyMode,
     ServoMode,
 )
+from harvestd.drivers.json_stream import JsonStreamDecoder
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 HOME = np.radians(ArmConfig().home_deg)
@@ -159,3 +170,214 @@ def test_each_corrupted_reply_is_a_protocol_error(running, kind):
     running.connect()
     np.testing.assert_allclose(running.joint_positions(), HOME)
     assert running.health.malformed == 1
+
+
+# --- batches against a scripted controller ------------------------------------------------------------------
+
+JOINTS = [0.1, -0.2, 0.3, -0.4, 0.5, -0.6]
+WAIT_S = 10.0  # an upper bound for the scripted server's waits, never a timing assertion
+ANSWERS = {"servoJoint": 0, "getJointPositions": JOINTS, "getSafetyModeType": "Normal", "getRobotModeType": "Running"}
+Script = Callable[[list[dict[str, Any]], socket.socket], None]
+
+
+def answer(request: dict[str, Any], **overrides: Any) -> bytes:
+    """The well-formed reply to `request` (by the last part of its method name)."""
+    result = ANSWERS[request["method"].rsplit(".", 1)[1]]
+    return json.dumps({"jsonrpc": "2.0", "id": request["id"], "result": result, **overrides}).encode()
+
+
+class ScriptedController:
+    """A loopback TCP server that hands the requests of each read to `script(requests, connection)`.
+
+    `reads` keeps the method names of every read, so a test can tell one write of a batch from several.
+    """
+
+    def __init__(self, script: Script) -> None:
+        self.script = script
+        self.reads: list[list[str]] = []
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self._listener.getsockname()[1]
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        with contextlib.suppress(OSError):
+            conn, _ = self._listener.accept()
+            decoder = JsonStreamDecoder()
+            with conn:
+                while data := conn.recv(65536):
+                    requests = decoder.feed(data)
+                    self.reads.append([request["method"].rsplit(".", 1)[1] for request in requests])
+                    self.script(requests, conn)
+
+    def close(self) -> None:
+        self._listener.close()
+        self._thread.join(WAIT_S)
+
+
+@pytest.fixture
+def scripted() -> Iterator[Callable[[Script], ScriptedController]]:
+    servers: list[ScriptedController] = []
+
+    def make(script: Script) -> ScriptedController:
+        servers.append(ScriptedController(script))
+        return servers[-1]
+
+    yield make
+    for server in servers:
+        server.close()
+
+
+def tick_requests(client: AuboSyncClient) -> tuple[Any, Any, Any, Any]:
+    """A poll tick's four calls, in the servo loop's order."""
+    return (
+        client.servo_joint_request(JOINTS),
+        client.joint_positions_request(),
+        client.safety_mode_request(),
+        client.robot_mode_request(),
+    )
+
+
+def test_a_batch_goes_out_in_one_write_and_replies_in_any_order_find_their_calls(scripted):
+    def reversed_replies(requests: list[dict[str, Any]], conn: socket.socket) -> None:
+        conn.sendall(b"".join(answer(request) for request in reversed(requests)))
+
+    server = scripted(reversed_replies)
+    with AuboSyncClient("127.0.0.1", server.port, timeout=WAIT_S) as client:
+        servo, joints, safety, robot = tick_requests(client)
+
+        replies = client.exchange(servo, joints, safety, robot)
+
+        assert server.reads == [["servoJoint", "getJointPositions", "getSafetyModeType", "getRobotModeType"]]
+        assert replies[servo].result() == 0
+        assert replies[joints].result().tolist() == JOINTS
+        assert replies[safety].result() is SafetyMode.NORMAL
+        assert replies[robot].result() is RobotMode.RUNNING
+        assert all(replies[request].replied_at is not None for request in (servo, joints, safety, robot))
+        assert client.robot_mode() is RobotMode.RUNNING  # single calls go on after a batch
+        health = client.health
+        assert (health.timeouts, health.late_replies, health.malformed) == (0, 0, 0)
+
+
+def test_queue_full_stays_its_own_error_in_a_batch_and_the_read_back_is_answered(scripted):
+    def queue_full(requests: list[dict[str, Any]], conn: socket.socket) -> None:
+        conn.sendall(b"".join(answer(r, result=2) if "servoJoint" in r["method"] else answer(r) for r in requests))
+
+    server = scripted(queue_full)
+    with AuboSyncClient("127.0.0.1", server.port, timeout=WAIT_S) as client:
+        servo, joints = client.servo_joint_request(JOINTS), client.joint_positions_request()
+        replies = client.exchange(servo, joints)
+        with pytest.raises(QueueFullWarning):
+            replies[servo].result()
+        assert replies[servo].replied_at is not None  # a reply came: the servo loop times it
+        assert replies[joints].result().tolist() == JOINTS
+        assert client.health.malformed == 0
+
+
+def test_a_missing_reply_times_out_alone_and_counts_as_late_when_it_comes(scripted):
+    release, late_sent = threading.Event(), threading.Event()
+
+    def servo_reply_withheld(requests: list[dict[str, Any]], conn: socket.socket) -> None:
+        first = requests[0]["id"] == 1
+        servo = [r for r in requests if "servoJoint" in r["method"]]
+        conn.sendall(b"".join(answer(r) for r in requests if not (first and r in servo)))
+        if first:  # the first batch's servoJoint is answered only once its call has given up
+            release.wait(WAIT_S)
+            conn.sendall(answer(servo[0]))
+            late_sent.set()
+
+    server = scripted(servo_reply_withheld)
+    with AuboSyncClient("127.0.0.1", server.port, timeout=0.5) as client:
+        servo, joints = client.servo_joint_request(JOINTS), client.joint_positions_request()
+
+        replies = client.exchange(servo, joints)
+
+        with pytest.raises(AuboTimeoutError, match="servoJoint: no reply within 500 ms"):
+            replies[servo].result()
+        assert replies[servo].replied_at is None
+        assert replies[joints].result().tolist() == JOINTS  # answered before the earlier call, and kept
+        release.set()
+        assert late_sent.wait(WAIT_S)
+        client.timeout = WAIT_S
+        assert client.joint_positions().tolist() == JOINTS  # the late reply is read first, and dropped
+        health = client.health
+        assert (health.timeouts, health.late_replies, health.malformed) == (1, 1, 0)
+
+
+def test_a_batch_past_its_deadline_abandons_every_call_and_their_late_replies_are_dropped(scripted):
+    release, late_sent = threading.Event(), threading.Event()
+
+    def late_first_batch(requests: list[dict[str, Any]], conn: socket.socket) -> None:
+        if requests[0]["id"] == 1:
+            release.wait(WAIT_S)
+        conn.sendall(b"".join(answer(request) for request in requests))
+        late_sent.set()
+
+    server = scripted(late_first_batch)
+    with AuboSyncClient("127.0.0.1", server.port, timeout=0.2) as client:
+        requests = tick_requests(client)
+
+        replies = client.exchange(*requests)
+
+        for request in requests:
+            with pytest.raises(AuboTimeoutError, match=f"{request.method}: no reply within 200 ms"):
+                replies[request].result()
+        release.set()
+        assert late_sent.wait(WAIT_S)
+        client.timeout = WAIT_S
+        assert client.safety_mode() is SafetyMode.NORMAL
+        health = client.health
+        assert (health.timeouts, health.late_replies, health.malformed) == (4, 4, 0)
+
+
+def test_a_hostile_id_fails_every_waiting_call_of_the_batch_and_its_true_replies_then_count_late(scripted):
+    def hostile_first(requests: list[dict[str, Any]], conn: socket.socket) -> None:
+        hostile = answer(requests[0], id=99) if requests[0]["id"] == 1 else b""
+        conn.sendall(hostile + b"".join(answer(request) for request in requests))
+
+    server = scripted(hostile_first)
+    with AuboSyncClient("127.0.0.1", server.port, timeout=WAIT_S) as client:
+        servo, joints = client.servo_joint_request(JOINTS), client.joint_positions_request()
+
+        replies = client.exchange(servo, joints)
+
+        for request in (servo, joints):
+            with pytest.raises(AuboProtocolError, match=f"{request.method}: .*no call is waiting for: 99"):
+                replies[request].result()
+        assert client.is_connected
+        assert client.joint_positions().tolist() == JOINTS
+        health = client.health
+        assert (health.timeouts, health.late_replies, health.malformed) == (0, 2, 1)
+
+
+def test_a_connection_closed_mid_batch_keeps_the_replies_that_came_and_fails_the_rest(scripted):
+    def answer_one_then_close(requests: list[dict[str, Any]], conn: socket.socket) -> None:
+        conn.sendall(answer(requests[0]))
+        conn.shutdown(socket.SHUT_RDWR)
+
+    server = scripted(answer_one_then_close)
+    with AuboSyncClient("127.0.0.1", server.port, timeout=WAIT_S) as client:
+        servo, joints, safety, robot = tick_requests(client)
+
+        replies = client.exchange(servo, joints, safety, robot)
+
+        assert replies[servo].result() == 0
+        for request in (joints, safety, robot):
+            with pytest.raises(AuboConnectionError, match=f"{request.method}: .*closed the connection"):
+                replies[request].result()
+        assert not client.is_connected
+        replies = client.exchange(servo)  # nothing is sent without a connection, and nothing raises
+        with pytest.raises(AuboConnectionError, match="servoJoint: not connected"):
+            replies[servo].result()
+
+
+def test_a_batch_refuses_the_same_request_twice_and_bad_arguments_before_sending(scripted):
+    server = scripted(lambda requests, conn: conn.sendall(b"".join(answer(r) for r in requests)))
+    with AuboSyncClient("127.0.0.1", server.port, timeout=WAIT_S) as client:
+        joints = client.joint_positions_request()
+        with pytest.raises(ValueError, match="the same request twice"):
+            client.exchange(joints, joints)
+        with pytest.raises(ValueError, match="non-finite"):
+            client.servo_joint_request([0.0, 0.0, float("nan"), 0.0, 0.0, 0.0])
+        assert client.exchange(joints)[joints].result().tolist() == JOINTS
+        assert server.reads == [["getJointPositions"]]

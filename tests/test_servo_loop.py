@@ -10,10 +10,15 @@ figures come from `benchmarks/bench_servo_timing.py`.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import queue
+import socket
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -21,6 +26,7 @@ import pytest
 from harvestd.config import ArmConfig, Config
 from harvestd.control.limiter import JointLimits
 from harvestd.drivers.aubo_sync import AuboSyncClient
+from harvestd.drivers.json_stream import JsonStreamDecoder
 from harvestd.servo_loop import (
     Armed,
     ArmStopped,
@@ -388,3 +394,76 @@ def test_an_unexpected_error_in_a_tick_stops_the_arm_and_reports_why(controller,
     time.sleep(0.1)
     assert len(controller.servo_log()) == count  # nothing streamed after the fault
     assert controller.control.call("rob1.MotionControl.getServoModeSelect") == 0
+
+
+# What the pipelined-only controller answers at once (a settled, running arm).
+SETTLED_ANSWERS = {
+    "getRobotModeType": "Running",
+    "getSafetyModeType": "Normal",
+    "setServoModeSelect": 0,
+    "stopJoint": 0,
+}
+MODES = ["getSafetyModeType", "getRobotModeType"]
+
+
+class PipelinedOnlyController:
+    """A controller that answers a servoJoint only once the getJointPositions after it has arrived.
+
+    A loop that waited for servoJoint's reply before asking for the joints would get no reply at all; one
+    that sends a tick's calls as one batch is answered at once. Every read's method names are kept.
+    """
+
+    def __init__(self) -> None:
+        self.reads: list[list[str]] = []
+        self._q = HOME.tolist()
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.host, self.port = self._listener.getsockname()[:2]
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        with contextlib.suppress(OSError):
+            conn, _ = self._listener.accept()
+            decoder, held = JsonStreamDecoder(), None
+            with conn:
+                while data := conn.recv(65536):
+                    requests = decoder.feed(data)
+                    self.reads.append([request["method"].rsplit(".", 1)[1] for request in requests])
+                    for request in requests:
+                        name = request["method"].rsplit(".", 1)[1]
+                        if name == "servoJoint":
+                            held, self._q = request, request["params"][0]
+                        elif name == "getJointPositions":
+                            out = [] if held is None else [_reply(held, 0)]
+                            conn.sendall(b"".join([*out, _reply(request, self._q)]))
+                            held = None
+                        else:
+                            conn.sendall(_reply(request, SETTLED_ANSWERS[name]))
+
+    def close(self) -> None:
+        self._listener.close()
+        self._thread.join(WAIT_S)
+
+
+def _reply(request: dict[str, Any], result: Any) -> bytes:
+    return json.dumps({"jsonrpc": "2.0", "id": request["id"], "result": result}).encode()
+
+
+def test_each_tick_sends_its_target_read_back_and_mode_poll_as_one_batch():
+    controller = PipelinedOnlyController()
+    lenient = replace(SETTINGS, reply_timeout_s=1.0)  # a stall of the loaded VM must not look like a lost reply
+    loop = ServoLoop(AuboSyncClient(controller.host, controller.port), LIMITS, lenient)
+    loop.start()
+    try:
+        loop.arm().result(WAIT_S)
+        _wait_for(lambda: sum("servoJoint" in read for read in controller.reads) >= 50)
+        assert loop.armed and loop.fault is None, loop.fault
+    finally:
+        loop.stop()
+        controller.close()
+
+    ticks = [read for read in controller.reads if "servoJoint" in read]
+    plain = ["servoJoint", "getJointPositions"]
+    polled = [*plain, *MODES]
+    assert all(read in (plain, polled) for read in ticks), ticks  # one write a tick, the target first
+    assert ticks.count(polled) >= 2 and ticks.count(plain) > ticks.count(polled)  # the poll at 10 Hz, not every tick
