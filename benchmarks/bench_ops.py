@@ -63,7 +63,7 @@ def main() -> None:
     planner = OpsPlanner(config)
     kinematics = planner.kinematics
     capsules = RobotCapsules.from_tool_config(config.tool)
-    limits = JointLimits.from_arm_config(config.arm)
+    limits = JointLimits.for_plans(config)
     outcomes: Counter[str] = Counter()
     plan_times, plan_cpu, rollout_times, durations, cycles, lifts = [], [], [], [], [], []
     environment_times: list[float] = []

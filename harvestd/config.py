@@ -143,6 +143,7 @@ class PlannerConfig:
     baseline_check_step: float = _opt(0.005, 1e-4, 0.1)
     baseline_clearance: float = _opt(0.005, 0.0, 0.5)
     baseline_blend_radius: float = _opt(0.2, 0.0, 3.0)
+    limit_shares: tuple[float, ...] = _opt((0.99, 0.9, 0.7), 0.1, 1.0, length=3)
 
 
 @dataclass(frozen=True)
@@ -168,6 +169,7 @@ class ControllerConfig:
     damping: float = _opt(0.05, 0.0, 10.0)
     singular_threshold: float = _opt(0.01, 0.0, 10.0)
     position_tolerance: float = _opt(0.002, POSITIVE, 1.0)
+    pick_position_tolerance: float = _opt(0.0005, POSITIVE, 1.0)
     angle_tolerance_deg: float = _opt(1.0, POSITIVE, 90.0)
     limit_margin_deg: float = _opt(1.0, 0.0, 45.0)
     joint_tolerance_deg: float = _opt(0.5, POSITIVE, 45.0)

@@ -1,15 +1,15 @@
 """A planned joint stream made one the servo loop sends exactly as planned, slowed down where it must be.
 
-The rollout drives its joints right up to their speed, acceleration and jerk limits. The servo loop
-passes every sample through its own ruckig limiter (`JointLimiter.step_track`), with the velocity and
-acceleration of the spline through the samples; at the limits that state is often one the limiter cannot
-reach in one period, and a target it cannot reach becomes a braking step, after which it chases the
-stream from behind: on the simulated scenes the streamed joints left the planned (collision-checked)
-path by up to 1.7 rad and came to rest up to 0.6 rad from the place pose. So before a plan goes out,
-its stream is run through the same limiter from the same start (the servo loop's is deterministic: this
-is what the controller would get), and when the limiter leaves the samples by more than
-`TRACKING_TOLERANCE_RAD`, the stream is resampled slower in time (the same path, every speed scaled by
-the factor, accelerations by its square) until it passes.
+The servo loop passes every sample through its own ruckig limiter (`JointLimiter.step_track`) at the
+arm's full limits, with the velocity and acceleration of the spline through the samples. A stream
+planned right at those limits is often in a state the limiter cannot reach in one period; a target it
+cannot reach becomes a braking step, after which it chases the stream from behind (on the simulated
+scenes the streamed joints left the checked path by up to 1.7 rad). Plans therefore keep a little
+inside the limits (`JointLimits.for_plans`, `planner.limit_shares`), and this module checks that they
+go out unchanged: the stream is run through the same limiter from the same start (the servo loop's is
+deterministic: this is what the controller would get), and when the limiter leaves the samples by more
+than `TRACKING_TOLERANCE_RAD`, the stream is resampled slower in time (the same path, every speed scaled
+by the factor, accelerations by its square) until it passes.
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ from harvestd.control.pick_plan import plan_pick_ops
 from harvestd.control.rollout import trajectory_clearance
 from harvestd.errors import SceneError
 from harvestd.plan_file import parse_scene
+from harvestd.streamable import make_streamable
 from sim_drivers.greenhouse import pick_scene
 
 CONFIG = Config()
@@ -51,7 +52,8 @@ def test_the_rollout_respects_every_limit(rolled_out):
     plan, _, result = rolled_out
     assert plan.ok, plan.reason
     q, dt = result.trajectory.q, result.trajectory.dt
-    limits = JointLimits.from_arm_config(CONFIG.arm)
+    limits = JointLimits.for_plans(CONFIG)  # a little inside the arm's: the servo loop's limiter has room
+    assert limits.max_jerk[0] < JointLimits.from_arm_config(CONFIG.arm).max_jerk[0]
     assert dt == pytest.approx(0.008)
     assert np.all(q >= np.asarray(limits.lower)) and np.all(q <= np.asarray(limits.upper))
     qd = np.diff(q, axis=0) / dt
@@ -61,6 +63,16 @@ def test_the_rollout_respects_every_limit(rolled_out):
     assert np.all(np.abs(qdd) <= np.asarray(limits.max_acceleration) * 1.01)
     assert np.all(np.abs(qddd) <= np.asarray(limits.max_jerk) * 1.01)
     assert np.all(np.abs(qd[-1]) < 1e-3)  # at rest at the end
+
+
+def test_the_servo_loop_sends_the_rollout_unslowed(rolled_out):
+    _, _, result = rolled_out
+    trajectory = result.trajectory
+    stream = make_streamable(
+        trajectory.q, tuple(trajectory.phase), trajectory.dt, JointLimits.from_arm_config(CONFIG.arm)
+    )
+    assert stream is not None and stream.scale == 1.0
+    assert np.array_equal(stream.q, trajectory.q)
 
 
 def test_the_rollout_reaches_the_pick_pose_cuts_and_places(rolled_out):
@@ -73,7 +85,7 @@ def test_the_rollout_reaches_the_pick_pose_cuts_and_places(rolled_out):
     assert len(cut) == round(CONFIG.tool.cut_dwell_s / 0.008)
     for i in cut[[0, -1]]:
         T = kin.fk(result.trajectory.q[i])
-        assert np.linalg.norm(T[:3, 3] - PICK) < 0.005
+        assert np.linalg.norm(T[:3, 3] - PICK) <= CONFIG.controller.pick_position_tolerance + 1e-5
         assert abs(math.degrees(math.asin(T[2, 2]))) < 2.0  # the approach axis is horizontal
     assert np.allclose(kin.fk(result.trajectory.q[-1])[:3, 3], CONFIG.planner.place_point, atol=0.003)
     assert result.trajectory.holding_truss().tolist() == [p in ("retract", "place") for p in phases]

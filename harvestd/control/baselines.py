@@ -179,7 +179,7 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
     try:
         trajectory = time_parameterize(
             program,
-            JointLimits.from_arm_config(config.arm),
+            JointLimits.for_plans(config),
             1.0 / config.servo.rate_hz,
             planner_config.baseline_blend_radius,
             lambda q, phase: timing_checks[phase].polyline_is_free(q),

@@ -17,11 +17,16 @@ leaves it, whatever the wish.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
+
+if TYPE_CHECKING:
+    from harvestd.config import Config
 
 FloatArray = NDArray[np.float64]
 
@@ -45,6 +50,27 @@ class JointLimits:
             max_velocity=tuple(arm.joint_max_speed),  # type: ignore[attr-defined]
             max_acceleration=tuple(arm.joint_max_acceleration),  # type: ignore[attr-defined]
             max_jerk=tuple(arm.joint_max_jerk),  # type: ignore[attr-defined]
+        )
+
+    @classmethod
+    def for_plans(cls, config: Config) -> JointLimits:
+        """The limits a planned trajectory keeps: the arm's, scaled by `planner.limit_shares`.
+
+        The servo loop's limiter holds the arm's full limits; a stream planned right at them is often in a
+        state the limiter cannot reach in one period (the velocity and acceleration it is sent with come from
+        a spline through the samples), so it would have to be slowed as a whole. A plan a little inside the
+        limits is sent as planned.
+        """
+        speed, acceleration, jerk = config.planner.limit_shares
+        return cls.from_arm_config(config.arm).scaled(speed, acceleration, jerk)
+
+    def scaled(self, speed: float, acceleration: float, jerk: float) -> JointLimits:
+        """The same position range with each of the speed, acceleration and jerk limits scaled."""
+        return dataclasses.replace(
+            self,
+            max_velocity=tuple(speed * v for v in self.max_velocity),
+            max_acceleration=tuple(acceleration * a for a in self.max_acceleration),
+            max_jerk=tuple(jerk * j for j in self.max_jerk),
         )
 
     def contains(self, q: FloatArray, margin: float = 0.0) -> bool:

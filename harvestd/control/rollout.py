@@ -6,8 +6,8 @@ acceleration, jerk and position limits (the servo loop uses the same class), and
 where the limiter says. Phases, as the plan file labels them:
 
 - approach: q_init -> entry (in joint space, to the configuration the planner chose; passed
-  through on the approach line) -> pick (Cartesian, converged within the position and angle
-  tolerances and settled);
+  through on the approach line) -> pick (Cartesian, converged within `pick_position_tolerance`, the
+  angle tolerance, and settled: the cutter closes where this ends);
 - cut: braking to rest and holding for `tool.cut_dwell_s` at the pick pose;
 - retract: holding the truss, -> lift (if any, an exact corner) -> exit, Cartesian;
 - place: -> the place pose (in joint space), converged, then braking to rest.
@@ -22,13 +22,17 @@ truss touches a modelled stem (where the controller's collision halt stops the a
 segment's samples at once, which is the same and faster), ends the rollout unsuccessfully; the samples
 up to there are kept for diagnosis.
 
-A successful rollout's path is then re-timed at the joint limits (`retiming.retime`, with
+The limits are the planning ones (`JointLimits.for_plans`: a little inside the arm's), so the servo
+loop's limiter, at the arm's, sends the stream unchanged.
+
+A successful rollout's path is then re-timed at those limits (`retiming.retime`, with
 `controller.retime`): the controller walks it far below them. When no re-timed path keeps clear of
 the stems, the controller's own timing is kept.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import Counter
@@ -100,9 +104,10 @@ def rollout(
     start = time.perf_counter()
     c = config.controller
     params = ControllerParams.from_config(config)
+    pick_params = dataclasses.replace(params, position_tolerance=c.pick_position_tolerance)
     capsules = RobotCapsules.from_tool_config(config.tool)
     dt = 1.0 / config.servo.rate_hz
-    limiter = JointLimiter(JointLimits.from_arm_config(config.arm), dt, np.asarray(q_init, dtype=float))
+    limiter = JointLimiter(JointLimits.for_plans(config), dt, np.asarray(q_init, dtype=float))
     q = limiter.q
     samples: list[FloatArray] = [q]
     phases: list[str] = [Phase.APPROACH.value]
@@ -126,7 +131,7 @@ def rollout(
         for tick in range(timeout + 1):
             target = _target(waypoint, profile, tick * dt, c.via_speed)
             # The collision halt is checked for the segment's samples at once below (the same ticks).
-            out = control_tick(q, target, stems, kinematics, params)
+            out = control_tick(q, target, stems, kinematics, pick_params if waypoint.name == "pick" else params)
             statuses[out.status.name] += 1
             done = profile is None or tick * dt >= profile.duration
             if done and waypoint.stop and out.status == StatusCode.CONVERGED and _speed(limiter) <= c.settle_speed:
