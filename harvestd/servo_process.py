@@ -309,7 +309,8 @@ class _ParentGone(Exception):
 def _serve(conn: Connection, arm: ArmConfig, limits: JointLimits, settings: ServoSettings, parent: int) -> None:
     """The child's main: start the loop, forward commands until the pipe ends, then brake and leave servo mode."""
     name_current_thread("servo-commands")  # `harvestd-servo` is the servo thread itself
-    _follow_parent(parent)
+    reading = _CommandReading()
+    _follow_parent(parent, reading)
     unlocked = lock_memory()  # no page fault in a tick: the unit grants LimitMEMLOCK=infinity
     if unlocked:
         log.warning("servo process: %s", unlocked)
@@ -339,6 +340,7 @@ def _serve(conn: Connection, arm: ArmConfig, limits: JointLimits, settings: Serv
     conn.send(("started", realtime))
     try:
         _read_commands(conn, loop, outbox)
+        reading.active = False  # a SIGTERM before this line is caught just below, after it is ignored
     except _ParentGone:
         pass
     finally:
@@ -397,11 +399,24 @@ def _outgoing(item: tuple[Any, ...], status: _Status) -> tuple[Any, ...]:
     return ("reply", command_id, exc is None, done.result() if exc is None else exc, status)
 
 
-def _follow_parent(parent: int) -> None:
-    """SIGTERM when the daemon dies (kill -9 included), raised as `_ParentGone` in the command reader."""
+class _CommandReading:
+    """Whether the child still reads commands: SIGTERM interrupts only that, never the stop that follows it.
+
+    The daemon's death ends the pipe and sends SIGTERM, in either order; a signal raised into the stop
+    would leave the arm in servo mode. A plain flag: the handler runs on this thread between bytecodes.
+    """
+
+    def __init__(self) -> None:
+        self.active = True
+
+
+def _follow_parent(parent: int, reading: _CommandReading) -> None:
+    """SIGTERM when the daemon dies (kill -9 included), raised as `_ParentGone` while commands are read."""
 
     def parent_gone(signum: int, frame: object) -> None:
-        raise _ParentGone
+        if reading.active:
+            reading.active = False
+            raise _ParentGone
 
     signal.signal(signal.SIGTERM, parent_gone)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the daemon, which stops this process in order
