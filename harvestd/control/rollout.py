@@ -22,12 +22,10 @@ truss touches a modelled stem (where the controller's collision halt stops the a
 segment's samples at once, which is the same and faster), ends the rollout unsuccessfully; the samples
 up to there are kept for diagnosis.
 
-The limits are the planning ones (`JointLimits.for_plans`: a little inside the arm's), so the servo
-loop's limiter, at the arm's, sends the stream unchanged.
-
-A successful rollout's path is then re-timed at those limits (`retiming.retime`, with
-`controller.retime`): the controller walks it far below them. When no re-timed path keeps clear of
-the stems, the controller's own timing is kept.
+A successful rollout's path is then re-timed (`retiming.retime`, with `controller.retime`) at the
+planning limits (`JointLimits.for_plans`: a little inside the arm's, so that the servo loop's limiter,
+at the arm's, sends the stream unchanged): the controller walks it far below them. When no re-timed
+path keeps clear of the stems, the controller's own timing is kept.
 """
 
 from __future__ import annotations
@@ -107,7 +105,7 @@ def rollout(
     pick_params = dataclasses.replace(params, position_tolerance=c.pick_position_tolerance)
     capsules = RobotCapsules.from_tool_config(config.tool)
     dt = 1.0 / config.servo.rate_hz
-    limiter = JointLimiter(JointLimits.for_plans(config), dt, np.asarray(q_init, dtype=float))
+    limiter = JointLimiter(JointLimits.from_arm_config(config.arm), dt, np.asarray(q_init, dtype=float))
     q = limiter.q
     samples: list[FloatArray] = [q]
     phases: list[str] = [Phase.APPROACH.value]
@@ -179,7 +177,7 @@ def rollout(
                 phases,
                 joint_space,
                 stops,
-                limiter.limits,
+                JointLimits.for_plans(config),
                 dt,
                 config.tool.cut_dwell_s,
                 c.retime_path_tolerance,

@@ -56,7 +56,6 @@ from numpy.typing import ArrayLike, NDArray
 from harvestd.config import Config
 from harvestd.control.collision import NearestStemPoint, RobotCapsules, SegmentStemDistances, StemObstacles
 from harvestd.control.kinematics import ArmKinematics
-from harvestd.control.limiter import JointLimits
 
 FloatArray = NDArray[np.float64]
 
@@ -147,8 +146,7 @@ class ControllerParams:
 
     @classmethod
     def from_config(cls, config: Config) -> ControllerParams:
-        c = config.controller
-        limits = JointLimits.for_plans(config)  # the rollout's limiter's: the controller plans its braking on them
+        c, arm = config.controller, config.arm
         return cls(
             alpha=c.alpha,
             gamma=c.gamma,
@@ -171,13 +169,13 @@ class ControllerParams:
             limit_margin=math.radians(c.limit_margin_deg),
             joint_tolerance=math.radians(c.joint_tolerance_deg),
             joint_gain=c.joint_gain,
-            joint_acceleration=c.joint_deceleration_share * min(limits.max_acceleration),
-            jerk_time=max(a / j for a, j in zip(limits.max_acceleration, limits.max_jerk, strict=True)),
+            joint_acceleration=c.joint_deceleration_share * min(arm.joint_max_acceleration),
+            jerk_time=max(a / j for a, j in zip(arm.joint_max_acceleration, arm.joint_max_jerk, strict=True)),
             tool_length=config.tool.length,
             gripper_radius=config.tool.radius,
-            max_joint_speed=limits.max_velocity,
-            lower=limits.lower,
-            upper=limits.upper,
+            max_joint_speed=tuple(arm.joint_max_speed),
+            lower=tuple(math.radians(v) for v in arm.joint_lower_limit_deg),
+            upper=tuple(math.radians(v) for v in arm.joint_upper_limit_deg),
         )
 
 
