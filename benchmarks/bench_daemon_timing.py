@@ -8,7 +8,7 @@ another (seed, seed + 1, ...: a new scene when one is exhausted). Then it report
 controller's arrival log of servo targets (the ground truth of `Sim.getServoLog`, paged out every few
 seconds so the ring never wraps):
 
-- lateness of each arrival against the ideal 8 ms grid (phase of the earliest arrivals): median,
+- lateness of each arrival against the ideal 8 ms grid (phase of the earliest on-time arrivals): median,
   p99, max. A tick later than one period takes the next slot (the loop never carries lateness into
   the next tick), so its own slot stays empty: the empty slots are the ticks later than 8 ms, counted
   here, and the gaps of two periods or more between arrivals are listed (the VM host stalls now and
@@ -19,7 +19,7 @@ seconds so the ring never wraps):
 A fault (the controller refusing a target, say) is answered as an operator would: `resume`, so the run
 goes on; faults are counted in the report.
 
-    .venv/bin/python benchmarks/bench_daemon_timing.py [--minutes 10] [--seed 1] [--no-record]
+    .venv/bin/python benchmarks/bench_daemon_timing.py [--minutes 10] [--seed 1] [--no-record] [--arrivals FILE]
         [--servo process|thread] [--worker process|thread] [--simulator subprocess|fifo|other]
 
 `--servo thread`, `--worker thread` and the in-process simulators are there to measure what each
@@ -191,14 +191,27 @@ class ArrivalLog:
         return np.concatenate(self._rows) if self._rows else np.zeros((0, 7))
 
 
+PHASE_BIN_S = 50e-6  # arrival phases are binned this finely to find the main cluster
+EARLY_WINDOW_S = 0.002  # arrivals up to this far before the cluster's peak are its early tail, later ones are late
+EARLY_TOLERANCE_S = 0.0005  # an arrival this much before its slot's phase is an early one of that slot
+
+
 def lateness_against_grid(arrivals: np.ndarray, period: float) -> tuple[np.ndarray, int]:
-    """Each arrival's lateness (s) against the grid `phase + k * period` whose phase is that of the earliest
-    arrivals (just after the widest gap between arrival phases), and the grid slots nothing arrived in."""
+    """Each arrival's lateness (s) against the grid `phase + k * period`, and the grid slots nothing arrived in.
+
+    The phase is that of the earliest on-time arrivals: the 1st percentile of the arrival phases around the
+    densest phase bin (from `EARLY_WINDOW_S` before it to the rest of the period after it). Over minutes
+    late ticks put arrivals at every phase, so "just after the widest gap between phases" (the rule used
+    before) could land anywhere in the period and shift every figure by milliseconds. The few arrivals
+    up to `EARLY_TOLERANCE_S` before the phase have a small negative lateness.
+    """
     t = arrivals - arrivals[0]
-    phases = np.sort(np.mod(t, period))
-    gaps = np.diff(np.append(phases, phases[0] + period))
-    phase = phases[(int(np.argmax(gaps)) + 1) % len(phases)]
-    slots = np.floor((t - phase) / period)
+    phases = np.mod(t, period)
+    counts, edges = np.histogram(phases, bins=max(1, round(period / PHASE_BIN_S)), range=(0.0, period))
+    peak = edges[int(np.argmax(counts))] + 0.5 * (edges[1] - edges[0])
+    offsets = np.mod(phases - peak + EARLY_WINDOW_S, period) - EARLY_WINDOW_S  # [-early window, period - it)
+    phase = peak + float(np.percentile(offsets, 1.0))
+    slots = np.floor((t - phase + EARLY_TOLERANCE_S) / period)
     lateness = (t - phase) - slots * period
     skipped = int(slots[-1] - slots[0] + 1 - len(np.unique(slots)))
     return lateness, skipped
@@ -261,6 +274,7 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=1, help="the first greenhouse")
     parser.add_argument("--no-record", action="store_true", help="run without the MCAP recording")
+    parser.add_argument("--arrivals", metavar="FILE", help="save the arrival log (rows t, q1..q6) as .npy")
     parser.add_argument(
         "--worker",
         choices=("process", "thread"),
@@ -334,6 +348,8 @@ def main() -> None:
     print(f"after the run, {after}")
     print(f"during the run, in a process of its own beside the daemon, {beside_the_run}")
     print(f"VM steal over the run: {100 * steal:.1f} % of the cores' time")
+    if args.arrivals:
+        np.save(args.arrivals, arrivals)
     report(daemon, world_events, scenes, arrivals, period, wall, recorded)
 
 
