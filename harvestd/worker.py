@@ -297,6 +297,9 @@ class _WorkerState:
                 outcome, reason = Outcome.UNREACHABLE, pick.reason or "the rollout failed"
             return Refusal(context, outcome, reason, elapsed)
         trajectory = pick.trajectory
+        too_near = near_joint_limit(np.asarray(trajectory.q), self.limits)  # first: the limiter would brake there
+        if too_near is not None:
+            return Refusal(context, Outcome.UNREACHABLE, too_near, time.perf_counter() - started)
         stream = make_streamable(np.asarray(trajectory.q), tuple(trajectory.phase), trajectory.dt, self.limits)
         elapsed = time.perf_counter() - started  # with the check of the stream, which the daemon waits for too
         if stream is None:
