@@ -51,7 +51,7 @@ class HostileController:
     def __init__(self, script: Script) -> None:
         self.script = script
         self.stop = threading.Event()
-        self.sent = 0
+        self.sent = 0  # bytes handed to the socket, counted before the send: the client may read them first
         self._listener = socket.create_server(("127.0.0.1", 0))
         self.port = self._listener.getsockname()[1]
         self._threads = [threading.Thread(target=self._accept, daemon=True)]
@@ -71,8 +71,8 @@ class HostileController:
         decoder = JsonStreamDecoder()
 
         def send(data: bytes) -> None:
-            conn.sendall(data)
             self.sent += len(data)
+            conn.sendall(data)
 
         with conn:
             try:
