@@ -26,7 +26,9 @@ goes on; faults are counted in the report.
 process buys. Goals: lateness p99 <= 1 ms, no tick later than 8 ms. The machine has 2 cores shared with
 whatever else runs; say so when quoting the figures. To tell the daemon's lateness from the machine's,
 a bare SCHED_FIFO thread is timed for 10 s before and after the run, and in a process of its own for the
-whole run (the machine baseline: when it is late, no servo loop on this machine can be on time).
+whole run one such thread pinned to each core (the machine baseline: when one is late by more than a servo
+tick's work, its core was taken from every thread on it); each gap in the servo stream is said to
+overlap such a stall of a core or not.
 """
 
 from __future__ import annotations
@@ -252,6 +254,67 @@ def machine_baseline(seconds: float, period: float, priority: int) -> str:
     )
 
 
+CORE_STALL_S = 0.003  # a bare thread this late had its core taken (the servo tick itself runs ~1 ms at most)
+
+
+@dataclasses.dataclass(frozen=True)
+class CoreWatch:
+    """Bare SCHED_FIFO threads, one pinned to each core, over the run: when either is late, that core was
+    taken from every thread on it (the VM host, the kernel): no servo loop on it could have been on time."""
+
+    summaries: tuple[str, ...]  # one per core
+    stalls: np.ndarray  # rows (from, to), monotonic s: a core's bare thread was later than CORE_STALL_S
+
+    def overlapping(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """For each interval [start, end], whether a core's stall overlaps it."""
+        if not len(self.stalls):
+            return np.zeros(len(starts), dtype=bool)
+        order = np.argsort(self.stalls[:, 0])
+        stall_from, stall_to = self.stalls[order, 0], np.maximum.accumulate(self.stalls[order, 1])
+        before = np.searchsorted(stall_from, ends, side="right") - 1  # the last stall that began by `end`
+        return (before >= 0) & (stall_to[np.maximum(before, 0)] >= starts)
+
+
+def watch_cores(seconds: float, period: float, priority: int) -> CoreWatch:
+    """`machine_baseline` on every core at once, each thread pinned, with the times of its late wake-ups."""
+    cores = sorted(os.sched_getaffinity(0))
+    results: dict[int, tuple[list[float], list[float]]] = {core: ([], []) for core in cores}
+
+    def tick(core: int) -> None:
+        os.sched_setaffinity(0, {core})  # the calling thread only
+        make_current_thread_realtime(priority)
+        deadlines, lateness = results[core]
+        origin = time.monotonic()
+        for k in range(1, round(seconds / period)):
+            deadline = origin + k * period
+            remaining = deadline - time.monotonic() - 2e-4
+            if remaining > 0:
+                time.sleep(remaining)
+            while time.monotonic() < deadline:
+                pass
+            deadlines.append(deadline)
+            lateness.append(time.monotonic() - deadline)
+
+    threads = [threading.Thread(target=tick, args=(core,), name=f"core-{core}") for core in cores]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    summaries, stalls = [], []
+    for core, (deadlines, lateness) in results.items():
+        late = np.array(lateness)
+        late_ms = late * 1e3
+        p99 = np.percentile(late_ms, 99)
+        summaries.append(
+            f"core {core}: p99 {p99:.2f} ms, max {late_ms.max():.2f} ms, "
+            f"{int((late > period).sum())} of {len(late)} later than one period"
+        )
+        taken = late > CORE_STALL_S
+        start = np.array(deadlines)[taken]
+        stalls.append(np.column_stack([start, start + late[taken]]))
+    return CoreWatch(tuple(summaries), np.concatenate(stalls) if stalls else np.zeros((0, 2)))
+
+
 def cpu_times() -> list[int]:
     """The machine's cumulative CPU times (/proc/stat `cpu` line: user ... steal), in clock ticks."""
     with open("/proc/stat") as stat:
@@ -300,7 +363,7 @@ def main() -> None:
     before = machine_baseline(BASELINE_S, period, Config().servo.realtime_priority)
     steal_start = cpu_times()
     beside = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-    during = beside.submit(machine_baseline, run_seconds + 30.0, period, Config().servo.realtime_priority)
+    during = beside.submit(watch_cores, run_seconds + 30.0, period, Config().servo.realtime_priority)
 
     with tempfile.TemporaryDirectory() as tmp:
         record = "" if args.no_record else str(Path(tmp) / "bench.mcap")
@@ -340,17 +403,21 @@ def main() -> None:
         recorded = Path(record).stat().st_size if record else 0
 
     steal = steal_fraction(steal_start, cpu_times())
-    beside_the_run = during.result()
+    cores = during.result()
     beside.shutdown()
     after = machine_baseline(BASELINE_S, period, config.servo.realtime_priority)
     print(f"\nservo loop in a {args.servo}, worker in a {args.worker}, simulator: {SIMULATORS[args.simulator]}")
     print(f"before the run, {before}")
     print(f"after the run, {after}")
-    print(f"during the run, in a process of its own beside the daemon, {beside_the_run}")
+    print(
+        "during the run, in a process of its own beside the daemon, a bare SCHED_FIFO thread pinned to each core: "
+        + "; ".join(cores.summaries)
+        + f"; {len(cores.stalls)} wake-ups later than {CORE_STALL_S * 1e3:g} ms"
+    )
     print(f"VM steal over the run: {100 * steal:.1f} % of the cores' time")
     if args.arrivals:
         np.save(args.arrivals, arrivals)
-    report(daemon, world_events, scenes, arrivals, period, wall, recorded)
+    report(daemon, world_events, scenes, arrivals, cores, period, wall, recorded)
 
 
 def _print(line: str) -> None:
@@ -403,6 +470,7 @@ def report(
     world_events: list[WorldEvent],
     scenes: RotatingScene,
     arrivals: np.ndarray,
+    cores: CoreWatch,
     period: float,
     wall: float,
     recorded_bytes: int,
@@ -416,7 +484,9 @@ def report(
     late_ms = lateness * 1e3
     p50, p99 = np.percentile(late_ms, [50, 99])
     gaps_ms = np.diff(arrivals[:, 0]) * 1e3
-    stalls = np.sort(gaps_ms[gaps_ms > 2 * STALL_MS - 0.5])[::-1]
+    long_gap = gaps_ms > 2 * STALL_MS - 0.5
+    stalls = np.sort(gaps_ms[long_gap])[::-1]
+    machine = cores.overlapping(arrivals[:-1, 0][long_gap], arrivals[1:, 0][long_gap])
     print(
         f"servo targets at the controller: {len(arrivals)} over {arrivals[-1, 0] - arrivals[0, 0]:.0f} s; lateness "
         f"against the {period * 1e3:g} ms grid: median {p50:.2f} ms, p99 {p99:.2f} ms, max {late_ms.max():.2f} ms"
@@ -428,6 +498,13 @@ def report(
     )
     listed = f" (longest: {', '.join(f'{v:.1f}' for v in stalls[:10])} ms)" if len(stalls) else ""
     print(f"gaps between arrivals of two periods or more: {len(stalls)}{listed}")
+    if len(stalls):
+        own = np.sort(gaps_ms[long_gap][~machine])[::-1]
+        listed = f" (longest: {', '.join(f'{v:.1f}' for v in own[:10])} ms)" if len(own) else ""
+        print(
+            f"  of which {int(machine.sum())} overlap a stall of a core (its bare thread woke more than "
+            f"{CORE_STALL_S * 1e3:g} ms late), {len(own)} do not{listed}"
+        )
     if LOOP_SECONDS:
         wake = np.array([s.lateness_p99_ms for s in LOOP_SECONDS])
         reply = np.array([s.reply_p99_ms for s in LOOP_SECONDS])

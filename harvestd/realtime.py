@@ -59,6 +59,18 @@ def make_current_thread_realtime(priority: int) -> RealtimeStatus:
     return RealtimeStatus("SCHED_FIFO", priority)
 
 
+def make_current_process_ordinary() -> None:
+    """Back to SCHED_OTHER at the default nice value, for a process spawned from a real-time thread.
+
+    A child inherits its parent thread's SCHED_FIFO: a planner or a scene builder at real-time priority
+    would take a core from the threads it was meant to serve for as long as it computes (a greenhouse
+    builder at the simulator's priority stalled the controller's replies past the servo loop's bound).
+    A higher nice value would only make it lose the cores to every other process on the machine.
+    """
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def name_current_thread(name: str) -> None:
     """The kernel's name of the calling thread (15 bytes at most), so `ps -L` and `top -H` show it."""
     libc_name = ctypes.util.find_library("c")

@@ -12,8 +12,10 @@ The child, its memory locked when the limit allows (mlockall: no page fault in a
 thread (SCHED_FIFO `servo.realtime_priority`), its main thread reading commands from the pipe, and a
 sender thread that alone writes the pipe: events and replies in the order the
 servo thread produced them, samples in batches every `SEND_INTERVAL_S`, the loop's statistics at
-`STATS_INTERVAL_S`. Both forwarders run at SCHED_FIFO below the servo thread when permitted (a GIL
-holder preempted by another process would hold the servo thread up). When the pipe ends (the daemon
+`STATS_INTERVAL_S`. Both forwarders run at SCHED_FIFO one below the servo thread when permitted: a
+GIL holder here preempted by another process holds the servo thread up for as long as that process
+computes, so nothing but the servo thread itself may preempt them (at half its priority they were
+below the simulated controller's and anything else a cell runs at real-time priority). When the pipe ends (the daemon
 exited or was killed; the child also gets SIGTERM when the daemon dies) the child brakes the arm to
 rest, leaves servo mode and exits. The daemon's side learns that the child died from the pipe's end:
 every pending future fails, a `ServoFault` event is delivered, `alive` turns false (the systemd watchdog
@@ -334,7 +336,7 @@ def _serve(conn: Connection, arm: ArmConfig, limits: JointLimits, settings: Serv
     except Exception as exc:  # the daemon raises it (an AuboError: no controller there)
         conn.send(("failed", exc))
         return
-    set_process_threads(os.SCHED_OTHER, os.SCHED_FIFO, max(1, settings.realtime_priority // 2))
+    set_process_threads(os.SCHED_OTHER, os.SCHED_FIFO, max(1, settings.realtime_priority - 1))
     sender = threading.Thread(target=_send_loop, args=(conn, outbox, samples, status, loop), name="servo-sender")
     sender.start()  # inherits this thread's SCHED_FIFO, below the servo thread
     conn.send(("started", realtime))

@@ -43,6 +43,7 @@ from harvestd.control.kinematics import DHParams
 from harvestd.control.limiter import JointLimits
 from harvestd.errors import HarvestdError
 from harvestd.outcomes import Outcome
+from harvestd.realtime import make_current_process_ordinary
 from harvestd.vision.stems import StemCurve
 
 if TYPE_CHECKING:
@@ -356,11 +357,9 @@ def _initialize(config: Config, dh: DHParams | None) -> None:
     if daemon is not None:  # the worker process, not the thread placement
         _die_with_the_daemon(daemon.pid)
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the daemon's to handle: it ends this process
-    # Spawned from a real-time thread of the daemon: back to SCHED_OTHER, at the default nice value. The
-    # daemon's threads are SCHED_FIFO and preempt it whatever its nice value; a higher one would only make
-    # it lose the cores to every other process on the machine (planning took 5-10x as long on a busy one).
-    if os.sched_getscheduler(0) != os.SCHED_OTHER:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    # Spawned from a real-time thread of the daemon (at a higher nice value planning took 5-10x as long on
+    # a busy machine).
+    make_current_process_ordinary()
     try:
         _state = _WorkerState(config, dh)
     except HarvestdError as exc:

@@ -6,10 +6,12 @@ its plants beside its controller; a daemon or a benchmark in another process ask
 - `Sim.getWorld` -> `{"seed", "removed", "held", "harvested", "dropped", "events": [{"t", "kind",
   "truss", "tcp", "detail"}]}` (trusses by index in the greenhouse of `seed`);
 - `Sim.setWorld(seed)` -> 0 at once; the greenhouse of `seed` (150-300 ms to generate) is built in a
-  process of its own and replaces the current one when ready: built on a thread here, it would take
-  the controller's GIL for stretches of milliseconds while servo targets wait (the likely cause of 30
-  gaps of 28-29 ms in a 10-minute timing run over 35 greenhouses; not proven). `Sim.getWorld` reports
-  the new seed from then on.
+  process of its own, at SCHED_OTHER, and replaces the current one when ready: built on a thread here,
+  it would take the controller's GIL for milliseconds while servo targets wait; spawned at the
+  controller's SCHED_FIFO (inherited), its start-up and first build (seconds of CPU at real-time
+  priority on one of two cores) are the likely cause of a timing run's only fault: three servo
+  replies in a row later than the bound at the first greenhouse change, a 2.7 s gap in the stream.
+  `Sim.getWorld` reports the new seed from then on.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from harvestd.config import Config
+from harvestd.realtime import make_current_process_ordinary
 from sim_drivers.arcs.protocol import Kind, Method, method
 from sim_drivers.greenhouse import generate_greenhouse
 from sim_drivers.world import SimWorld, WorldEvent, WorldEventKind
@@ -33,7 +36,10 @@ def world_methods(world: SimWorld, config: Config) -> dict[str, Method]:
 
     def set_world(seed: int) -> int:
         if not builder:
-            builder.append(concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")))
+            context = multiprocessing.get_context("spawn")
+            builder.append(
+                concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=make_current_process_ordinary)
+            )
         built = builder[0].submit(generate_greenhouse, seed, config.scene.trusses, config)
         built.add_done_callback(lambda done: world.replace_greenhouse(done.result()))
         return 0

@@ -7,6 +7,7 @@ drives the world through the simulated controller's real hook, over a socket.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -16,6 +17,7 @@ import time
 import numpy as np
 import pytest
 
+from harvestd.commands.run import simulator_process
 from harvestd.config import Config
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.transforms import approach_axis, approach_pose, homogeneous
@@ -220,3 +222,32 @@ def test_sim_arm_with_a_world_reports_what_the_cuts_did_and_builds_the_next_gree
     finally:
         process.terminate()
         assert process.wait(10.0) == 0
+
+
+def _children(pid: int) -> list[int]:
+    return [int(child) for task in os.listdir(f"/proc/{pid}/task") for child in _read(pid, task).split()]
+
+
+def _read(pid: int, task: str) -> str:
+    with open(f"/proc/{pid}/task/{task}/children") as children:
+        return children.read()
+
+
+def test_the_greenhouse_builder_of_a_real_time_simulator_runs_at_the_ordinary_scheduler():
+    """`run --sim` puts its simulator at SCHED_FIFO; a greenhouse builder spawned from it inherited that and
+    held the controller's replies past the servo loop's bound. It must compute at SCHED_OTHER."""
+    config = dataclasses.replace(CONFIG.with_sim(), sim=dataclasses.replace(CONFIG.sim, port=0))
+    with simulator_process(config, None) as (host, port), AuboSyncClient(host, port, timeout=5.0) as client:
+        simulator = next(pid for pid in _children(os.getpid()) if "sim-arm" in _cmdline(pid))
+        if os.sched_getscheduler(simulator) != os.SCHED_FIFO:
+            pytest.skip("SCHED_FIFO not permitted here: the simulator runs at the ordinary scheduler anyway")
+        assert client.call("Sim.setWorld", [2]) == 0
+        _wait(lambda: read_world(client.call).seed == 2, timeout=30.0)
+        builders = [pid for pid in _children(simulator) if "spawn_main" in _cmdline(pid)]
+        assert builders, "no greenhouse builder process"
+        assert [os.sched_getscheduler(pid) for pid in builders] == [os.SCHED_OTHER] * len(builders)
+
+
+def _cmdline(pid: int) -> str:
+    with open(f"/proc/{pid}/cmdline") as cmdline:
+        return cmdline.read().replace("\0", " ")
