@@ -505,6 +505,15 @@ def report(
             f"  of which {int(machine.sum())} overlap a stall of a core (its bare thread woke more than "
             f"{CORE_STALL_S * 1e3:g} ms late), {len(own)} do not{listed}"
         )
+    # Arrivals whose way from their slot's start to the controller no core stall overlapped: the stack's own.
+    clear = ~cores.overlapping(arrivals[:, 0] - lateness - EARLY_TOLERANCE_S, arrivals[:, 0])
+    own_skipped = int(np.sum(np.maximum(np.round(gaps_ms[long_gap][~machine] / (period * 1e3)) - 1, 0)))
+    if clear.any():
+        c50, c99 = np.percentile(late_ms[clear], [50, 99])
+        print(
+            f"outside the cores' stalls ({int(clear.sum())} arrivals): lateness median {c50:.2f} ms, p99 {c99:.2f} ms, "
+            f"max {late_ms[clear].max():.2f} ms; ticks later than one period {own_skipped}"
+        )
     if LOOP_SECONDS:
         wake = np.array([s.lateness_p99_ms for s in LOOP_SECONDS])
         reply = np.array([s.reply_p99_ms for s in LOOP_SECONDS])

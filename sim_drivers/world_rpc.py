@@ -7,9 +7,9 @@ its plants beside its controller; a daemon or a benchmark in another process ask
   "truss", "tcp", "detail"}]}` (trusses by index in the greenhouse of `seed`);
 - `Sim.setWorld(seed)` -> 0 at once; the greenhouse of `seed` (150-300 ms to generate) is built in a
   process of its own, at SCHED_OTHER, and replaces the current one when ready: built on a thread here,
-  it would take the controller's GIL for milliseconds while servo targets wait; spawned at the
-  controller's SCHED_FIFO (inherited), its start-up and first build (seconds of CPU at real-time
-  priority on one of two cores) are the likely cause of a timing run's only fault: three servo
+  it would take the controller's GIL for milliseconds while servo targets wait; spawned from the
+  controller at its SCHED_FIFO (inherited), its start-up and first build (seconds of CPU at real-time
+  priority on one of two cores) were the likely cause of a timing run's only fault: three servo
   replies in a row later than the bound at the first greenhouse change, a 2.7 s gap in the stream.
   `Sim.getWorld` reports the new seed from then on.
 """
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import multiprocessing
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -30,17 +31,19 @@ from sim_drivers.world import SimWorld, WorldEvent, WorldEventKind
 
 
 def world_methods(world: SimWorld, config: Config) -> dict[str, Method]:
-    """The `Sim.*` methods of a world, to add to the simulated controller's method table."""
+    """The `Sim.*` methods of a world, to add to the simulated controller's method table.
 
-    builder: list[concurrent.futures.ProcessPoolExecutor] = []  # started at the first Sim.setWorld
+    The greenhouse builder's process is spawned here, before the controller listens (and before `run
+    --sim` raises it to SCHED_FIFO): spawned at the first `Sim.setWorld`, its start held the
+    controller's replies for 50-70 ms, once per timing run, the servo stream's longest gap that no
+    stall of the machine's cores explained.
+    """
+    context = multiprocessing.get_context("spawn")
+    builder = concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=make_current_process_ordinary)
+    builder.submit(os.getpid)  # the pool spawns its process at the first submission
 
     def set_world(seed: int) -> int:
-        if not builder:
-            context = multiprocessing.get_context("spawn")
-            builder.append(
-                concurrent.futures.ProcessPoolExecutor(1, mp_context=context, initializer=make_current_process_ordinary)
-            )
-        built = builder[0].submit(generate_greenhouse, seed, config.scene.trusses, config)
+        built = builder.submit(generate_greenhouse, seed, config.scene.trusses, config)
         built.add_done_callback(lambda done: world.replace_greenhouse(done.result()))
         return 0
 

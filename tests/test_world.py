@@ -233,18 +233,20 @@ def _read(pid: int, task: str) -> str:
         return children.read()
 
 
-def test_the_greenhouse_builder_of_a_real_time_simulator_runs_at_the_ordinary_scheduler():
-    """`run --sim` puts its simulator at SCHED_FIFO; a greenhouse builder spawned from it inherited that and
-    held the controller's replies past the servo loop's bound. It must compute at SCHED_OTHER."""
+def test_the_greenhouse_builder_of_a_real_time_simulator_is_there_from_the_start_at_the_ordinary_scheduler():
+    """`run --sim` puts its simulator at SCHED_FIFO; a greenhouse builder spawned from it at the first
+    `Sim.setWorld` inherited that, and its start held the controller's replies. It must be running before
+    any greenhouse change, and compute at SCHED_OTHER."""
     config = dataclasses.replace(CONFIG.with_sim(), sim=dataclasses.replace(CONFIG.sim, port=0))
     with simulator_process(config, None) as (host, port), AuboSyncClient(host, port, timeout=5.0) as client:
         simulator = next(pid for pid in _children(os.getpid()) if "sim-arm" in _cmdline(pid))
         if os.sched_getscheduler(simulator) != os.SCHED_FIFO:
             pytest.skip("SCHED_FIFO not permitted here: the simulator runs at the ordinary scheduler anyway")
+        builders = [pid for pid in _children(simulator) if "spawn_main" in _cmdline(pid)]
+        assert builders, "no greenhouse builder process before the first Sim.setWorld"
         assert client.call("Sim.setWorld", [2]) == 0
         _wait(lambda: read_world(client.call).seed == 2, timeout=30.0)
-        builders = [pid for pid in _children(simulator) if "spawn_main" in _cmdline(pid)]
-        assert builders, "no greenhouse builder process"
+        assert [pid for pid in _children(simulator) if "spawn_main" in _cmdline(pid)] == builders
         assert [os.sched_getscheduler(pid) for pid in builders] == [os.SCHED_OTHER] * len(builders)
 
 
