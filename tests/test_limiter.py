@@ -85,11 +85,46 @@ def test_stop_brakes_to_rest():
     assert limiter.at_rest
 
 
+def test_a_move_toward_a_goal_from_rest_keeps_to_the_straight_line_and_arrives_at_rest():
+    """The rollout's free-space transfers: OPS checked the straight joint-space segment free, so the move
+    must keep to it (phase synchronisation) and end exactly there, at rest."""
+    start = np.array([1.0, 0.4, 2.2, -1.5, 1.3, 0.0])
+    goal = np.array([1.7, 1.2, 2.5, -2.4, 2.0, 0.3])
+    limiter = JointLimiter(LIMITS, DT, start)
+    q = [start]
+    for _ in range(1000):
+        if limiter.at_rest and np.array_equal(limiter.q, goal):
+            break
+        q.append(limiter.step_toward(goal))
+    path = np.array(q)
+    assert np.allclose(path[-1], goal, atol=1e-9) and limiter.at_rest
+    share = (path - start) @ (goal - start) / float((goal - start) @ (goal - start))
+    off_line = path - start - np.outer(share, goal - start)
+    assert np.max(np.abs(off_line)) < 1e-6 and np.all(np.diff(share) >= -1e-12)
+    assert_within_limits(path)
+
+
+def test_a_move_toward_a_goal_starts_from_the_current_motion():
+    """Moving at speed when the goal is set: the move brakes within the limits instead of jumping."""
+    limiter = JointLimiter(LIMITS, DT, np.zeros(6))
+    q = [limiter.q]
+    for _ in range(60):
+        q.append(limiter.step_velocity(np.full(6, 1.5)))
+    for _ in range(1000):
+        if limiter.at_rest:
+            break
+        q.append(limiter.step_toward(np.zeros(6)))
+    assert limiter.at_rest and np.allclose(limiter.q, 0.0, atol=1e-9)
+    assert_within_limits(np.array(q))
+
+
 def test_non_finite_commands_are_refused():
     limiter = JointLimiter(LIMITS, DT, np.zeros(6))
     with pytest.raises(LimiterError, match="finite"):
         limiter.step_velocity(np.array([0, 0, np.nan, 0, 0, 0]))
     with pytest.raises(LimiterError, match="finite"):
         limiter.step_track(np.array([0, 0, 0, np.inf, 0, 0]))
+    with pytest.raises(LimiterError, match="finite"):
+        limiter.step_toward(np.array([0, np.nan, 0, 0, 0, 0]))
     with pytest.raises(LimiterError):
         limiter.step_track(np.zeros(5))

@@ -166,14 +166,5 @@ def test_near_a_singularity_the_command_is_damped_and_bounded():
     assert np.all(np.isfinite(out.qd)) and np.all(np.abs(out.qd) <= np.asarray(PARAMS.max_joint_speed) + 1e-9)
 
 
-def test_joint_space_targets_converge_to_the_configuration():
-    q_goal = pick_configuration()
-    q0 = q_goal + np.array([0.6, -0.3, 0.2, 0.4, -0.5, 0.3])
-    target = ControlTarget(tuple(PICK), THETA, joints=tuple(q_goal))
-    q, outputs = run(q0, target, NO_STEMS, 1500)
-    assert outputs[-1].status == StatusCode.CONVERGED
-    assert np.max(np.abs(q - q_goal)) <= PARAMS.joint_tolerance
-
-
 def test_status_codes_have_messages():
     assert {code.message for code in StatusCode} and all(code.message for code in StatusCode)

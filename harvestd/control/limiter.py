@@ -23,7 +23,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
-from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig, RuckigError, Trajectory
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    RuckigError,
+    Synchronization,
+    Trajectory,
+)
 
 if TYPE_CHECKING:
     from harvestd.config import Config
@@ -136,7 +145,19 @@ class JointLimiter:
         """The next joint position when the controller asks for joint velocity `qd_wish`."""
         qd_wish = _finite(qd_wish, "velocity command")
         self._inp.control_interface = ControlInterface.Velocity
+        self._inp.synchronization = Synchronization.Time
         self._inp.target_velocity = [float(x) for x in np.clip(qd_wish, -self._vmax, self._vmax)]
+        self._inp.target_acceleration = [0.0] * 6
+        self._inp.minimum_duration = None
+        return self._update()
+
+    def step_toward(self, q_goal: FloatArray) -> FloatArray:
+        """The next joint position of the time-optimal move to rest at `q_goal`, every joint arriving together
+        and, from rest, along the straight line in joint space (ruckig's phase synchronisation)."""
+        self._inp.control_interface = ControlInterface.Position
+        self._inp.synchronization = Synchronization.Phase
+        self._inp.target_position = [float(x) for x in np.clip(_finite(q_goal, "goal"), self._lower, self._upper)]
+        self._inp.target_velocity = [0.0] * 6
         self._inp.target_acceleration = [0.0] * 6
         self._inp.minimum_duration = None
         return self._update()
@@ -149,6 +170,7 @@ class JointLimiter:
         qd_target = np.zeros(6) if qd_target is None else _finite(qd_target, "velocity target")
         qdd_target = np.zeros(6) if qdd_target is None else _finite(qdd_target, "acceleration target")
         self._inp.control_interface = ControlInterface.Position
+        self._inp.synchronization = Synchronization.Time
         self._inp.target_position = [float(x) for x in q_target]
         qd_target = np.clip(qd_target, -self._vmax, self._vmax)
         self._inp.target_velocity = [float(x) for x in qd_target]

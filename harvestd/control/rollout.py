@@ -1,16 +1,18 @@
 """The OPS trajectory: the task-priority controller run closed-loop at the servo rate on an ideal arm.
 
-Each 8 ms tick the controller (`task_priority.control_tick`) computes a joint velocity toward the
-current waypoint; `JointLimiter.step_velocity` turns it into the next joint position within the speed,
-acceleration, jerk and position limits (the servo loop uses the same class), and the ideal arm is
-where the limiter says. Phases, as the plan file labels them:
+Inside the plant, each 8 ms tick the controller (`task_priority.control_tick`) computes a joint
+velocity toward the current Cartesian waypoint; `JointLimiter.step_velocity` turns it into the next
+joint position within the speed, acceleration, jerk and position limits (the servo loop uses the same
+class), and the ideal arm is where the limiter says. The free-space transfers between waypoints given
+in joints are `JointLimiter.step_toward`: ruckig's time-optimal move along the straight joint-space
+segment OPS checked free. Phases, as the plan file labels them:
 
-- approach: q_init -> entry (in joint space, to the configuration the planner chose; passed
-  through on the approach line) -> pick (Cartesian, converged within `pick_position_tolerance`, the
-  angle tolerance, and settled: the cutter closes where this ends);
+- approach: q_init -> transfer vias (passed within `via_joint_tolerance_deg`) -> entry (in joint
+  space, to the configuration the planner chose, at rest) -> pick (Cartesian, converged within
+  `pick_position_tolerance`, the angle tolerance, and settled: the cutter closes where this ends);
 - cut: braking to rest and holding for `tool.cut_dwell_s` at the pick pose;
 - retract: holding the truss, -> lift (if any, an exact corner) -> exit, Cartesian;
-- place: -> the place pose (in joint space), converged, then braking to rest.
+- place: -> transfer vias -> the place pose (in joint space), at rest.
 
 Cartesian moves follow a reference moving along the straight line from where the TCP is to the
 waypoint, on a jerk-limited profile (ruckig, one degree of freedom) whose speed, acceleration and jerk
@@ -123,30 +125,52 @@ def rollout(
         )
 
     for index, waypoint in enumerate(waypoints):
-        onto_line = index + 1 < len(waypoints) and waypoints[index + 1].joints is None
-        profile = None if waypoint.joints is not None else _LineProfile.start_at(kinematics, limiter, waypoint, c)
         first = len(samples)
-        for tick in range(timeout + 1):
-            target = _target(waypoint, profile, tick * dt, c.via_speed)
-            # The collision halt is checked for the segment's samples at once below (the same ticks).
-            out = control_tick(q, target, stems, kinematics, pick_params if waypoint.name == "pick" else params)
-            statuses[out.status.name] += 1
-            done = profile is None or tick * dt >= profile.duration
-            if done and waypoint.stop and out.status == StatusCode.CONVERGED and _speed(limiter) <= c.settle_speed:
-                break
-            if done and not waypoint.stop and _passed(out, waypoint, onto_line, c):
-                break
-            if tick == timeout:
-                return finish(
-                    False,
-                    f"{waypoint.name} not reached in {c.segment_timeout_s:g} s "
-                    f"({out.position_error * 1000:.1f} mm, {math.degrees(max(out.tilt_error, out.yaw_error)):.1f} deg "
-                    f"away; {out.status.message})",
-                )
-            q = limiter.step_velocity(out.qd)
-            samples.append(q)
-            phases.append(waypoint.phase.value)
-            joint_space.append(waypoint.joints is not None)
+        if waypoint.joints is not None:
+            # In joint space (the free-space transfers): ruckig's time-optimal move along the straight line
+            # OPS checked free, at rest where a straight Cartesian move starts (the entry) or the arm stops.
+            # A velocity command braking on the joint error alone had the arm arrive at the entry at up to
+            # 1.4 rad/s: the line's tracking could not absorb it (seed 3: the TCP left the line by 9 cm
+            # and joint 4 ran to its limit). The re-timing blends the corners again, within its tolerance.
+            onto_line = index + 1 < len(waypoints) and waypoints[index + 1].joints is None
+            goal = np.asarray(waypoint.joints, dtype=float)
+            tolerance = 0.0 if waypoint.stop or onto_line else math.radians(c.via_joint_tolerance_deg)
+            for tick in range(timeout + 1):
+                error = float(np.max(np.abs(goal - q)))
+                if error <= tolerance + 1e-9 and (tolerance > 0.0 or limiter.at_rest):
+                    break
+                if tick == timeout:
+                    return finish(
+                        False,
+                        f"{waypoint.name} not reached in {c.segment_timeout_s:g} s "
+                        f"({math.degrees(error):.1f} deg away)",
+                    )
+                q = limiter.step_toward(goal)
+                samples.append(q)
+                phases.append(waypoint.phase.value)
+                joint_space.append(True)
+        else:
+            profile = _LineProfile.start_at(kinematics, limiter, waypoint, c)
+            for tick in range(timeout + 1):
+                target = _target(waypoint, profile, tick * dt)
+                # The collision halt is checked for the segment's samples at once below (the same ticks).
+                out = control_tick(q, target, stems, kinematics, pick_params if waypoint.name == "pick" else params)
+                statuses[out.status.name] += 1
+                done = tick * dt >= profile.duration
+                settled = out.status == StatusCode.CONVERGED and _speed(limiter) <= c.settle_speed
+                if done and (settled if waypoint.stop else _passed(out, c)):
+                    break
+                if tick == timeout:
+                    return finish(
+                        False,
+                        f"{waypoint.name} not reached in {c.segment_timeout_s:g} s "
+                        f"({out.position_error * 1000:.1f} mm, {math.degrees(max(out.tilt_error, out.yaw_error)):.1f} "
+                        f"deg away; {out.status.message})",
+                    )
+                q = limiter.step_velocity(out.qd)
+                samples.append(q)
+                phases.append(waypoint.phase.value)
+                joint_space.append(False)
         touching = _first_touching(np.array(samples[first:]), waypoint.holding_truss, stems, kinematics, capsules)
         if touching is not None:
             del samples[first + touching :], phases[first + touching :]
@@ -268,10 +292,7 @@ def _end_rates(kinematics: ArmKinematics, waypoint: Waypoint, q: FloatArray, dir
     return joint_rates(solutions[0], direction, kinematics) if len(solutions) else np.zeros(6)
 
 
-def _target(waypoint: Waypoint, profile: _LineProfile | None, t: float, via_speed: float) -> ControlTarget:
-    if profile is None:
-        arrival = 0.0 if waypoint.stop else via_speed
-        return ControlTarget(waypoint.position, waypoint.theta, waypoint.holding_truss, arrival, waypoint.joints)
+def _target(waypoint: Waypoint, profile: _LineProfile, t: float) -> ControlTarget:
     position, velocity = profile.at(t)
     return ControlTarget(
         (float(position[0]), float(position[1]), float(position[2])),
@@ -297,11 +318,8 @@ def _speed(limiter: JointLimiter) -> float:
     return float(np.max(np.abs(limiter.qd)))
 
 
-def _passed(out: ControlOutput, waypoint: Waypoint, onto_line: bool, c: ControllerConfig) -> bool:
-    """A via waypoint counts as reached: in joint space, every joint near, unless a straight Cartesian move
-    starts there (the entry): then, like a Cartesian via, position and angles near."""
-    if waypoint.joints is not None and not onto_line:
-        return out.joint_error <= math.radians(c.via_joint_tolerance_deg)
+def _passed(out: ControlOutput, c: ControllerConfig) -> bool:
+    """A Cartesian via waypoint (the exit) counts as reached with position and angles near."""
     angle = math.radians(c.via_angle_tolerance_deg)
     return out.position_error <= c.via_tolerance and out.tilt_error <= angle and out.yaw_error <= angle
 

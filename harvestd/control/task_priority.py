@@ -93,16 +93,14 @@ _MESSAGES = {
 class ControlTarget:
     """Where the TCP should go: position, approach yaw (tool z = a(theta) horizontal, tool y down).
 
-    With `joints`, the target is that configuration (of the same pose) and is approached in joint space:
-    the free-space transfers from home to the entry waypoint and from the exit to the place pose, so the
-    arm arrives in the posture the planner chose (eq. 5) rather than wherever Cartesian motion leads.
+    The free-space transfers between the waypoints given in joints are no task of this controller: the
+    rollout moves them in joint space with ruckig, so the arm arrives in the posture the planner chose.
     """
 
     position: tuple[float, float, float]
     theta: float
     holding_truss: bool = False
-    arrival_speed: float = 0.0  # m/s (rad/s in joint space) allowed on arrival: 0 to stop there
-    joints: tuple[float, ...] | None = None
+    arrival_speed: float = 0.0  # m/s allowed on arrival: 0 to stop there
     feedforward: tuple[float, float, float] | None = None  # m/s: the velocity of a moving reference (position)
     goal: tuple[float, float, float] | None = None  # where a moving reference ends (eq. 7's p_d, eq. 15's e_p)
 
@@ -134,9 +132,6 @@ class ControllerParams:
     position_tolerance: float  # m
     angle_tolerance: float  # rad
     limit_margin: float  # rad
-    joint_tolerance: float  # rad: a joint-space target is reached when every joint is this near
-    joint_gain: float  # 1/s on the joint error at the end of a joint-space approach
-    joint_acceleration: float  # rad/s^2: the deceleration planned into a joint-space approach
     jerk_time: float  # s: how long the limiter takes to reach full deceleration (acceleration / jerk)
     tool_length: float
     gripper_radius: float
@@ -167,9 +162,6 @@ class ControllerParams:
             position_tolerance=c.position_tolerance,
             angle_tolerance=math.radians(c.angle_tolerance_deg),
             limit_margin=math.radians(c.limit_margin_deg),
-            joint_tolerance=math.radians(c.joint_tolerance_deg),
-            joint_gain=c.joint_gain,
-            joint_acceleration=c.joint_deceleration_share * min(arm.joint_max_acceleration),
             jerk_time=max(a / j for a, j in zip(arm.joint_max_acceleration, arm.joint_max_jerk, strict=True)),
             tool_length=config.tool.length,
             gripper_radius=config.tool.radius,
@@ -184,7 +176,6 @@ class ControlOutput:
     qd: FloatArray  # (6,) joint velocity command, rad/s
     status: StatusCode
     position_error: float  # |e_p|, m
-    joint_error: float  # max |q_target - q|, rad, for a joint-space target (else nan)
     tilt_error: float  # |(e_o)_x,y|, rad
     yaw_error: float  # |(e_o)_z|, rad
     blend: float  # lambda of eq. 15
@@ -226,56 +217,49 @@ def control_tick(
     p_r = p_c - params.d3 * R_c[:, 2]
     nearest, touching = _collision_query(q, p_r, target.holding_truss, obstacles, kinematics, capsules)
 
-    blend, avoidance_speed, clearance, manipulability, near_singular = 1.0, 0.0, math.inf, math.nan, False
-    if target.joints is not None:
-        command = _joint_space_velocity(q, np.asarray(target.joints, dtype=float), target.arrival_speed, params)
-        if nearest is not None:
-            clearance = nearest.clearance - params.gripper_radius
-    else:
-        # Eq. 11: the 5-DOF task velocity.
-        v = _linear_velocity(p_c, p_d, target, params)
-        w = params.orientation_gain * e_o[:2]
-        w_norm = float(np.linalg.norm(w))
-        if w_norm > params.max_angular_speed:
-            w *= params.max_angular_speed / w_norm
-        y_d = np.concatenate((v, w))
+    avoidance_speed, clearance, near_singular = 0.0, math.inf, False
+    # Eq. 11: the 5-DOF task velocity.
+    v = _linear_velocity(p_c, p_d, target, params)
+    w = params.orientation_gain * e_o[:2]
+    w_norm = float(np.linalg.norm(w))
+    if w_norm > params.max_angular_speed:
+        w *= params.max_angular_speed / w_norm
+    y_d = np.concatenate((v, w))
 
-        # Eq. 10 with damped least squares near singularities.
-        J = kinematics.jacobian(q)
-        J_d = J[:5]
-        JJt = J_d @ J_d.T
-        manipulability = math.sqrt(max(float(np.linalg.det(JJt)), 0.0))
-        near_singular = manipulability < params.singular_threshold
-        damping2 = (
-            params.damping**2 * (1.0 - (manipulability / params.singular_threshold) ** 2) if near_singular else 0.0
-        )
-        J_d_pinv = J_d.T @ np.linalg.inv(JJt + damping2 * np.eye(5))
-        null = np.eye(6) - J_d_pinv @ J_d
+    # Eq. 10 with damped least squares near singularities.
+    J = kinematics.jacobian(q)
+    J_d = J[:5]
+    JJt = J_d @ J_d.T
+    manipulability = math.sqrt(max(float(np.linalg.det(JJt)), 0.0))
+    near_singular = manipulability < params.singular_threshold
+    damping2 = params.damping**2 * (1.0 - (manipulability / params.singular_threshold) ** 2) if near_singular else 0.0
+    J_d_pinv = J_d.T @ np.linalg.inv(JJt + damping2 * np.eye(5))
+    null = np.eye(6) - J_d_pinv @ J_d
 
-        # Eq. 13: the yaw rate toward theta.
-        yaw_rate = params.yaw_gain * e_o[2]
+    # Eq. 13: the yaw rate toward theta.
+    yaw_rate = params.yaw_gain * e_o[2]
 
-        # Eq. 7-9, 14: obstacle avoidance at the execution point.
-        qd_avoid = np.zeros(6)
-        if nearest is not None:
-            clearance = nearest.clearance - params.gripper_radius
-            gain = avoidance_gain(clearance, params)
-            if gain > 1e-6:
-                v_ob = gain * avoidance_direction(p_goal - p_c, nearest.tangent, p_r - nearest.point)
-                avoidance_speed = float(np.linalg.norm(v_ob))
-                J_ob = kinematics.point_jacobian(q, EXECUTION_FRAME, np.zeros(3)) @ null
-                qd_avoid = np.linalg.lstsq(J_ob, v_ob, rcond=1e-6)[0]
+    # Eq. 7-9, 14: obstacle avoidance at the execution point.
+    qd_avoid = np.zeros(6)
+    if nearest is not None:
+        clearance = nearest.clearance - params.gripper_radius
+        gain = avoidance_gain(clearance, params)
+        if gain > 1e-6:
+            v_ob = gain * avoidance_direction(p_goal - p_c, nearest.tangent, p_r - nearest.point)
+            avoidance_speed = float(np.linalg.norm(v_ob))
+            J_ob = kinematics.point_jacobian(q, EXECUTION_FRAME, np.zeros(3)) @ null
+            qd_avoid = np.linalg.lstsq(J_ob, v_ob, rcond=1e-6)[0]
 
-        # Eq. 15: the blend, as the yaw rate of the whole motion. The main task's own least-norm solution
-        # turns the yaw too (it does not know the yaw is free); that share is cancelled through the
-        # null-space-restricted row J_Y N, so the yaw turns at the blended rate and no faster.
-        blend = blend_weight(to_goal, params)
-        wanted = blend * yaw_rate + (1.0 - blend) * float(J[5] @ qd_avoid)
-        wanted = min(max(wanted, -params.max_angular_speed), params.max_angular_speed)
-        primary = J_d_pinv @ y_d
-        J_yaw = J[5] @ null
-        # Damped: where the yaw is nearly out of the null space (the wrist singularity), J_Y N -> 0.
-        command = primary + J_yaw * ((wanted - float(J[5] @ primary)) / (float(J_yaw @ J_yaw) + _YAW_DAMPING**2))
+    # Eq. 15: the blend, as the yaw rate of the whole motion. The main task's own least-norm solution
+    # turns the yaw too (it does not know the yaw is free); that share is cancelled through the
+    # null-space-restricted row J_Y N, so the yaw turns at the blended rate and no faster.
+    blend = blend_weight(to_goal, params)
+    wanted = blend * yaw_rate + (1.0 - blend) * float(J[5] @ qd_avoid)
+    wanted = min(max(wanted, -params.max_angular_speed), params.max_angular_speed)
+    primary = J_d_pinv @ y_d
+    J_yaw = J[5] @ null
+    # Damped: where the yaw is nearly out of the null space (the wrist singularity), J_Y N -> 0.
+    command = primary + J_yaw * ((wanted - float(J[5] @ primary)) / (float(J_yaw @ J_yaw) + _YAW_DAMPING**2))
 
     # Safety stages: joint speed scaling, joint-limit halt, collision halt.
     peak = float(np.max(np.abs(command) / np.asarray(params.max_joint_speed)))
@@ -289,12 +273,7 @@ def control_tick(
     if touching:
         command = np.zeros(6)
 
-    if target.joints is not None:
-        converged = float(np.max(np.abs(np.asarray(target.joints) - q))) <= params.joint_tolerance
-    else:
-        converged = (
-            distance <= params.position_tolerance and tilt <= params.angle_tolerance and yaw <= params.angle_tolerance
-        )
+    converged = distance <= params.position_tolerance and max(tilt, yaw) <= params.angle_tolerance
     if touching:
         status = StatusCode.COLLISION_RISK
     elif at_limit.any():
@@ -311,7 +290,6 @@ def control_tick(
         qd=command,
         status=status,
         position_error=distance,
-        joint_error=float(np.max(np.abs(np.asarray(target.joints) - q))) if target.joints is not None else math.nan,
         tilt_error=tilt,
         yaw_error=yaw,
         blend=blend,
@@ -354,20 +332,6 @@ def _collision_query(
         result.distance[-1], result.segment_point[-1], result.stem_point[-1], result.tangent[-1]
     )
     return obstacles.nearest_of(point), bool(surface.min() <= 0.0)
-
-
-def _joint_space_velocity(
-    q: FloatArray, goal: FloatArray, arrival_speed: float, params: ControllerParams
-) -> FloatArray:
-    """Toward `goal` along the straight joint-space line: proportional at the end, decelerating at the
-    joint acceleration limit, no joint faster than its limit (the safety stage scales the rest)."""
-    error = goal - q
-    size = float(np.max(np.abs(error)))
-    if size < 1e-12:
-        return np.zeros(6)
-    braking = braking_speed(size, arrival_speed, params.joint_acceleration, params.jerk_time)
-    speed = min(braking, params.joint_gain * size) if arrival_speed <= 0.0 else braking
-    return error / size * speed
 
 
 def braking_speed(distance: float, arrival_speed: float, acceleration: float, jerk_time: float) -> float:
