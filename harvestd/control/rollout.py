@@ -61,6 +61,7 @@ from harvestd.control.task_priority import (
 from harvestd.control.time_parameterization import TrajectoryError
 
 FloatArray = NDArray[np.float64]
+_ARRIVED = 1e-6  # rad: a joint-space move has ended (from speed, ruckig may stop a few nanoradians short)
 
 
 @dataclass(frozen=True)
@@ -137,7 +138,7 @@ def rollout(
             tolerance = 0.0 if waypoint.stop or onto_line else math.radians(c.via_joint_tolerance_deg)
             for tick in range(timeout + 1):
                 error = float(np.max(np.abs(goal - q)))
-                if error <= tolerance + 1e-9 and (tolerance > 0.0 or limiter.at_rest):
+                if error <= max(tolerance, _ARRIVED) and (tolerance > 0.0 or limiter.at_rest):
                     break
                 if tick == timeout:
                     return finish(
