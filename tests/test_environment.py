@@ -204,3 +204,47 @@ def test_one_stem_and_a_cluster_too_small_to_fit():
     assert model.stems == ()
     assert "fewer than 10000" in model.reason
     assert len(build_environment_model(cloud, PICK, CONFIG, CAMERA).stems) == 1
+
+
+def _ball_surfaces(centres: list[tuple[float, float, float]], radius: float, per_ball: int, seed: int) -> np.ndarray:
+    """Points on the camera-facing halves of spheres: what the D415 sees of a truss's fruit."""
+    rng = np.random.default_rng(seed)
+    balls = []
+    for centre in centres:
+        d = rng.normal(size=(per_ball, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d = d[(d @ (CAMERA - np.asarray(centre)) > 0.0)]  # the half facing the camera
+        balls.append(np.asarray(centre) + radius * d)
+    return np.concatenate(balls)
+
+
+def test_a_cluster_of_fruit_becomes_a_vertical_tube_that_does_not_sweep_sideways_beyond_it():
+    """The fruit of a truss the detector missed: no thin stem, so one tube holding it all. Beyond its points
+    that tube must go on vertically; a curve fitted to the lopsided blob went on along a slanting end
+    tangent, through the neighbouring picks' way out (seed 10 of the simulated greenhouse)."""
+    fruit = [(0.10, -0.50, 0.40), (0.13, -0.50, 0.43), (0.155, -0.49, 0.46), (0.12, -0.52, 0.47)]
+    points = _ball_surfaces(fruit, 0.03, 400, seed=5)
+    fit = fit_cluster(points, CAMERA, StemLimits.from_config(CONFIG))
+    assert fit.reason is None and len(fit.stems) == 1
+    (tube,) = fit.stems
+    axis = tube.centre(points[:, 2])
+    assert np.all(np.hypot(*(points[:, :2] - axis[:, :2]).T) <= tube.radius + 1e-9)  # it holds every point
+    z0, z1 = tube.z_range
+    below, above = tube.centre(z0 - 0.3), tube.centre(z1 + 0.3)
+    assert np.linalg.norm(above[:2] - below[:2]) < 1e-9  # a column: no sideways sweep
+    assert tube.radius <= CONFIG.max_stem_radius
+
+
+def test_a_thick_leaning_cluster_too_wide_for_a_vertical_tube_keeps_a_tube_along_its_lean():
+    """Where a vertical tube would be too thick to be a stem, the obstacle is not dropped: its tube leans."""
+    rng = np.random.default_rng(2)
+    z = rng.uniform(0.3, 0.6, 6000)
+    angle = rng.uniform(0.0, 2.0 * np.pi, 6000)
+    x = 0.05 + 0.6 * (z - 0.3) + 0.025 * np.cos(angle)  # leaning ~31 deg: 18 cm across its height
+    points = np.stack((x, -0.5 + 0.025 * np.sin(angle), z), axis=1)
+    fit = fit_cluster(points, CAMERA, StemLimits.from_config(CONFIG))
+    assert fit.reason is None and len(fit.stems) == 1
+    (tube,) = fit.stems
+    assert tube.radius < CONFIG.max_stem_radius
+    axis = tube.centre(points[:, 2])
+    assert np.all(np.hypot(*(points[:, :2] - axis[:, :2]).T) <= tube.radius + 1e-9)

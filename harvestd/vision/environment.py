@@ -23,8 +23,9 @@ Pipeline (each stage a small function, reusable and tested alone):
    subset), in centred and scaled z for conditioning; coefficients are returned in absolute z.
    Stems that cross or converge fall in one cluster, which one thin tube does not fit: it is split
    by sequential RANSAC of near-vertical lines, each refined into a tube; what still does not split
-   becomes the thicker tube holding all its points. Clusters that are not stem-like (too few points,
-   too short, too tilted or too thick, e.g. a leaf or a truss) are rejected with the reason.
+   becomes the thicker tube holding all its points (around a vertical axis where it can). Clusters
+   that are not stem-like (too few points, too short, too tilted or too thick, e.g. a leaf or a
+   truss) are rejected with the reason.
 
 The whole model has a budget of a few milliseconds on a 20,000-point cloud, where a numpy call costs
 about as much as the arithmetic on a few thousand numbers. So the stages work on whole columns (a
@@ -621,18 +622,26 @@ def join_fragments(
 
 
 def _enclosing_tube(points: FloatArray, limits: StemLimits, thin_residual: float) -> ClusterFit:
-    """The tube around the points' own quartic curve that holds them all, or a rejection when too thick."""
+    """The tube that holds all the points: around a vertical axis where that is thin enough, else around
+    the points' straight line, else around their own curve; a rejection when even that is too thick.
+
+    Such a cluster is no one thin stem (stems crossing, or the fruit of a truss the detector missed), and
+    beyond its points a tube goes on along its end tangents: a curve's tangent fitted to a blob of fruit
+    swept sideways through the neighbouring pick points' way out (over seeds 1-35, 4 of 7 refusals of
+    trusses feasible in truth); a vertical axis, as the plants hang, keeps such a tube to its column.
+    """
     z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
     mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
-    degree = _DEGREE if z1 - z0 >= _SHORT_STEM else _SHORT_DEGREE
-    basis = np.vander((points[:, 2] - mid) / half, degree + 1, increasing=True)
-    coef = np.linalg.lstsq(basis, points[:, :2], rcond=None)[0]
-    offset = points[:, :2] - basis @ coef
-    radius = float(np.sqrt(np.einsum("ij,ij->i", offset, offset)).max()) + limits.nominal_radius
-    if radius > limits.max_radius:
-        return ClusterFit((), f"{2000 * radius:.0f} mm thick, more than {2000 * limits.max_radius:.0f} mm", None)
-    stem = StemCurve(_absolute_z(coef[:, 0], mid, half), _absolute_z(coef[:, 1], mid, half), (z0, z1), radius)
-    return ClusterFit((stem,), None, thin_residual)
+    curve = _DEGREE if z1 - z0 >= _SHORT_STEM else _SHORT_DEGREE
+    for degree in (0, 1, curve):
+        basis = np.vander((points[:, 2] - mid) / half, degree + 1, increasing=True)
+        coef = np.linalg.lstsq(basis, points[:, :2], rcond=None)[0]
+        offset = points[:, :2] - basis @ coef
+        radius = float(np.sqrt(np.einsum("ij,ij->i", offset, offset)).max()) + limits.nominal_radius
+        if radius <= limits.max_radius:
+            x, y = _absolute_z(coef[:, 0], mid, half), _absolute_z(coef[:, 1], mid, half)
+            return ClusterFit((StemCurve(x, y, (z0, z1), radius),), None, thin_residual)
+    return ClusterFit((), f"{2000 * radius:.0f} mm thick, more than {2000 * limits.max_radius:.0f} mm", None)
 
 
 def _absolute_z(coef_scaled: FloatArray, mid: float, half: float) -> tuple[float, float, float, float, float]:
