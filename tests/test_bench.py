@@ -10,13 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvestd.benchmarking.checks import GroundTruthJudge
+from harvestd.benchmarking.checks import GroundTruthJudge, cycle_floor
 from harvestd.benchmarking.report import PAPER_TABLE1, PlannerSummary, RunRecord, format_table, summarize
 from harvestd.cli import main as cli_main
 from harvestd.commands.bench import parse_planners
 from harvestd.config import Config
 from harvestd.control.collision import RobotCapsules
 from harvestd.control.kinematics import ArmKinematics
+from harvestd.control.limiter import JointLimits
+from harvestd.control.time_parameterization import minimum_duration
 from harvestd.control.transforms import approach_axis, approach_pose, homogeneous, rot_x
 from harvestd.errors import HarvestdError
 from harvestd.vision.stems import StemCurve
@@ -126,6 +128,32 @@ def test_summary_reports_the_environment_model_and_the_rollout_apart() -> None:
     assert rrt.environment_time_median_s == pytest.approx(0.02) and math.isnan(rrt.rollout_time_median_s)
 
 
+def test_summary_sets_each_planner_against_the_floor_of_its_picks() -> None:
+    floored = [
+        dataclasses.replace(record("ops", 1, True, 0.010, 8.0, 5), cycle_floor_s=6.0),
+        dataclasses.replace(record("ops", 2, True, 0.020, 9.0, 5), cycle_floor_s=7.0),
+        dataclasses.replace(record("rrtconnect", 1, True, 1.0, 12.0, 40), cycle_floor_s=6.0),
+        dataclasses.replace(record("rrtconnect", 2, True, 1.0, 13.0, 40), cycle_floor_s=7.0),
+    ]
+    ops, rrt = summarize(floored, ["ops", "rrtconnect"])
+    assert (ops.cycle_floor_mean_s, rrt.cycle_floor_median_s) == (pytest.approx(6.5), pytest.approx(6.5))
+    table = format_table([ops, rrt])
+    # 1 - 8.5 / 12.5 = 32 % shorter; a plan at the floor would be 1 - 6.5 / 12.5 = 48 % shorter.
+    assert "cycle time 32.0 % shorter (means), 32.0 % (medians); any plan through its stops: at most 48.0 %" in table
+
+
+def test_the_cycle_floor_is_the_rest_to_rest_optimum_through_the_start_the_cut_and_the_end(q_pick: np.ndarray) -> None:
+    limits = JointLimits.for_plans(CONFIG)
+    start = np.radians(CONFIG.arm.home_deg)
+    q, phase = still_pick(q_pick)
+    q = np.vstack([start, q, q_pick + 0.3])
+    phase = ["approach", *phase, "place"]
+    expected = minimum_duration(start, q_pick, limits) + 0.5 + minimum_duration(q_pick, q_pick + 0.3, limits)
+    assert cycle_floor(q, phase, limits, 0.5) == pytest.approx(expected)
+    assert expected > 0.5 + 2 * 0.3 / max(limits.max_velocity)
+    assert math.isnan(cycle_floor(q, ["approach"] * len(q), limits, 0.5))
+
+
 def test_planner_list_is_checked() -> None:
     assert parse_planners("ops, prmstar") == ("ops", "prmstar")
     for bad in ("ops,rrt", "", "ops,ops"):
@@ -168,5 +196,7 @@ def test_bench_on_two_scenes_writes_the_table_csvs_and_plot(tmp_path: Path, caps
             assert float(run["plan_time_s"]) > 0.0
             assert (float(run["rollout_time_s"]) > 0.0) == (run["planner"] == "ops")
             assert 0.0 < float(run["plan_cpu_s"]) < 10.0 * float(run["plan_time_s"])
+            duration = float(run["cycle_time_s"]) - float(run["plan_time_s"]) - float(run["environment_time_s"])
+            assert CONFIG.tool.cut_dwell_s < float(run["cycle_floor_s"]) <= duration
     png = (out / "bench.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000

@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from harvestd.config import Config
 from harvestd.control.limiter import JointLimits
-from harvestd.control.time_parameterization import Move, limit_violation, rest_to_rest, time_parameterize
+from harvestd.control.time_parameterization import (
+    Move,
+    limit_violation,
+    minimum_duration,
+    rest_to_rest,
+    time_parameterize,
+)
 
 LIMITS = JointLimits.from_arm_config(Config().arm)
 DT = 1.0 / Config().servo.rate_hz
@@ -77,3 +84,17 @@ def test_the_via_points_themselves_colliding_is_an_error():
         assert "not collision-free" in str(error)
     else:
         raise AssertionError("a colliding polyline was timed")
+
+
+def test_the_minimum_duration_is_the_time_optimal_profile_of_the_slowest_joint():
+    """One joint moving far enough to cruise: jerk-limited ramps up and down around a cruise, d/v + v/a + a/j;
+    several: the slowest of them alone, which the straight (phase-synchronised) move can only equal or exceed."""
+    v, a, j = LIMITS.max_velocity[0], LIMITS.max_acceleration[0], LIMITS.max_jerk[0]
+    start = np.zeros(6)
+    far = start + np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert minimum_duration(start, far, LIMITS) == pytest.approx(2.0 / v + v / a + a / j, rel=1e-9)
+    for goal in ZIGZAG[1:]:
+        alone = max(minimum_duration(ZIGZAG[0], np.where(np.arange(6) == k, goal, ZIGZAG[0]), LIMITS) for k in range(6))
+        together = minimum_duration(ZIGZAG[0], goal, LIMITS)
+        assert together == pytest.approx(alone, abs=1e-6)
+        assert together <= len(rest_to_rest(ZIGZAG[0], goal, LIMITS, DT)) * DT + 1e-9

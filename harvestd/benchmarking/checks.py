@@ -10,6 +10,9 @@ The greenhouse's true stems run from the ground to the wire, most of them far fr
 their parts within `_REACH` of the robot's capsules over the whole trajectory can touch it, so the
 check keeps the stems whose axis enters the capsules' bounding box grown by that much, cut to the
 box's height range: clearances below `_REACH` are exact, larger ones are reported as at least that.
+
+`cycle_floor` is what no planner can beat on a pick: the time-optimal motions from rest to rest
+between the stops every pick makes (start, cut, place), the stems ignored, with the cut dwell.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from harvestd.control.collision import RobotCapsules, StemObstacles
 from harvestd.control.kinematics import ArmKinematics
+from harvestd.control.limiter import JointLimits
+from harvestd.control.time_parameterization import minimum_duration
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
@@ -89,6 +94,18 @@ class GroundTruthJudge:
         else:
             reason = ""
         return PickCheck(not reason, reason, min_clearance, error, tilt, collided)
+
+
+def cycle_floor(q: ArrayLike, phase: Sequence[str], limits: JointLimits, cut_dwell_s: float) -> float:
+    """The shortest trajectory through this one's stops (s): from its start at rest to its cut configuration,
+    the dwell, on to its last sample, each motion time-optimal within `limits` and blind to the stems.
+    NaN without a cut."""
+    qs = np.asarray(q, dtype=float).reshape(-1, 6)
+    cut = np.flatnonzero(np.asarray(phase) == "cut")
+    if not cut.size:
+        return math.nan
+    at_cut = qs[cut[-1]]
+    return minimum_duration(qs[0], at_cut, limits) + cut_dwell_s + minimum_duration(at_cut, qs[-1], limits)
 
 
 def _near_parts(stems: Sequence[StemCurve], points: FloatArray, grow: float) -> list[StemCurve]:

@@ -9,7 +9,8 @@ AORRTC stands for its RRT*-connect and PRM* for its Lazy-PRM*; it has no plain R
 Columns: `env ms` the environment model (cloud -> stems, the same for every planner of a scene);
 `plan ms` the stem model -> the plan (wall clock; `cpu` the same in CPU time); `ctrl s` OPS's
 controller run closed-loop (the execution, computed tick by tick as the arm moves); `cycle s`
-environment + plan + the trajectory's duration (see `runner`).
+environment + plan + the trajectory's duration (see `runner`); `floor s` what no plan through the
+same stops could beat (`checks.cycle_floor`): how far from the optimum each planner's cycle is.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ class RunRecord:
     environment_time_s: float = math.nan  # the cloud to the stem model, shared by all planners of a scene
     rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run (the execution, not planning)
     plan_cpu_s: float = math.nan  # the plan time in CPU time (the planning thread's; a baseline's worker process)
+    cycle_floor_s: float = math.nan  # `checks.cycle_floor` of the trajectory: no plan through its stops is shorter
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,8 @@ class PlannerSummary:
     rollout_time_median_s: float
     cycle_time_mean_s: float
     cycle_time_median_s: float
+    cycle_floor_mean_s: float  # over the same picks: the floor of their stops (see `checks.cycle_floor`)
+    cycle_floor_median_s: float
     nodes_mean: float
     min_clearance_m: float  # smallest over all trajectories
     min_clearance_median_m: float  # median of each trajectory's smallest
@@ -110,6 +114,8 @@ def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[Pla
                 rollout_time_median_s=_stat(np.median, _finite([r.rollout_time_s for r in planned])),
                 cycle_time_mean_s=_stat(np.mean, cycle_times),
                 cycle_time_median_s=_stat(np.median, cycle_times),
+                cycle_floor_mean_s=_stat(np.mean, _finite([r.cycle_floor_s for r in planned])),
+                cycle_floor_median_s=_stat(np.median, _finite([r.cycle_floor_s for r in planned])),
                 nodes_mean=_stat(np.mean, np.array([r.nodes for r in planned], dtype=float)),
                 min_clearance_m=_stat(np.min, clearances),
                 min_clearance_median_m=_stat(np.median, clearances),
@@ -128,7 +134,8 @@ def format_table(rows: Sequence[PlannerSummary]) -> str:
         f"{'planner':<11} {'success':>16} {'coll':>4} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'cpu p50':>7} "
         f"{'[paper s]':>9} "
         f"{'ctrl s':>6} "
-        f"{'cycle s mean':>12} {'p50':>6} {'[paper]':>7} {'nodes':>7} {'[paper]':>7} {'clear mm min':>12} {'p50':>5}"
+        f"{'cycle s mean':>12} {'p50':>6} {'[paper]':>7} {'floor s mean':>12} {'p50':>5} "
+        f"{'nodes':>7} {'[paper]':>7} {'clear mm min':>12} {'p50':>5}"
     )
     lines = [header, "-" * len(header)]
     for r in rows:
@@ -140,6 +147,7 @@ def format_table(rows: Sequence[PlannerSummary]) -> str:
             f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(1000 * r.plan_cpu_median_s, 7, 1)} "
             f"{_f(r.paper_plan_time_s, 9, 2)} {_f(r.rollout_time_median_s, 6, 2)} "
             f"{_f(r.cycle_time_mean_s, 12, 2)} {_f(r.cycle_time_median_s, 6, 2)} {_f(r.paper_cycle_time_s, 7, 2)} "
+            f"{_f(r.cycle_floor_mean_s, 12, 2)} {_f(r.cycle_floor_median_s, 5, 2)} "
             f"{_f(r.nodes_mean, 7, 0)} {_f(r.paper_nodes, 7, 0)} "
             f"{_f(1000 * r.min_clearance_m, 12, 1)} {_f(1000 * r.min_clearance_median_m, 5, 1)}"
             + (f"   paper: {name} {100 * r.paper_success_rate:.2f}%" if r.planner in PAPER_TABLE1 else "")
@@ -149,7 +157,8 @@ def format_table(rows: Sequence[PlannerSummary]) -> str:
 
 
 def _versus(rows: Sequence[PlannerSummary]) -> list[str]:
-    """OPS against each baseline: how many times faster it plans and how much shorter its cycle is."""
+    """OPS against each baseline: how many times faster it plans and how much shorter its cycle is, and how
+    much shorter any plan could be (the floor of the baseline's own picks, planning taking no time)."""
     ops = next((r for r in rows if r.planner == "ops"), None)
     if ops is None:
         return []
@@ -161,9 +170,12 @@ def _versus(rows: Sequence[PlannerSummary]) -> list[str]:
         faster_cpu = r.plan_cpu_median_s / ops.plan_cpu_median_s if ops.plan_cpu_median_s > 0 else math.nan
         shorter_mean = 100.0 * (1.0 - ops.cycle_time_mean_s / r.cycle_time_mean_s)
         shorter_median = 100.0 * (1.0 - ops.cycle_time_median_s / r.cycle_time_median_s)
+        floor_mean = 100.0 * (1.0 - r.cycle_floor_mean_s / r.cycle_time_mean_s)
+        floor_median = 100.0 * (1.0 - r.cycle_floor_median_s / r.cycle_time_median_s)
         lines.append(
             f"ops vs {r.planner}: plan time {faster:.1f}x faster (medians; CPU {faster_cpu:.1f}x); "
-            f"cycle time {shorter_mean:.1f} % shorter (means), {shorter_median:.1f} % (medians)"
+            f"cycle time {shorter_mean:.1f} % shorter (means), {shorter_median:.1f} % (medians); "
+            f"any plan through its stops: at most {floor_mean:.1f} % and {floor_median:.1f} %"
         )
     return lines
 

@@ -16,7 +16,8 @@ Times, the same way for every planner (wall clock, in the process that plans):
 - rollout time (OPS only): computing the task-priority controller closed-loop through the
   waypoints. The controller is the execution: on the arm it runs tick by tick while the arm moves
   (about 1 ms of each 8 ms tick), so it is reported beside the plan time, not in it.
-- cycle time: environment + plan + the trajectory's duration.
+- cycle time: environment + plan + the trajectory's duration; beside it the floor of the trajectory's
+  stops (`checks.cycle_floor`, at the planning limits), which no planner could beat.
 
 The plan time is also taken in CPU time (the planning thread's; a baseline's worker process's), which
 a busy shared machine inflates far less than the wall clock.
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from harvestd.benchmarking.checks import GroundTruthJudge
+from harvestd.benchmarking.checks import GroundTruthJudge, cycle_floor
 from harvestd.benchmarking.report import RunRecord
 from harvestd.config import Config
 from harvestd.control.baselines import (
@@ -45,6 +46,7 @@ from harvestd.control.baselines import (
 )
 from harvestd.control.collision import RobotCapsules
 from harvestd.control.kinematics import ArmKinematics
+from harvestd.control.limiter import JointLimits
 from harvestd.control.ops import OpsPlan, OpsPlanner
 from harvestd.control.pick_plan import plan_pick_ops
 from sim_drivers.greenhouse import PickScene, pick_scene
@@ -113,15 +115,19 @@ def run_bench(
             picks[query.planner, query.seed] = pick
             progress(f"{done}/{len(queries)} seed {query.seed} {query.planner}: {_outcome(pick)}")
     records = []
+    limits = JointLimits.for_plans(config)
     for scene in cases:
         for name in planners:
             pick = picks[name, scene.seed]
-            records.append(_judge(judge, scene, pick))
+            records.append(_judge(judge, limits, config.tool.cut_dwell_s, scene, pick))
     progress(f"done in {time.perf_counter() - started:.0f} s")
     return records
 
 
-def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunRecord:
+def _judge(
+    judge: GroundTruthJudge, floor_limits: JointLimits, cut_dwell_s: float, scene: PickScene, pick: PlannedPick
+) -> RunRecord:
+    """The pick against the scene's truth, with its cycle floor at the limits every planner is timed to."""
     if not pick.ok or pick.q is None or pick.phase is None:
         return RunRecord(
             planner=pick.planner,
@@ -157,6 +163,7 @@ def _judge(judge: GroundTruthJudge, scene: PickScene, pick: PlannedPick) -> RunR
         pick_error_m=check.pick_error_m,
         approach_tilt_deg=check.approach_tilt_deg,
         collided=check.collided,
+        cycle_floor_s=cycle_floor(pick.q, pick.phase, floor_limits, cut_dwell_s),
     )
 
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from ruckig import InputParameter, OutputParameter, Result, Ruckig, Synchronization
+from ruckig import InputParameter, OutputParameter, Result, Ruckig, Synchronization, Trajectory
 
 from harvestd.control.limiter import JointLimits
 
@@ -249,6 +249,28 @@ def rest_to_rest(start: FloatArray, goal: FloatArray, limits: JointLimits, dt: f
     `time_parameterize` times it (a straight segment): a polyline whose segments pass at these samples
     too can always be timed, with exact stops where blends are not free."""
     return _Tracker(limits, dt).run((start, np.zeros(6), np.zeros(6)), goal, 0.0)[0]
+
+
+def minimum_duration(start: FloatArray, goal: FloatArray, limits: JointLimits) -> float:
+    """The shortest time any motion within `limits` takes from rest at `start` to rest at `goal` (s).
+
+    Each joint must itself go from rest to rest within its limits, so no motion, along any path, is
+    shorter than the slowest joint's time-optimal profile (ruckig's, the joints unsynchronised): a floor
+    for any planner between two stops.
+    """
+    inp = InputParameter(6)
+    inp.current_position = [float(x) for x in start]
+    inp.target_position = [float(x) for x in goal]
+    inp.current_velocity = inp.current_acceleration = inp.target_velocity = inp.target_acceleration = [0.0] * 6
+    inp.max_velocity = list(limits.max_velocity)
+    inp.max_acceleration = list(limits.max_acceleration)
+    inp.max_jerk = list(limits.max_jerk)
+    inp.synchronization = Synchronization.No
+    trajectory = Trajectory(6)
+    result = Ruckig(6).calculate(inp, trajectory)
+    if result not in (Result.Working, Result.Finished):
+        raise TrajectoryError(f"ruckig cannot time a rest-to-rest motion ({result})")
+    return float(trajectory.duration)
 
 
 def limit_violation(q: FloatArray, dt: float, limits: JointLimits, tolerance: float = 1e-6) -> str | None:
