@@ -17,6 +17,7 @@ from harvestd.vision.environment import (
     crop_box,
     dbscan_anisotropic,
     fit_cluster,
+    join_fragments,
     radius_outlier_filter,
     voxel_filter,
 )
@@ -248,3 +249,23 @@ def test_a_thick_leaning_cluster_too_wide_for_a_vertical_tube_keeps_a_tube_along
     assert tube.radius < CONFIG.max_stem_radius
     axis = tube.centre(points[:, 2])
     assert np.all(np.hypot(*(points[:, :2] - axis[:, :2]).T) <= tube.radius + 1e-9)
+
+
+def test_a_stem_cut_in_two_is_joined_though_stray_points_bend_one_piece_away_across_the_gap():
+    """Simulated greenhouse seed 16: a stem seen in two pieces (the truss hiding 2 cm of it), the upper
+    piece's bottom bent by where a peduncle leaves the stem; carried on downwards, that piece ran 5 cm
+    from the stem at the pick height, through the hanging truss (W_C refused the pick). The lower piece,
+    carried on upwards, meets the other's axis: one stem."""
+    limits = StemLimits.from_config(CONFIG)
+    truth = stem(0.06, -0.535, z=0.37, lean=(0.3, 0.1))
+    rng = np.random.default_rng(3)
+    peduncle = truth.centre(0.392) + rng.uniform(0.0, 1.0, (120, 1)) * np.array([0.04, -0.003, -0.004])
+    lower = sample_cloud([truth], (0.07, 0.37), per_metre=5000, outliers=0, seed=1)
+    upper = np.concatenate([sample_cloud([truth], (0.39, 0.52), per_metre=5000, outliers=0, seed=2), peduncle])
+    fits = [fit_cluster(points, CAMERA, limits) for points in (lower, upper)]
+    bent = fits[1].stems[0]
+    assert np.linalg.norm(bent.centre(0.368)[:2] - truth.centre(0.368)[:2]) > 0.04  # the piece alone runs off
+    stems, members = join_fragments([f.stems[0] for f in fits], [f.members[0] for f in fits], CAMERA, limits)
+    assert len(stems) == 1 and len(members) == 1
+    for z in (0.1, 0.3, 0.368, 0.38, 0.45, 0.5):
+        assert np.linalg.norm(stems[0].centre(z)[:2] - truth.centre(z)[:2]) < 0.003

@@ -74,7 +74,8 @@ _MAX_SPLIT_STEMS = 6
 _RANSAC_HYPOTHESES = 64  # with two equal stems in a cluster, P(no pure sample) = 0.75^64 ~ 1e-8
 _RANSAC_BAND = 0.012  # m: horizontal distance from a hypothesised line that counts as support
 _STRAY_FRACTION = 0.05  # a split may leave this share of the points unexplained
-_JOIN_DISTANCE = 0.03  # m: pieces whose axes meet this near in the gap between them may be one stem
+_JOIN_DISTANCE = 0.03  # m: pieces one above the other whose axes meet this near (see `join_fragments`) may be one stem
+_JOIN_DEPTH = 0.03  # m: ... compared this far inside each piece's end (where its own points pin it)
 _JOIN_OVERLAP = 0.03  # m: pieces overlapping in z by more than this are side by side, not one above the other
 _SHORT_STEM = 0.12  # m: clusters shorter than this get a quadratic, not a quartic (too little to pin x^4)
 
@@ -592,9 +593,11 @@ def join_fragments(
 ) -> tuple[list[StemCurve], list[FloatArray]]:
     """Stems that DBSCAN cut into pieces along their length (a sparse or strongly leaning stem), joined.
 
-    A short piece extrapolates badly along its end tangent, so two pieces one above the other whose
-    axes meet within `_JOIN_DISTANCE` in the gap between them are refitted as one tube, kept when that
-    tube is thin. Greedy, nearest gap first.
+    A short piece extrapolates badly along its end tangent, so two pieces one above the other whose axes
+    meet within `_JOIN_DISTANCE` are refitted as one tube, kept when that tube is thin. Meet: both carried
+    on into the middle of the gap, or either carried on `_JOIN_DEPTH` into the other. Either, not both: a
+    piece's end bent by a few stray points (where a peduncle leaves the stem) runs wild beyond it, while
+    the other piece's axis, pinned by its whole length, goes on straight into it. Greedy, nearest gap first.
     """
     eye = np.asarray(viewpoint, dtype=float)[:2]
     stems, members = list(stems), list(members)
@@ -607,8 +610,13 @@ def join_fragments(
             gap = above.z_range[0] - below.z_range[1]
             if gap < -_JOIN_OVERLAP:
                 continue
-            z = 0.5 * (above.z_range[0] + below.z_range[1])
-            apart = float(np.linalg.norm(below.centre(z)[:2] - above.centre(z)[:2]))
+            into_above = above.z_range[0] + min(_JOIN_DEPTH, above.z_range[1] - above.z_range[0])
+            into_below = below.z_range[1] - min(_JOIN_DEPTH, below.z_range[1] - below.z_range[0])
+            in_gap = 0.5 * (above.z_range[0] + below.z_range[1])
+            apart = min(
+                float(np.linalg.norm(below.centre(z)[:2] - above.centre(z)[:2]))
+                for z in (in_gap, into_above, into_below)
+            )
             if apart <= _JOIN_DISTANCE:
                 pairs.append((gap, i, j))
         for _, i, j in sorted(pairs):
