@@ -12,7 +12,7 @@ from stem_scenes import sample_cloud, stem
 
 from harvestd.cli import main
 from harvestd.config import Config
-from harvestd.control.collision import RobotCapsules, StemObstacles
+from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.pick_plan import plan_pick_ops
@@ -192,8 +192,6 @@ def test_a_greenhouse_pick_end_to_end_clear_of_the_true_stems(tmp_path):
     kin = ArmKinematics.from_config(CONFIG)
     q = np.array(plan["trajectory"]["q"])
     held = np.isin(plan["trajectory"]["phase"], ["retract", "place"])
-    from harvestd.control.collision import clearance
-
     truth = clearance(kin, q, StemObstacles(scene.greenhouse.stems), RobotCapsules.from_tool_config(CONFIG.tool), held)
     assert truth.min() > 0.0
 
@@ -221,3 +219,21 @@ def test_the_arm_comes_to_rest_at_the_entry_and_keeps_to_the_approach_line():
     for sample in q[at_entry : at_pick + 1]:
         offset = kinematics.fk(sample)[:3, 3] - start
         assert np.linalg.norm(offset - (offset @ direction) * direction) < 0.01
+
+
+def test_the_retimed_path_passes_the_lift_without_stopping_and_clear_of_the_true_stems():
+    """The controller stops at the lift (straight up between converging stems, then out at that height);
+    re-timed, the corner is blended where that keeps clear: on this scene of the bench 0.25 s shorter than
+    resting there (over the bench's lifted scenes, 5.89 -> 5.46 s on average)."""
+    scene = pick_scene(28)
+    plan, ops, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, CONFIG)
+    assert plan.ok, plan.reason
+    assert ops.chosen.lift > 0.0
+    q, phase = plan.trajectory.q, np.array(plan.trajectory.phase)
+    speed = np.abs(np.diff(q, axis=0)).max(axis=1) / plan.trajectory.dt
+    after_cut = int(np.flatnonzero(phase == "cut")[-1])
+    assert speed[after_cut + 5 : -5].min() > 0.01  # rad/s: no rest between the cut and the place pose
+    held = np.isin(phase, ["retract", "place"])
+    capsules = RobotCapsules.from_tool_config(CONFIG.tool)
+    truth = clearance(ArmKinematics.from_config(CONFIG), q, StemObstacles(scene.greenhouse.stems), capsules, held)
+    assert truth.min() > 0.0

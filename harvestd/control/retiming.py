@@ -3,10 +3,11 @@
 The task-priority controller finds a good path (around the stems, onto the approach line, with the
 yaw aligned) but walks it slowly: its sigmoid gains and its convergence onto each waypoint spend
 most of the pick creeping. The path is kept and its timing replaced by the one the baselines get
-(`time_parameterization`): each stretch between the waypoints the plan stops at (pick, lift, place)
-becomes a joint-space polyline and ruckig runs it at the speed, acceleration and jerk limits, blending
-through the inner vertices within `controller.retime_blend_radius` (`retime_joint_blend_radius` in the
-joint-space moves; shrunk, corner by corner, where the blend is not free). The polyline:
+(`time_parameterization`): each stretch between the samples it is told to rest at (the pick, the
+place pose, perhaps the lift) becomes a joint-space polyline and ruckig runs it at the speed,
+acceleration and jerk limits, blending through the inner vertices within
+`controller.retime_blend_radius` (`retime_joint_blend_radius` in the joint-space moves; shrunk, corner
+by corner, where the blend is not free). The polyline:
 
 - keeps every controller sample within `controller.retime_path_tolerance` (Ramer-Douglas-Peucker),
   with a vertex at each change of phase and where a joint-space move meets a Cartesian one;

@@ -26,13 +26,17 @@ up to there are kept for diagnosis.
 
 A successful rollout's path is then re-timed (`retiming.retime`, with `controller.retime`) at the
 planning limits (`JointLimits.for_plans`: a little inside the arm's, so that the servo loop's limiter,
-at the arm's, sends the stream unchanged): the controller walks it far below them. When no re-timed
-path keeps clear of the stems, the controller's own timing is kept.
+at the arm's, sends the stream unchanged): the controller walks it far below them. The re-timed path
+rests at the pick and the place pose; at the lift only when that comes out faster than blending past
+it where the blend keeps clear. When no re-timed path keeps clear of the stems, the controller's own
+timing is kept.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import math
 import time
 from collections import Counter
@@ -118,6 +122,7 @@ def rollout(
     pick_error, pick_tilt = math.inf, math.inf
     timeout = math.ceil(c.segment_timeout_s / dt)
     stops: list[int] = []
+    lift: int | None = None  # the sample where the controller stopped at the lift waypoint
 
     def finish(ok: bool, reason: str | None) -> RolloutResult:
         trajectory = Trajectory(dt, np.array(samples), tuple(phases))
@@ -195,28 +200,35 @@ def rollout(
                 joint_space.append(waypoint.joints is not None)
         if waypoint.stop:
             stops.append(len(samples) - 1)
+            if waypoint.name == "lift":
+                lift = len(samples) - 1
     if c.retime:
-        try:
-            timed = retime(
-                np.array(samples),
-                phases,
-                joint_space,
-                stops,
-                JointLimits.for_plans(config),
-                dt,
-                config.tool.cut_dwell_s,
-                c.retime_path_tolerance,
-                c.retime_blend_radius,
-                c.retime_joint_blend_radius,
-                c.retime_clearance,
-                stems,
-                _row_front(waypoints, config),
-                kinematics,
-                capsules,
-            )
-        except TrajectoryError:
-            return finish(True, None)  # the controller's own timing, checked above
-        samples, phases = list(timed.q), list(timed.phase)
+        retimed = functools.partial(
+            retime,
+            np.array(samples),
+            phases,
+            joint_space,
+            limits=JointLimits.for_plans(config),
+            dt=dt,
+            cut_dwell_s=config.tool.cut_dwell_s,
+            path_tolerance=c.retime_path_tolerance,
+            blend_radius=c.retime_blend_radius,
+            joint_blend_radius=c.retime_joint_blend_radius,
+            keep_clearance=c.retime_clearance,
+            stems=stems,
+            row_front=_row_front(waypoints, config),
+            kinematics=kinematics,
+            capsules=capsules,
+        )
+        # The lift is an exact corner of the controller's walk (straight up, then out at that height, as W_C
+        # checked); re-timed, it is blended where that keeps clear, unless stopping there is faster.
+        timings = []
+        for stop_set in (stops,) if lift is None else ([s for s in stops if s != lift], stops):
+            with contextlib.suppress(TrajectoryError):
+                timings.append(retimed(stops=stop_set))
+        if timings:  # else the controller's own timing, checked above
+            timed = min(timings, key=lambda t: t.duration_s)
+            samples, phases = list(timed.q), list(timed.phase)
     return finish(True, None)
 
 
