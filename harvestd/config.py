@@ -183,6 +183,7 @@ class ControllerConfig:
     retime_blend_radius: float = _opt(0.8, 0.0, 3.0)
     retime_joint_blend_radius: float = _opt(1.6, 0.0, 3.0)
     retime_clearance: float = _opt(0.01, 0.0, 0.5)
+    retime_final_approach: float = _opt(0.05, 0.0, 0.2)
 
 
 @dataclass(frozen=True)

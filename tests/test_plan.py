@@ -237,3 +237,20 @@ def test_the_retimed_path_passes_the_lift_without_stopping_and_clear_of_the_true
     capsules = RobotCapsules.from_tool_config(CONFIG.tool)
     truth = clearance(ArmKinematics.from_config(CONFIG), q, StemObstacles(scene.greenhouse.stems), capsules, held)
     assert truth.min() > 0.0
+
+
+def test_the_last_5_cm_of_the_approach_run_along_the_approach_axis(rolled_out):
+    """Where the open gripper slides onto the peduncle the stream runs straight along the approach axis: the
+    controller converges onto the pick pose off it, and blending cut that further (over 40 bench scenes,
+    9 mm median and up to 20 mm off within 2 cm of the pick; the blend rushed those last 5 cm in one tick)."""
+    plan, _, _ = rolled_out
+    q, phase = plan.trajectory.q, np.array(plan.trajectory.phase)
+    kinematics = ArmKinematics.from_config(CONFIG)
+    at_cut = kinematics.fk(q[int(np.flatnonzero(phase == "cut")[-1])])
+    tcp = np.array([kinematics.fk(sample)[:3, 3] for sample in q[phase == "approach"]]) - at_cut[:3, 3]
+    final = np.linalg.norm(tcp, axis=1) <= CONFIG.controller.retime_final_approach
+    assert final.sum() > 10
+    along = tcp[final] @ at_cut[:3, 2]
+    assert np.all(along <= 1e-6)  # behind the pick, coming forward
+    lateral = np.linalg.norm(tcp[final] - along[:, None] * at_cut[:3, 2], axis=1)
+    assert lateral.max() < 0.002

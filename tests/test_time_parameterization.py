@@ -98,3 +98,37 @@ def test_the_minimum_duration_is_the_time_optimal_profile_of_the_slowest_joint()
         together = minimum_duration(ZIGZAG[0], goal, LIMITS)
         assert together == pytest.approx(alone, abs=1e-6)
         assert together <= len(rest_to_rest(ZIGZAG[0], goal, LIMITS, DT)) * DT + 1e-9
+
+
+def _on_segment(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return _distance_to_segment(q, a, b) < 1e-9
+
+
+def test_a_final_line_is_entered_at_speed_and_followed_exactly_to_rest():
+    """The last stretch of an approach: not blended into, but entered moving along it and run straight."""
+    vias, goal = ZIGZAG[:4], ZIGZAG[3] + np.array([0.1, -0.05, 0.08, 0.0, 0.02, 0.0])
+    move = Move(vias, ("approach",) * 3, final_line=goal)
+    timed = time_parameterize([move], LIMITS, DT, 0.3, always_free)
+    assert limit_violation(timed.q, DT, LIMITS) is None
+    assert np.allclose(timed.q[-1], goal, atol=1e-12) and np.abs(timed.q[-1] - timed.q[-2]).max() / DT < 1e-3
+    near_start = int(np.argmin(np.linalg.norm(timed.q - vias[-1], axis=1)))
+    after = timed.q[near_start + 1 :]
+    assert _on_segment(after, vias[-1], goal).all()  # from the line's start on, on it
+    assert np.linalg.norm(timed.q[near_start + 1] - timed.q[near_start]) / DT > 0.05  # rad/s: arriving at speed
+    assert not _on_segment(timed.q[near_start - 5 : near_start - 1], vias[-1], goal).any()  # coming from elsewhere
+
+
+def test_a_final_line_whose_entry_at_speed_is_not_free_is_entered_from_rest():
+    vias, goal = ZIGZAG[:4], ZIGZAG[3] + np.array([0.1, -0.05, 0.08, 0.0, 0.02, 0.0])
+
+    def on_the_polyline(q: np.ndarray, phase: str) -> np.ndarray:
+        """Near the line's start, only the polyline itself and the line are free."""
+        near = np.linalg.norm(q - vias[-1], axis=1) < 0.05
+        on = np.minimum(_distance_to_segment(q, vias[-2], vias[-1]), _distance_to_segment(q, vias[-1], goal)) < 1e-9
+        return ~near | on
+
+    timed = time_parameterize([Move(vias, ("approach",) * 3, final_line=goal)], LIMITS, DT, 0.3, on_the_polyline)
+    assert on_the_polyline(timed.q, "approach").all()
+    at_start = int(np.argmin(np.linalg.norm(timed.q - vias[-1], axis=1)))
+    assert np.linalg.norm(timed.q[at_start] - vias[-1]) < 1e-9  # it stopped there
+    assert _on_segment(timed.q[at_start:], vias[-1], goal).all()

@@ -62,6 +62,8 @@ _ROUNDING = 1e-9  # m: the same configuration's margins, computed in another bat
 # blend radius over `_TIGHTEN` with `_ATTEMPTS` path tolerances, each `_TIGHTEN` times finer.
 _ATTEMPTS = 3
 _TIGHTEN = 2.0
+_FINAL_STEP = 0.002  # m: the final approach's line is followed by IK this finely back from the pick ...
+_FINAL_BRANCH_STEP = 0.05  # rad: ... no joint moving more than this from one step to the next (else another branch)
 
 
 @dataclass(frozen=True)
@@ -171,6 +173,7 @@ def retime(
     row_front: RowFront | None,
     kinematics: ArmKinematics,
     capsules: RobotCapsules,
+    final_approach: float = 0.0,
 ) -> TimedTrajectory:
     """The path of the samples `q` (N, 6) re-timed, resting at the sample indices `stops` (the last included).
 
@@ -195,6 +198,7 @@ def retime(
         # A phase's segments leave from the sample before its first (the previous phase's last).
         surroundings.keep(str(label), q[max(int(rows[0]) - 1, 0) : int(rows[-1]) + 1], keep_clearance)
     shortcuts = np.asarray(joint_space, dtype=bool)
+    final = _final_approach(q, cut, final_approach, kinematics, surroundings) if final_approach > 0.0 else None
 
     attempts = [(1.0, path_tolerance)]
     attempts += [(1.0 / _TIGHTEN, path_tolerance / _TIGHTEN**k) for k in range(_ATTEMPTS)]
@@ -203,14 +207,20 @@ def retime(
         start = 0
         for end in ends:
             if end > start:
-                stretch = slice(start, end + 1)
-                polyline = _polyline(
-                    q[stretch], labels_for_check[stretch], shortcuts[stretch], tolerance, surroundings.chord_is_free
+                stretch_q, stretch_labels = q[start : end + 1], labels_for_check[start : end + 1]
+                stretch_shortcuts, final_line = shortcuts[start : end + 1], None
+                if final is not None and end == cut[-1] and start < final.index:
+                    # Up to where the final approach starts, then along it exactly.
+                    cut_at = final.index - start
+                    stretch_q = np.concatenate([stretch_q[:cut_at], final.start[None, :]])
+                    stretch_labels, stretch_shortcuts = stretch_labels[: cut_at + 1], stretch_shortcuts[: cut_at + 1]
+                    final_line = q[int(cut[-1])]
+                vertices, joint_corners = _polyline(
+                    stretch_q, stretch_labels, stretch_shortcuts, tolerance, surroundings.chord_is_free
                 )
-                vertices, joint_corners = polyline
                 radii = share * np.where(joint_corners, joint_blend_radius, blend_radius)
-                segment_labels = tuple(str(labels_for_check[stretch][b + 1]) for b in vertices[:-1])
-                program.append(Move(q[stretch][vertices].copy(), segment_labels, radii))
+                segment_labels = tuple(str(stretch_labels[b + 1]) for b in vertices[:-1])
+                program.append(Move(stretch_q[vertices].copy(), segment_labels, radii, final_line))
             if end == cut[-1]:
                 program.append(Dwell(Phase.CUT.value, cut_dwell_s))
             start = end
@@ -219,6 +229,54 @@ def retime(
         except TrajectoryError:
             continue
     raise TrajectoryError(f"no re-timed path down to {tolerance:g} rad keeps clear of the stems")
+
+
+@dataclass(frozen=True)
+class _FinalApproach:
+    """The last stretch onto the pick: straight (in joint space) from `start`, the configuration
+    `final_approach` back from the pick pose along its approach axis, to the pick configuration; it takes
+    over from the controller's sample `index`."""
+
+    index: int
+    start: FloatArray  # (6,)
+
+
+def _final_approach(
+    q: FloatArray, cut: NDArray[np.int64], distance: float, kinematics: ArmKinematics, surroundings: _Surroundings
+) -> _FinalApproach | None:
+    """The longest straight final approach of at most `distance` (down to a fifth of it) onto the
+    configuration where the cut happens that is free and on that configuration's branch; None when there
+    is none (the approach is then re-timed like the rest).
+
+    The controller converges onto the pick pose millimetres to centimetres off the approach axis in its
+    last centimetres, and a blend cut them further (9 mm median within 2 cm of the pick over 40 scenes),
+    where the open gripper has to slide straight onto the peduncle. Straight in joint space between ends
+    on the axis, the TCP keeps within 2 mm of it over 5 cm (30 scenes): exact limits, no curvature; where
+    those 2 mm are not free, a shorter line strays less.
+    """
+    q_cut = q[int(cut[-1])]
+    pose = kinematics.fk(q_cut)
+    axis = pose[:3, 2]
+    tcp = np.array([kinematics.fk(sample)[:3, 3] for sample in q[: int(cut[0]) + 1]])
+    steps = math.ceil(distance / _FINAL_STEP)
+    step = distance / steps
+    on_axis = [q_cut]  # every `step` back along the axis, on the pick configuration's branch
+    for k in range(1, steps + 1):
+        T = pose.copy()
+        T[:3, 3] -= k * step * axis
+        solutions = kinematics.ik(T, on_axis[-1])
+        if not len(solutions) or float(np.max(np.abs(solutions[0] - on_axis[-1]))) > _FINAL_BRANCH_STEP:
+            break  # the line leaves the branch here
+        on_axis.append(solutions[0])
+    label = Phase.APPROACH.value
+    for count in range(len(on_axis) - 1, max(1, len(on_axis) // 5) - 1, -1):
+        far = np.flatnonzero(np.linalg.norm(tcp - pose[:3, 3], axis=1) >= count * step)
+        if not far.size or far[-1] < 1:
+            continue
+        index, start = int(far[-1]), on_axis[count]
+        if surroundings.chord_is_free(start, q_cut, label) and surroundings.chord_is_free(q[index - 1], start, label):
+            return _FinalApproach(index, start)
+    return None
 
 
 def _polyline(

@@ -219,6 +219,7 @@ def rollout(
             row_front=_row_front(waypoints, config),
             kinematics=kinematics,
             capsules=capsules,
+            final_approach=c.retime_final_approach,
         )
         # The lift is an exact corner of the controller's walk (straight up, then out at that height, as W_C
         # checked); re-timed, it is blended where that keeps clear, unless stopping there is faster.

@@ -14,6 +14,7 @@ polyline.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -36,6 +37,8 @@ LIMIT_MARGIN = 0.99
 _SHRINK = 4.0  # a colliding corner's blend radius is divided by this per repair
 _MIN_BLEND_RAD = 0.01
 _AT_REST = 1e-9  # rad/s, rad/s^2: ruckig's arrival, to rounding
+# A final line is entered at these shares of its entry speed (0: from rest at its start), the quickest free.
+_ENTRY_SHARES = (1.0, 0.5, 0.25, 0.0)
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,9 @@ class Move:
     waypoints: FloatArray  # (n, 6); the first is where the arm is when the move starts
     phases: tuple[str, ...]  # the label of each of the n - 1 segments
     radii: FloatArray | None = None  # (n - 2,) rad: each inner via's blend radius; None: the program's
+    # (6,): after the last waypoint the arm goes on straight to here and rests, entering this line at speed
+    # along it rather than blending into it (the last stretch of an approach); labelled like the last segment.
+    final_line: FloatArray | None = None
 
     def __post_init__(self) -> None:
         if self.waypoints.ndim != 2 or self.waypoints.shape[1] != 6 or len(self.waypoints) < 2:
@@ -53,6 +59,8 @@ class Move:
             raise ValueError(f"{len(self.waypoints) - 1} segments but {len(self.phases)} phase labels")
         if self.radii is not None and np.shape(self.radii) != (len(self.waypoints) - 2,):
             raise ValueError(f"{len(self.waypoints) - 2} inner via points but radii of shape {np.shape(self.radii)}")
+        if self.final_line is not None and np.shape(self.final_line) != (6,):
+            raise ValueError(f"a final line ends at 6 joints, got shape {np.shape(self.final_line)}")
 
 
 @dataclass(frozen=True)
@@ -108,7 +116,8 @@ def time_parameterize(
         if not np.allclose(item.waypoints[0], last_q, atol=1e-9):
             raise ValueError("a move must start where the previous one ended")
         q, qd, qdd, labels = _blend_move(item, limits, dt, blend_radius, motion_is_free)
-        q[-1] = item.waypoints[-1]  # ruckig finishes there to rounding; the next move starts exactly there
+        # ruckig finishes there to rounding; the next move starts exactly there
+        q[-1] = item.waypoints[-1] if item.final_line is None else item.final_line
         chunks.append((q, qd, qdd, labels))
     return TimedTrajectory(
         dt=dt,
@@ -134,6 +143,7 @@ def _blend_move(
     waypoints = move.waypoints
     radii = np.full(len(waypoints) - 2, blend_radius) if move.radii is None else np.array(move.radii, dtype=float)
     tracker = _Tracker(limits, dt)
+    final = None if move.final_line is None else _FinalLine(waypoints[-1], move.final_line, limits)
     lower, upper = np.asarray(limits.lower), np.asarray(limits.upper)
     rest = (waypoints[0].copy(), np.zeros(6), np.zeros(6))
     # segments[k]: the samples (q, qd, qdd) of segment k, after the state it starts from.
@@ -142,9 +152,12 @@ def _blend_move(
     while k < len(waypoints) - 1:
         start = rest if k == 0 else tuple(part[-1] for part in segments[k - 1])
         last = k + 1 == len(waypoints) - 1
-        samples = tracker.run(start, waypoints[k + 1], 0.0 if last else radii[k])
-        stretch = np.concatenate([start[0][None, :], samples[0]])
-        free = motion_is_free(stretch, move.phases[k])[1:]
+        if last and final is not None:
+            samples, free = _onto_final_line(tracker, start, final, move.phases[k], motion_is_free)
+        else:
+            samples = tracker.run(start, waypoints[k + 1], 0.0 if last else radii[k])
+            stretch = np.concatenate([start[0][None, :], samples[0]])
+            free = motion_is_free(stretch, move.phases[k])[1:]
         free &= np.all((samples[0] >= lower) & (samples[0] <= upper), axis=1)
         if free.all():
             del segments[k:]
@@ -164,6 +177,79 @@ def _blend_move(
     return q, qd, qdd, labels
 
 
+def _onto_final_line(
+    tracker: _Tracker,
+    start: tuple[FloatArray, FloatArray, FloatArray],
+    final: _FinalLine,
+    phase: str,
+    motion_is_free: MotionCheck,
+) -> tuple[tuple[FloatArray, FloatArray, FloatArray], BoolArray]:
+    """The last segment onto the final line and along it: the quickest free one of entering the line at its
+    entry speed, at fractions of it, or from rest at its start; else the quickest of all (not free)."""
+    best: tuple[tuple[FloatArray, FloatArray, FloatArray], BoolArray] | None = None
+    for share in _ENTRY_SHARES:
+        speed = share * final.entry_speed
+        if speed > 0.0:
+            onto, lead = tracker.run_onto(start, final.start, speed * final.chord)
+        else:
+            onto, lead = tracker.run(start, final.start, 0.0), 0.0
+        samples = _concatenate(onto, final.sampled(speed, lead, tracker.dt, first=speed > 0.0))
+        free = motion_is_free(np.concatenate([start[0][None, :], samples[0]]), phase)[1:]
+        if best is None or (free.all(), -len(samples[0])) > (best[1].all(), -len(best[0][0])):
+            best = (samples, free)
+    assert best is not None
+    return best
+
+
+class _FinalLine:
+    """A straight joint-space segment followed exactly: a jerk-limited profile along it at the limits of the
+    joint that limits it (as from rest, `_Tracker._run_line`), entered at the fastest speed from which it
+    can brake to rest within `_BRAKING_ROOM` of its length."""
+
+    _BRAKING_ROOM = 0.9
+
+    def __init__(self, start: FloatArray, goal: FloatArray, limits: JointLimits) -> None:
+        self.start = np.asarray(start, dtype=float)
+        self.chord = np.asarray(goal, dtype=float) - self.start  # dq per unit of the line's parameter
+        moving = np.abs(self.chord) > 1e-12
+        self.v, self.a, self.j = (
+            LIMIT_MARGIN * float(np.min(np.asarray(bound)[moving] / np.abs(self.chord[moving])))
+            if moving.any()
+            else 1e9
+            for bound in (limits.max_velocity, limits.max_acceleration, limits.max_jerk)
+        )
+        lo, hi = 0.0, self.v
+        for _ in range(50):  # bisection: the braking distance grows with the speed
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self._braking_distance(mid) <= self._BRAKING_ROOM else (lo, mid)
+        self.entry_speed = lo
+
+    def _braking_distance(self, speed: float) -> float:
+        """From `speed` at zero acceleration to rest, jerk-limited."""
+        if speed >= self.a * self.a / self.j:
+            return 0.5 * speed * (speed / self.a + self.a / self.j)
+        return speed * math.sqrt(speed / self.j)
+
+    def sampled(self, speed: float, lead: float, dt: float, first: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Samples (q, qd, qdd) along the line entered at `speed`, at `lead` + k dt after its start (from k = 0
+        when `first`, else from k = 1: the sample at its start is already there), to rest at its end."""
+        inp = InputParameter(1)
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [speed], [0.0]
+        inp.target_position, inp.target_velocity, inp.target_acceleration = [1.0], [0.0], [0.0]
+        inp.max_velocity, inp.max_acceleration, inp.max_jerk = [self.v], [self.a], [self.j]
+        profile = Trajectory(1)
+        if Ruckig(1).calculate(inp, profile) not in (Result.Working, Result.Finished):
+            raise TrajectoryError("ruckig cannot time the final line")
+        times = np.arange(lead if first else lead + dt, profile.duration + dt, dt)
+        state = np.array([[p[0] for p in profile.at_time(float(min(t, profile.duration)))] for t in times])
+        state[-1] = (1.0, 0.0, 0.0)  # the last sample is the end, at rest
+        return self.start + state[:, :1] * self.chord, state[:, 1:2] * self.chord, state[:, 2:3] * self.chord
+
+
+def _concatenate(*parts: tuple[FloatArray, FloatArray, FloatArray]) -> tuple[FloatArray, FloatArray, FloatArray]:
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[return-value]
+
+
 class _Tracker:
     """Ruckig at the servo period toward one via point from a given state, at the limits less the margin.
 
@@ -177,6 +263,7 @@ class _Tracker:
             LIMIT_MARGIN * np.asarray(bound)
             for bound in (limits.max_velocity, limits.max_acceleration, limits.max_jerk)
         )
+        self.dt = dt
         self._otg = Ruckig(6, dt)
         self._inp = InputParameter(6)
         self._out = OutputParameter(6)
@@ -218,6 +305,40 @@ class _Tracker:
             out.pass_to_input(inp)
             if result == Result.Finished or np.linalg.norm(np.asarray(out.new_position) - target) <= radius:
                 return np.array(qs), np.array(qds), np.array(qdds)
+
+    def run_onto(
+        self, start: tuple[FloatArray, FloatArray, FloatArray], target: FloatArray, velocity: FloatArray
+    ) -> tuple[tuple[FloatArray, FloatArray, FloatArray], float]:
+        """Samples from `start` to `target`, arriving with `velocity` (time-synchronised), before the arrival;
+        and how long after the arrival the next sample is due (s, in [0, dt))."""
+        inp, out = self._inp, self._out
+        inp.current_position, inp.current_velocity, inp.current_acceleration = ([float(x) for x in v] for v in start)
+        inp.target_position = [float(x) for x in target]
+        inp.target_velocity = [float(x) for x in velocity]
+        inp.synchronization = Synchronization.Time
+        self._otg.reset()
+        qs: list[list[float]] = []
+        qds: list[list[float]] = []
+        qdds: list[list[float]] = []
+        try:
+            while True:
+                result = self._otg.update(inp, out)
+                if result == Result.Finished:
+                    lead = out.time - out.trajectory.duration
+                    return (
+                        np.array(qs).reshape(-1, 6),
+                        np.array(qds).reshape(-1, 6),
+                        np.array(qdds).reshape(-1, 6),
+                    ), lead
+                if result != Result.Working:
+                    raise TrajectoryError(f"ruckig: {result}")
+                qs.append(list(out.new_position))
+                qds.append(list(out.new_velocity))
+                qdds.append(list(out.new_acceleration))
+                out.pass_to_input(inp)
+        finally:
+            inp.target_velocity = [0.0] * 6
+            inp.synchronization = Synchronization.Phase
 
     def _run_line(self, q0: FloatArray, target: FloatArray, radius: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         chord = target - q0
