@@ -7,9 +7,11 @@ For each scene of `sim_drivers.greenhouse.pick_scene(seed)` the pick is planned 
 ground truth: success is a trajectory that reaches the pick pose within 5 mm with the approach axis
 within 2 degrees of horizontal, no sample of which has the arm (or, from the first retract sample on,
 the held truss) touching a true stem. Every sample's joint position, speed, acceleration and jerk are
-checked against the limits too. Plan time covers stem model -> sub-spaces -> pose -> waypoints (as
-`harvestd bench` times every planner); the environment model (cloud -> stems) and the rollout's
-compute time (it stands in for real-time execution) are reported apart.
+checked against the limits too, and how straight the TCP comes onto the pick along its approach axis
+(the farthest it strays from the axis within 2 and 5 cm of the pick). Plan time covers stem model ->
+sub-spaces -> pose -> waypoints (as `harvestd bench` times every planner); the environment model
+(cloud -> stems) and the rollout's compute time (it stands in for real-time execution) are reported
+apart.
 Timings are wall-clock and CPU time on a shared machine: quote them with its load.
 """
 
@@ -52,6 +54,19 @@ def within_limits(q: np.ndarray, dt: float, limits: JointLimits) -> bool:
     )
 
 
+def off_axis(q: np.ndarray, phase: tuple[str, ...], kinematics: object, within: float) -> float:
+    """The farthest the TCP strays from the approach axis at the cut over the approach samples within
+    `within` of the pick (m)."""
+    labels = np.asarray(phase)
+    at_cut = kinematics.fk(q[int(np.flatnonzero(labels == "cut")[-1])])  # type: ignore[attr-defined]
+    tcp = np.array([kinematics.fk(x)[:3, 3] for x in q[labels == "approach"]]) - at_cut[:3, 3]  # type: ignore[attr-defined]
+    near = tcp[np.linalg.norm(tcp, axis=1) <= within]
+    if not len(near):
+        return 0.0
+    along = near @ at_cut[:3, 2]
+    return float(np.linalg.norm(near - along[:, None] * at_cut[:3, 2], axis=1).max())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=200)
@@ -66,6 +81,7 @@ def main() -> None:
     limits = JointLimits.for_plans(config)
     outcomes: Counter[str] = Counter()
     plan_times, plan_cpu, rollout_times, durations, cycles, lifts = [], [], [], [], [], []
+    off_axis_mm: list[tuple[float, float]] = []  # within 2 cm, within 5 cm of the pick
     environment_times: list[float] = []
     started = time.perf_counter()
     for seed in range(args.seed, args.seed + args.scenes):
@@ -100,6 +116,8 @@ def main() -> None:
             durations.append(plan.duration_s)
             cycles.append(plan.cycle_time_s)
             lifts.append(ops.chosen.lift if ops.chosen else 0.0)
+            q, phase = result.trajectory.q, result.trajectory.phase
+            off_axis_mm.append(tuple(1000 * off_axis(q, phase, kinematics, d) for d in (0.02, 0.05)))  # type: ignore[arg-type]
         if args.verbose and (touched or not reached or not limited):
             phase = result.trajectory.phase[int(np.argmin(clear))]
             print(f"seed {seed}: touched {touched} ({clear.min() * 1000:.1f} mm in {phase}), reached {reached}", end="")
@@ -123,6 +141,12 @@ def main() -> None:
         print(f"  trajectory     median {np.median(durations):6.2f} s  p90 {np.percentile(durations, 90):6.2f} s")
         print(f"  cycle time     median {np.median(cycles):6.2f} s  p90 {np.percentile(cycles, 90):6.2f} s")
         print(f"  picks lifting the truss: {np.count_nonzero(np.asarray(lifts) > 0)}")
+        for k, within in enumerate((2, 5)):
+            off = np.array([o[k] for o in off_axis_mm])
+            print(
+                f"  off the approach axis within {within} cm of the pick: median {np.median(off):5.1f} mm"
+                f"  p90 {np.percentile(off, 90):5.1f} mm  max {off.max():5.1f} mm"
+            )
     print(f"  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
