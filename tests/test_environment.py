@@ -269,3 +269,14 @@ def test_a_stem_cut_in_two_is_joined_though_stray_points_bend_one_piece_away_acr
     assert len(stems) == 1 and len(members) == 1
     for z in (0.1, 0.3, 0.368, 0.38, 0.45, 0.5):
         assert np.linalg.norm(stems[0].centre(z)[:2] - truth.centre(z)[:2]) < 0.003
+
+
+def test_pieces_of_two_stems_one_above_the_other_stay_apart():
+    """One stem seen only below, a neighbour 4 cm beside it seen only above, 6 cm higher: no axis, carried
+    on, meets the other's (one quartic would bend across the gap through both, thin enough to pass)."""
+    limits = StemLimits.from_config(CONFIG)
+    lower = sample_cloud([stem(0.0, -0.5, z=0.3)], (0.07, 0.27), per_metre=5000, outliers=0, seed=1)
+    upper = sample_cloud([stem(0.04, -0.5, z=0.3)], (0.33, 0.55), per_metre=5000, outliers=0, seed=2)
+    fits = [fit_cluster(points, CAMERA, limits) for points in (lower, upper)]
+    stems, _ = join_fragments([f.stems[0] for f in fits], [f.members[0] for f in fits], CAMERA, limits)
+    assert len(stems) == 2
