@@ -42,7 +42,7 @@ def main() -> None:
         pick = scene.pick_point
         rng = np.random.default_rng(seed)
         pitch = PIXEL_PITCH * np.sqrt(len(scene.cloud) / args.points)  # points scale with 1 / pitch^2
-        cloud = sample_stem_cloud(scene.greenhouse, pick, half, camera, rng, pixel_pitch=pitch)
+        cloud = sample_stem_cloud(scene.greenhouse.stems, pick, half, camera, rng, pixel_pitch=pitch)
         sizes.append(len(cloud))
         for _ in range(args.repeats):
             started, started_cpu = time.perf_counter(), time.thread_time()

@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     perceive.add_argument("--seed", type=_non_negative_int, default=None, metavar="S")
     perceive.add_argument("--json", action="store_true", help="print one JSON object")
 
-    bench = command("bench", "the paper's Table 1 on simulated scenes, all planners side by side")
+    bench = command("bench", "the paper's Table 1 on simulated scene families, judged against their truth")
     bench.add_argument("--scenes", type=_positive_int, default=50, metavar="N")
     bench.add_argument("--seed", type=_non_negative_int, default=0, metavar="S")
     bench.add_argument(
@@ -49,7 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--out", default="bench-results", metavar="DIR", help="where the CSV and PNG go")
     bench.add_argument(
-        "--workers", type=_positive_int, default=2, metavar="N", help="worker processes for the sampling-based planners"
+        "--workers", type=_positive_int, default=2, metavar="N", help="worker processes for the truth and the baselines"
+    )
+    bench.add_argument(
+        "--truth-cache",
+        default=None,
+        metavar="DIR",
+        help="where the truth's verdicts are kept (default: $XDG_CACHE_HOME/harvestd/truth); 'none': nowhere",
     )
 
     sim_arm = command("sim-arm", "the simulated AUBO ARCS controller alone")

@@ -66,6 +66,7 @@ class ToolConfig:
     truss_radius: float = _opt(0.06, POSITIVE, 0.3)
     truss_top: float = _opt(0.02, 0.0, 1.0)
     truss_bottom: float = _opt(0.20, POSITIVE, 1.0)
+    either_way_up: bool = True
     gripper_output: int = _opt(0, 0, 15)
     cutter_output: int = _opt(1, 0, 15)
     cut_dwell_s: float = _opt(0.5, 0.0, 10.0)

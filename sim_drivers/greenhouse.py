@@ -3,25 +3,17 @@
 Layout (the arm's base frame, metres, z up). One row of stems runs along x about 0.6 m in front of the
 base (along -y). Each stem hangs from the crop wire (z 1.6-2.0) to the ground (z = -0.8) with a lean, a
 bow and, for some neighbours, a lean that makes them converge lower down; its truth is a `StemCurve`
-(quartics x(z), y(z) over the whole length, radius 4-8 mm), the geometry the planner, the collision
-checks and the renderer share. A truss hangs from a peduncle that leaves its stem towards the aisle;
-the cutting point on the peduncle (the pick point) is 75-105 mm from that stem's axis, so the truss
-(4-10 fruits of radius 15-30 mm) hangs clear under it. Leaves are pruned below and around the ripe
-trusses; a few remain higher up as distractors.
+(quartics x(z), y(z) over the whole length, radius 4-8 mm), the geometry the renderer and the bench's
+truth use. A truss hangs from a peduncle that leaves its stem towards the aisle; the cutting point on
+the peduncle (the pick point) is 75-105 mm from that stem's axis, so the truss (4-10 fruits of radius
+15-30 mm) hangs clear under it. Leaves are pruned below and around the ripe trusses; a few remain
+higher up as distractors.
 
-Pick-point ranges, tuned on the closed-form inverse kinematics of the default i3 with its 0.24 m tool
-(`ArmKinematics.reachable` for horizontal-approach poses, tool z = a(theta), tool y = down, theta in
-±45° every 5°): horizontal distance 0.45-0.66 m from the base's z axis, bearing within ±35° of -y,
-height 0.05-0.40 m for ripe trusses (0.05-0.50 m for unripe ones, which ripen later higher up). In the
-ripe band every point has IK solutions for at least 9 of those 19 yaws; unripe trusses near 0.66 m and
-above 0.45 m may have none, as on a real plant.
-
-A truss records the yaws at which the arm reaches its pick point and, of those, the ways in and out
-that are free for the configured gripper and the held truss (`Exit`, `free_exits`): the gripper capsule
-swept in along the approach axis, then the truss capsule lifted by 0-`planner.max_lift` and withdrawn
-along -a(theta), keeping the planner's clearances (`planner.arm_clearance`, `planner.d2`) from every
-true stem surface, as the planner's own W_C test finds them. Every greenhouse has at least one ripe
-truss with such an exit, so `pick_scene` always has a target the planner accepts on exact stems.
+Pick points lie 0.45-0.66 m from the base's z axis horizontally, within 35 degrees of -y, 0.05-0.40 m
+high for ripe trusses (0.05-0.50 m for unripe ones, which ripen later higher up): the band the default
+i3 with its 0.24 m tool reaches with the approach axis horizontal, as a cart parked beside the row
+puts it. Whether a truss can be picked is not decided here: the bench's truth
+(`harvestd.benchmarking.truth`) searches the true stems for that, with nothing of the planner's.
 """
 
 from __future__ import annotations
@@ -36,9 +28,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from harvestd.config import Config
-from harvestd.control.kinematics import ArmKinematics
-from harvestd.control.subspaces import SweepGeometry, Sweeps, lift_heights
-from harvestd.control.transforms import approach_pose
 from harvestd.vision.stems import StemCurve
 from sim_drivers.stem_cloud import sample_stem_cloud
 
@@ -59,7 +48,6 @@ MAX_NEAR_STEMS = 4
 FRUITS = (4, 10)
 FRUIT_RADIUS = (0.015, 0.030)
 TRUSS_CLEARANCE = 0.005  # fruits to any stem surface, at least
-YAWS = tuple(math.radians(d) for d in range(-45, 46, 5))  # the approach yaws considered
 RIPENESS_RIPE = 0.7  # trusses at or above this are ripe (harvest targets)
 
 _Z_REF = 0.25  # the stems' reference height, in the pick band
@@ -69,14 +57,6 @@ _MAX_LEAN = 0.45  # dx/dz: no stem leans more than ~24 degrees
 _CANDIDATES = 512  # candidate pick points drawn at once per truss
 _NEAR_STEM_ODDS = (0.25, 0.35, 0.25, 0.15)  # target count of stems within NEAR_STEM: 1, 2, 3, 4
 _SCENE_ATTEMPTS = 50
-
-
-@dataclass(frozen=True)
-class Exit:
-    """A free way in along a(theta) and out of the plant, lifting the truss by `lift` first."""
-
-    theta: float
-    lift: float
 
 
 @dataclass(frozen=True)
@@ -90,25 +70,13 @@ class Truss:
     fruit_ripeness: tuple[float, ...]
     peduncle: tuple[Vec3, ...]  # polyline: stem junction, arch, pick point, knuckle, rachis down the truss
     peduncle_radius: float
-    reachable_yaws: tuple[float, ...]  # yaws (rad) of YAWS with an IK solution at the pick pose
-    exits: tuple[Exit, ...]  # the reachable yaws with a free way in and out, least lift each
-
-    @property
-    def reachable(self) -> bool:
-        return bool(self.reachable_yaws)
-
-    @property
-    def feasible(self) -> bool:
-        return bool(self.exits)
 
     def fruit_array(self) -> tuple[FloatArray, FloatArray]:
         """Fruit centres (n, 3) and radii (n,)."""
         return np.array(self.fruit_centres), np.array(self.fruit_radii)
 
     def to_json(self) -> dict[str, Any]:
-        data = dataclasses.asdict(self)
-        data["exits"] = [{"theta": e.theta, "lift": e.lift} for e in self.exits]
-        return data
+        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -177,7 +145,7 @@ class Greenhouse:
 
 @dataclass(frozen=True, eq=False)
 class PickScene:
-    """One benchmark scene: a ripe, reachable truss with a free way out, and the cloud around it."""
+    """One benchmark scene: a ripe truss of a greenhouse and the cloud around it."""
 
     seed: int
     greenhouse: Greenhouse
@@ -197,11 +165,6 @@ class PickScene:
         """How many stems lie within NEAR_STEM of the pick point."""
         return len(stems_near(self.greenhouse.stems, self.pick_point))
 
-    @property
-    def needs_lift(self) -> bool:
-        """True when every free way out lifts the truss first (stems converge below)."""
-        return all(e.lift > 0.0 for e in self.truss.exits)
-
     def to_scene_json(self) -> dict[str, Any]:
         """The SPEC's scene file (input of `harvestd plan`)."""
         return {
@@ -219,12 +182,11 @@ def generate_greenhouse(seed: int, trusses: int = 6, config: Config | None = Non
     if trusses < 1:
         raise ValueError(f"a greenhouse needs at least one truss, got {trusses}")
     config = config or Config()
-    kinematics = ArmKinematics.from_config(config)
     rng = np.random.default_rng(seed)
     for _ in range(_SCENE_ATTEMPTS):
         stems, row_y, wire_z = _stems(rng)
-        placed = _trusses(rng, stems, trusses, kinematics, config)
-        if placed is not None and any(t.ripe and t.feasible for t in placed):
+        placed = _trusses(rng, stems, trusses, config)
+        if placed is not None:
             return Greenhouse(
                 seed=seed,
                 stems=stems,
@@ -234,24 +196,24 @@ def generate_greenhouse(seed: int, trusses: int = 6, config: Config | None = Non
                 wire_z=wire_z,
                 row_y=row_y,
             )
-    raise RuntimeError(f"seed {seed}: no greenhouse with a feasible ripe truss in {_SCENE_ATTEMPTS} attempts")
+    raise RuntimeError(f"seed {seed}: no greenhouse with room for {trusses} trusses in {_SCENE_ATTEMPTS} attempts")
 
 
 def pick_scene(seed: int, config: Config | None = None) -> PickScene:
-    """The benchmark scene of `seed`: one ripe truss with a free way in and out, chosen by the seed."""
+    """The benchmark scene of `seed`: one ripe truss of the seed's greenhouse, chosen by the seed."""
     config = config or Config()
     greenhouse = generate_greenhouse(seed, config.scene.trusses, config)
     rng = np.random.default_rng([seed, 1])
-    # Seeds spread over the scene's range of difficulty: a drawn quantile of the feasible ripe trusses
-    # ranked by how hard they are.
+    # Seeds spread over the scene's range of difficulty: a drawn quantile of the ripe trusses ranked by how
+    # crowded they are.
     candidates = sorted(
-        (i for i, t in greenhouse.present() if t.ripe and t.feasible),
+        (i for i, t in greenhouse.present() if t.ripe),
         key=lambda i: _difficulty(greenhouse, greenhouse.trusses[i]),
     )
     index = candidates[min(int(rng.uniform() * len(candidates)), len(candidates) - 1)]
     pick = np.array(greenhouse.trusses[index].pick_point)
     cloud = sample_stem_cloud(
-        greenhouse,
+        greenhouse.stems,
         pick,
         np.array(config.environment.crop_half_extent),
         np.array(config.camera.base_from_camera_xyz),
@@ -270,10 +232,11 @@ def pick_scene(seed: int, config: Config | None = None) -> PickScene:
 
 
 def _difficulty(greenhouse: Greenhouse, truss: Truss) -> float:
-    """More stems near, fewer free yaws and a forced lift make a pick harder."""
-    near = len(stems_near(greenhouse.stems, np.array(truss.pick_point)))
-    forced_lift = all(e.lift > 0.0 for e in truss.exits)
-    return near + 3.0 * forced_lift + (len(YAWS) - len(truss.exits)) / 6.0
+    """More stems near, and nearer, make a pick harder."""
+    pick = np.array(truss.pick_point)
+    axis = stem_axes(greenhouse.stems, pick[2:3])[:, 0]
+    distance = np.hypot(axis[:, 0] - pick[0], axis[:, 1] - pick[1])
+    return float(np.sum(np.clip(1.0 - distance / (2.0 * NEAR_STEM), 0.0, 1.0)))
 
 
 def stems_near(stems: tuple[StemCurve, ...], point: FloatArray, radius: float = NEAR_STEM) -> list[int]:
@@ -356,7 +319,7 @@ def _quartic(z: FloatArray, values: FloatArray) -> tuple[float, float, float, fl
 
 
 def _trusses(
-    rng: np.random.Generator, stems: tuple[StemCurve, ...], count: int, kinematics: ArmKinematics, config: Config
+    rng: np.random.Generator, stems: tuple[StemCurve, ...], count: int, config: Config
 ) -> tuple[Truss, ...] | None:
     n_ripe = 1 if count == 1 else int(np.clip(round(count * rng.uniform(0.45, 0.7)), 1, count - 1))
     ripe_flags = [True] * n_ripe + [False] * (count - n_ripe)
@@ -365,7 +328,7 @@ def _trusses(
     for ripe in ripe_flags:
         truss = None
         for _ in range(_TRUSS_ATTEMPTS):
-            truss = _try_truss(rng, stems, ripe, placed, kinematics, config)
+            truss = _try_truss(rng, stems, ripe, placed, config)
             if truss is not None:
                 break
         if truss is None:
@@ -379,7 +342,6 @@ def _try_truss(
     stems: tuple[StemCurve, ...],
     ripe: bool,
     placed: list[Truss],
-    kinematics: ArmKinematics,
     config: Config,
 ) -> Truss | None:
     """One truss from a batch of candidate pick points, drawn for a target number of near stems."""
@@ -432,7 +394,6 @@ def _try_truss(
     # The fruits nearest the stem ripen first: ripeness falls off down the truss.
     drop = (point[2] - centres[:, 2]) / tool.truss_bottom
     fruit_ripeness = np.clip(ripeness + 0.12 - 0.25 * drop + rng.normal(0.0, 0.05, len(fruit_radii)), 0.0, 1.0)
-    reachable = _reachable_yaws(kinematics, point)
     return Truss(
         stem_index=int(stem_index[chosen]),
         pick_point=_vec(point),
@@ -443,8 +404,6 @@ def _try_truss(
         fruit_ripeness=tuple(float(r) for r in fruit_ripeness),
         peduncle=_peduncle(rng, stem, point, direction, centres),
         peduncle_radius=float(rng.uniform(0.0025, 0.0035)),
-        reachable_yaws=reachable,
-        exits=free_exits(stems, point, reachable, config),
     )
 
 
@@ -491,42 +450,6 @@ def _peduncle(
     lowest = centres[np.argmin(centres[:, 2])]
     rachis = [knuckle + t * (lowest - knuckle) for t in (0.35, 0.7, 0.9)]
     return tuple(_vec(p) for p in (junction, arch, pick, knuckle, *rachis))
-
-
-def _reachable_yaws(kinematics: ArmKinematics, pick: FloatArray) -> tuple[float, ...]:
-    poses = np.stack([approach_pose(pick, theta) for theta in YAWS])
-    return tuple(theta for theta, ok in zip(YAWS, kinematics.reachable(poses), strict=True) if ok)
-
-
-def free_exits(
-    stems: tuple[StemCurve, ...], pick: FloatArray, yaws: tuple[float, ...], config: Config
-) -> tuple[Exit, ...]:
-    """The yaws of `yaws` with a free way in and out at `pick`, each with the least lift that frees it.
-
-    Free as the configured planner's own swept-volume test (`subspaces.Sweeps`, the W_C filter) finds it
-    on the true stems: the gripper capsule swept in along a(theta) from `planner.max_transfer_distance`
-    back keeps `planner.arm_clearance`; the held truss lifted by the least of the planner's lifts and
-    withdrawn `max_transfer_distance` along -a(theta) keeps `planner.d2` (or half the clearance it hangs
-    at, if less) and the gripper `arm_clearance`. Those are the planner's clearances, and the test never
-    overstates a clearance (it looks at the stems sampled every few millimetres, less half the spacing),
-    so a truss called feasible here is one the planner accepts on exact stems: the same thresholds, and
-    the planner's entry and exit never lie further back than `max_transfer_distance`.
-
-    No allowance for the error of the stem model is added. Feasibility is a fact of the plant, the tool
-    and the planner's configured clearances, not of the camera: a truss the planner refuses because
-    its fitted stems come nearer than the true ones (0.6 mm median, 1.2 mm p90 at pick height) is a
-    failure of the system the benchmark should count, not a target it should leave out.
-    """
-    geometry = SweepGeometry.from_config(config)
-    distance = config.planner.max_transfer_distance
-    thetas = np.array(yaws, dtype=float)
-    if not len(thetas):
-        return ()
-    sweeps = Sweeps(stems, pick, geometry, lift_heights(config))
-    gripper_in, _ = sweeps.entry_clearance(thetas, np.full(len(thetas), distance))
-    exits = sweeps.exits(thetas, np.full(len(thetas), distance))
-    free = (gripper_in >= geometry.gripper_clearance) & ~np.isnan(exits.lift)
-    return tuple(Exit(theta=float(t), lift=float(h)) for t, h, ok in zip(thetas, exits.lift, free, strict=True) if ok)
 
 
 # Leaves and light

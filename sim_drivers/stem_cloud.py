@@ -9,15 +9,12 @@ between the stem and the background, as mixed depth pixels do. Stems do not shad
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from harvestd.vision.stems import StemCurve
-
-if TYPE_CHECKING:
-    from sim_drivers.greenhouse import Greenhouse
 
 FloatArray = NDArray[np.float64]
 
@@ -29,7 +26,7 @@ FLYING_FRACTION = 0.004
 
 
 def sample_stem_cloud(
-    greenhouse: Greenhouse,
+    stems: Sequence[StemCurve],
     centre: FloatArray,
     half_extent: FloatArray,
     camera_position: FloatArray,
@@ -44,7 +41,7 @@ def sample_stem_cloud(
     centre, half, camera = (np.asarray(v, dtype=float) for v in (centre, half_extent, camera_position))
     lo, hi = centre - half, centre + half
     surfaces = []
-    for stem in greenhouse.stems:
+    for stem in stems:
         z = np.linspace(lo[2], hi[2], 16)
         axis = stem.centre(z)
         if np.all(np.abs(axis[:, :2] - centre[:2]) > half[:2] + stem.radius):

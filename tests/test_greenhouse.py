@@ -175,7 +175,7 @@ def test_stem_cloud_is_the_camera_facing_surface_with_noise_and_outliers(greenho
     centre = np.array(g.trusses[0].pick_point)
     half = np.array(CONFIG.environment.crop_half_extent)
     camera = np.array(CONFIG.camera.base_from_camera_xyz)
-    cloud = sample_stem_cloud(g, centre, half, camera, np.random.default_rng(0))
+    cloud = sample_stem_cloud(g.stems, centre, half, camera, np.random.default_rng(0))
     assert cloud.shape[1] == 3 and len(cloud) > 1000
     assert np.all(np.abs(cloud - centre) <= half + 1e-12)
     # Distance of each point to the nearest stem axis, and whether it lies on the camera's side.

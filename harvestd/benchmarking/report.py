@@ -1,16 +1,20 @@
-"""The bench's Table 1: per-planner figures over the scenes, as text, CSV and a PNG of distributions.
+"""The bench's table: per planner, per scene family and over all, as text, CSV and a PNG of distributions.
 
-Figures follow the paper's Table 1 (plan time, cycle time, nodes, success rate) plus the smallest
-clearance to the ground-truth stems. Plan and cycle times and nodes are taken over the scenes a
-planner produced a plan for; the success rate is over all scenes (a refusal or timeout is a failed
-pick). The paper's numbers (real greenhouse, AUBO arm, i7 CPU) stand beside for reference:
-AORRTC stands for its RRT*-connect and PRM* for its Lazy-PRM*; it has no plain RRT-Connect.
+What counts (the truth's verdict on each scene, `truth.verdict`):
 
-Columns: `env ms` the environment model (cloud -> stems, the same for every planner of a scene);
-`plan ms` the stem model -> the plan (wall clock; `cpu` the same in CPU time); `ctrl s` OPS's
-controller run closed-loop (the execution, computed tick by tick as the arm moves); `cycle s`
-environment + plan + the trajectory's duration (see `runner`); `floor s` what no plan through the
-same stops could beat (`checks.cycle_floor`): how far from the optimum each planner's cycle is.
+- `feasible planned`: of the scenes where the truth found a pick, those the planner planned and the
+  judge passed (the cut at the pick point, nothing touching a true stem, the truss over the bin);
+- `infeasible refused`: of the scenes the truth proved infeasible, those the planner refused;
+- `unsettled`: scenes neither proven nor shown feasible, reported apart (how many the planner
+  planned successfully), counted neither way;
+- `coll`: trajectories that touch a true stem or the ground, whatever the scene;
+- plan time p50 / p95 over every scene the planner was asked (refusals take time too), the
+  stem model to the plan (`env ms`, the cloud to the stem model, is the same for every planner);
+- trajectory and cycle time (environment + plan + trajectory) over the planner's successful picks,
+  beside the cycle floor of the same picks (`checks.cycle_floor`: no plan through their stops is shorter).
+
+The paper's Table 1 (real greenhouse, AUBO arm, i7 CPU) stands beside: OPS 0.85 s plan, 12.51 s cycle,
+5 nodes, 99.81 %; its RRT*-connect (AORRTC here) and Lazy-PRM* (PRM* here).
 """
 
 from __future__ import annotations
@@ -22,6 +26,10 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
+
+from harvestd.benchmarking.truth.verdict import Feasibility
+
+OVERALL = "all"
 
 
 @dataclass(frozen=True)
@@ -42,19 +50,23 @@ PAPER_TABLE1: dict[str, PaperFigures] = {
 
 @dataclass(frozen=True)
 class RunRecord:
-    """One planner on one scene, after the ground-truth check (one row of runs.csv)."""
+    """One planner on one scene, after the judge (one row of runs.csv)."""
 
     planner: str
     scene_seed: int
+    family: str
+    truth: str  # Feasibility value
+    truth_reason: str
     planned: bool  # the planner returned a trajectory
-    success: bool  # ... that reaches the pick pose and touches no ground-truth stem
+    success: bool  # ... that the judge passed
     reason: str  # why not, empty on success
     plan_time_s: float  # from the stem model to the plan
     cycle_time_s: float  # environment + plan + trajectory; NaN without a trajectory
+    trajectory_s: float  # NaN without a trajectory
     nodes: int
-    min_clearance_m: float  # over every sample, to the ground-truth stems; NaN without a trajectory
+    min_clearance_m: float  # over every sample, to the true stems and ground; NaN without a trajectory
     pick_error_m: float  # TCP to the true pick point at the cut; NaN without a trajectory
-    approach_tilt_deg: float  # approach axis from horizontal at the cut; NaN without a trajectory
+    approach_tilt_deg: float  # approach axis or blades from horizontal at the cut; NaN without a trajectory
     collided: bool
     environment_time_s: float = math.nan  # the cloud to the stem model, shared by all planners of a scene
     rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run (the execution, not planning)
@@ -63,102 +75,126 @@ class RunRecord:
 
 
 @dataclass(frozen=True)
-class PlannerSummary:
-    """One row of the table (table.csv)."""
+class Summary:
+    """One row of the table (table.csv): a planner over one family, or over all."""
 
     planner: str
+    family: str
     scenes: int
-    planned: int
-    successes: int
-    success_rate: float
+    feasible: int
+    feasible_planned: int
+    infeasible: int
+    infeasible_refused: int
+    unsettled: int
+    unsettled_planned: int
     collisions: int
     plan_time_median_s: float
     plan_time_p95_s: float
     plan_cpu_median_s: float
     environment_time_median_s: float
     rollout_time_median_s: float
+    trajectory_mean_s: float
+    trajectory_median_s: float
     cycle_time_mean_s: float
     cycle_time_median_s: float
-    cycle_floor_mean_s: float  # over the same picks: the floor of their stops (see `checks.cycle_floor`)
+    cycle_floor_mean_s: float
     cycle_floor_median_s: float
     nodes_mean: float
-    min_clearance_m: float  # smallest over all trajectories
-    min_clearance_median_m: float  # median of each trajectory's smallest
-    paper_plan_time_s: float
-    paper_cycle_time_s: float
-    paper_nodes: float
-    paper_success_rate: float
+    min_clearance_m: float
+
+    @property
+    def feasible_rate(self) -> float:
+        return self.feasible_planned / self.feasible if self.feasible else math.nan
+
+    @property
+    def refused_rate(self) -> float:
+        return self.infeasible_refused / self.infeasible if self.infeasible else math.nan
 
 
-def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[PlannerSummary]:
+def summarize(records: Sequence[RunRecord], planners: Sequence[str]) -> list[Summary]:
+    """Per planner: one row per family (in order of first appearance), then the overall row."""
+    families = list(dict.fromkeys(r.family for r in records))
     rows = []
     for planner in planners:
         mine = [r for r in records if r.planner == planner]
-        planned = [r for r in mine if r.planned]
-        plan_times = np.array([r.plan_time_s for r in planned])
-        cycle_times = np.array([r.cycle_time_s for r in planned])
-        clearances = np.array([r.min_clearance_m for r in planned])
-        paper = PAPER_TABLE1.get(planner)
-        rows.append(
-            PlannerSummary(
-                planner=planner,
-                scenes=len(mine),
-                planned=len(planned),
-                successes=sum(r.success for r in mine),
-                success_rate=sum(r.success for r in mine) / len(mine) if mine else math.nan,
-                collisions=sum(r.collided for r in mine),
-                plan_time_median_s=_stat(np.median, plan_times),
-                plan_time_p95_s=_stat(lambda a: np.percentile(a, 95), plan_times),
-                plan_cpu_median_s=_stat(np.median, _finite([r.plan_cpu_s for r in planned])),
-                environment_time_median_s=_stat(np.median, _finite([r.environment_time_s for r in mine])),
-                rollout_time_median_s=_stat(np.median, _finite([r.rollout_time_s for r in planned])),
-                cycle_time_mean_s=_stat(np.mean, cycle_times),
-                cycle_time_median_s=_stat(np.median, cycle_times),
-                cycle_floor_mean_s=_stat(np.mean, _finite([r.cycle_floor_s for r in planned])),
-                cycle_floor_median_s=_stat(np.median, _finite([r.cycle_floor_s for r in planned])),
-                nodes_mean=_stat(np.mean, np.array([r.nodes for r in planned], dtype=float)),
-                min_clearance_m=_stat(np.min, clearances),
-                min_clearance_median_m=_stat(np.median, clearances),
-                paper_plan_time_s=paper.plan_time_s if paper else math.nan,
-                paper_cycle_time_s=paper.cycle_time_s if paper else math.nan,
-                paper_nodes=paper.nodes if paper else math.nan,
-                paper_success_rate=paper.success_rate if paper else math.nan,
-            )
-        )
+        for family in [*families, OVERALL]:
+            group = mine if family == OVERALL else [r for r in mine if r.family == family]
+            if group:
+                rows.append(_summary(planner, family, group))
     return rows
 
 
-def format_table(rows: Sequence[PlannerSummary]) -> str:
-    """Table 1 side by side, with the paper's figures in brackets."""
+def _summary(planner: str, family: str, group: Sequence[RunRecord]) -> Summary:
+    feasible = [r for r in group if r.truth == Feasibility.FEASIBLE]
+    infeasible = [r for r in group if r.truth == Feasibility.INFEASIBLE]
+    unsettled = [r for r in group if r.truth == Feasibility.UNSETTLED]
+    good = [r for r in group if r.success]
+    plan_times = _finite([r.plan_time_s for r in group])
+    return Summary(
+        planner=planner,
+        family=family,
+        scenes=len(group),
+        feasible=len(feasible),
+        feasible_planned=sum(r.success for r in feasible),
+        infeasible=len(infeasible),
+        infeasible_refused=sum(not r.planned for r in infeasible),
+        unsettled=len(unsettled),
+        unsettled_planned=sum(r.success for r in unsettled),
+        collisions=sum(r.collided for r in group),
+        plan_time_median_s=_stat(np.median, plan_times),
+        plan_time_p95_s=_stat(lambda a: np.percentile(a, 95), plan_times),
+        plan_cpu_median_s=_stat(np.median, _finite([r.plan_cpu_s for r in group])),
+        environment_time_median_s=_stat(np.median, _finite([r.environment_time_s for r in group])),
+        rollout_time_median_s=_stat(np.median, _finite([r.rollout_time_s for r in good])),
+        trajectory_mean_s=_stat(np.mean, _finite([r.trajectory_s for r in good])),
+        trajectory_median_s=_stat(np.median, _finite([r.trajectory_s for r in good])),
+        cycle_time_mean_s=_stat(np.mean, _finite([r.cycle_time_s for r in good])),
+        cycle_time_median_s=_stat(np.median, _finite([r.cycle_time_s for r in good])),
+        cycle_floor_mean_s=_stat(np.mean, _finite([r.cycle_floor_s for r in good])),
+        cycle_floor_median_s=_stat(np.median, _finite([r.cycle_floor_s for r in good])),
+        nodes_mean=_stat(np.mean, np.array([r.nodes for r in good], dtype=float)),
+        min_clearance_m=_stat(np.min, _finite([r.min_clearance_m for r in group if r.planned])),
+    )
+
+
+def format_table(rows: Sequence[Summary]) -> str:
+    """The table, a block per planner, then OPS against each baseline (overall rows)."""
     header = (
-        f"{'planner':<11} {'success':>16} {'coll':>4} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'cpu p50':>7} "
-        f"{'[paper s]':>9} "
-        f"{'ctrl s':>6} "
-        f"{'cycle s mean':>12} {'p50':>6} {'[paper]':>7} {'floor s mean':>12} {'p50':>5} "
-        f"{'nodes':>7} {'[paper]':>7} {'clear mm min':>12} {'p50':>5}"
+        f"{'planner':<11} {'family':<18} {'feasible planned':>17} {'infeas. refused':>15} {'unsettled':>9} "
+        f"{'coll':>4} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'cpu p50':>7} {'ctrl s':>6} "
+        f"{'traj s mean':>11} {'p50':>5} {'cycle s mean':>12} {'p50':>5} {'floor s mean':>12} {'p50':>5} "
+        f"{'nodes':>5} {'clear mm':>8}"
     )
     lines = [header, "-" * len(header)]
     for r in rows:
-        name = PAPER_TABLE1[r.planner].name if r.planner in PAPER_TABLE1 else "-"
-        success = f"{r.successes}/{r.scenes} {100 * r.success_rate:5.1f}%"
+        feasible = f"{r.feasible_planned}/{r.feasible} {_percent(r.feasible_rate)}"
+        refused = f"{r.infeasible_refused}/{r.infeasible} {_percent(r.refused_rate)}"
+        unsettled = f"{r.unsettled_planned}/{r.unsettled}" if r.unsettled else "-"
         lines.append(
-            f"{r.planner:<11} {success:>16} {r.collisions:>4} {_f(1000 * r.environment_time_median_s, 6, 1)} "
-            f"{_f(1000 * r.plan_time_median_s, 11, 1)} "
+            f"{r.planner:<11} {r.family:<18} {feasible:>17} {refused:>15} {unsettled:>9} {r.collisions:>4} "
+            f"{_f(1000 * r.environment_time_median_s, 6, 1)} {_f(1000 * r.plan_time_median_s, 11, 1)} "
             f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(1000 * r.plan_cpu_median_s, 7, 1)} "
-            f"{_f(r.paper_plan_time_s, 9, 2)} {_f(r.rollout_time_median_s, 6, 2)} "
-            f"{_f(r.cycle_time_mean_s, 12, 2)} {_f(r.cycle_time_median_s, 6, 2)} {_f(r.paper_cycle_time_s, 7, 2)} "
+            f"{_f(r.rollout_time_median_s, 6, 2)} {_f(r.trajectory_mean_s, 11, 2)} {_f(r.trajectory_median_s, 5, 2)} "
+            f"{_f(r.cycle_time_mean_s, 12, 2)} {_f(r.cycle_time_median_s, 5, 2)} "
             f"{_f(r.cycle_floor_mean_s, 12, 2)} {_f(r.cycle_floor_median_s, 5, 2)} "
-            f"{_f(r.nodes_mean, 7, 0)} {_f(r.paper_nodes, 7, 0)} "
-            f"{_f(1000 * r.min_clearance_m, 12, 1)} {_f(1000 * r.min_clearance_median_m, 5, 1)}"
-            + (f"   paper: {name} {100 * r.paper_success_rate:.2f}%" if r.planner in PAPER_TABLE1 else "")
+            f"{_f(r.nodes_mean, 5, 0)} {_f(1000 * r.min_clearance_m, 8, 1)}"
         )
-    lines.extend(_versus(rows))
+        if r.family == OVERALL:
+            lines.append("")
+    lines.extend(_versus([r for r in rows if r.family == OVERALL]))
+    lines.append(
+        "paper (real greenhouse, i7): "
+        + "; ".join(
+            f"{f.name} plan {f.plan_time_s:.2f} s, cycle {f.cycle_time_s:.2f} s, {f.nodes} nodes, "
+            f"{100 * f.success_rate:.2f} %"
+            for f in PAPER_TABLE1.values()
+        )
+    )
     return "\n".join(lines)
 
 
-def _versus(rows: Sequence[PlannerSummary]) -> list[str]:
-    """OPS against each baseline: how many times faster it plans and how much shorter its cycle is, and how
-    much shorter any plan could be (the floor of the baseline's own picks, planning taking no time)."""
+def _versus(rows: Sequence[Summary]) -> list[str]:
+    """OPS against each baseline: how many times faster it plans, how its trajectories compare."""
     ops = next((r for r in rows if r.planner == "ops"), None)
     if ops is None:
         return []
@@ -168,19 +204,16 @@ def _versus(rows: Sequence[PlannerSummary]) -> list[str]:
             continue
         faster = r.plan_time_median_s / ops.plan_time_median_s if ops.plan_time_median_s > 0 else math.nan
         faster_cpu = r.plan_cpu_median_s / ops.plan_cpu_median_s if ops.plan_cpu_median_s > 0 else math.nan
-        shorter_mean = 100.0 * (1.0 - ops.cycle_time_mean_s / r.cycle_time_mean_s)
-        shorter_median = 100.0 * (1.0 - ops.cycle_time_median_s / r.cycle_time_median_s)
-        floor_mean = 100.0 * (1.0 - r.cycle_floor_mean_s / r.cycle_time_mean_s)
-        floor_median = 100.0 * (1.0 - r.cycle_floor_median_s / r.cycle_time_median_s)
         lines.append(
             f"ops vs {r.planner}: plan time {faster:.1f}x faster (medians; CPU {faster_cpu:.1f}x); "
-            f"cycle time {shorter_mean:.1f} % shorter (means), {shorter_median:.1f} % (medians); "
-            f"any plan through its stops: at most {floor_mean:.1f} % and {floor_median:.1f} %"
+            f"feasible planned {_percent(ops.feasible_rate)} vs {_percent(r.feasible_rate)}; "
+            f"trajectory {ops.trajectory_mean_s:.2f} vs {r.trajectory_mean_s:.2f} s (means), "
+            f"floor {ops.cycle_floor_mean_s:.2f} vs {r.cycle_floor_mean_s:.2f} s"
         )
     return lines
 
 
-def write_csv(path: Path, rows: Sequence[PlannerSummary] | Sequence[RunRecord]) -> None:
+def write_csv(path: Path, rows: Sequence[Summary] | Sequence[RunRecord]) -> None:
     if not rows:
         raise ValueError(f"{path}: nothing to write")
     with path.open("w", newline="", encoding="utf-8") as stream:
@@ -197,17 +230,18 @@ def write_plot(path: Path, records: Sequence[RunRecord], planners: Sequence[str]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    planned = {p: [r for r in records if r.planner == p and r.planned] for p in planners}
+    planned = {p: [r for r in records if r.planner == p and r.success] for p in planners}
+    asked = {p: [r for r in records if r.planner == p and math.isfinite(r.plan_time_s)] for p in planners}
     labels = [p for p in planners if planned[p]]
     figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4.5))
     if labels:
-        left.boxplot([[1000 * r.plan_time_s for r in planned[p]] for p in labels], tick_labels=labels)
+        left.boxplot([[1000 * r.plan_time_s for r in asked[p]] for p in labels], tick_labels=labels)
         right.boxplot([[r.cycle_time_s for r in planned[p]] for p in labels], tick_labels=labels)
     left.set_yscale("log")
-    left.set_ylabel("plan time (ms)")
+    left.set_ylabel("plan time (ms), every scene asked")
     left.set_title("Plan time")
     right.set_ylabel("cycle time (s): trajectory + planning")
-    right.set_title("Cycle time")
+    right.set_title("Cycle time of successful picks")
     for axis in (left, right):
         axis.grid(True, axis="y", alpha=0.3)
     scenes = len({r.scene_seed for r in records})
@@ -215,6 +249,10 @@ def write_plot(path: Path, records: Sequence[RunRecord], planners: Sequence[str]
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
+
+
+def _percent(rate: float) -> str:
+    return "-" if math.isnan(rate) else f"{100 * rate:5.1f}%"
 
 
 def _finite(values: Sequence[float]) -> np.ndarray:

@@ -1,18 +1,19 @@
-"""Runs every planner on N simulated pick scenes and judges each trajectory against the ground truth.
+"""Runs every planner on N bench scenes and judges each trajectory against the scene's truth.
 
-Order of work, so that timings are not disturbed by each other: all scenes are generated and OPS
-plans each one in this process first (as `harvestd plan` does: `plan_pick_ops`), which also yields
-the stem model and the goal configurations the baselines plan to (the same as OPS's); then the
-baselines run in `workers` forked processes, each pick in a fresh one, seeded with the scene's seed;
-finally every trajectory is checked against the scene's true stems and pick point.
+Order of work, so that timings are not disturbed by each other: all scenes are generated
+(`sim_drivers.scene_families.bench_scene`, a family per seed) and their truth settled first (from the
+cache, else in `workers` processes: `truth.verdict.settle_all`); then OPS plans each scene in this
+process, as `harvestd plan` does (`plan_pick_ops`); then the baselines run in `workers` forked
+processes, each pick in a fresh one seeded with the scene's seed, over the same stem model, to goals
+of their own; finally every trajectory is judged on the scene's true stems (`truth.judge`).
 
 Times, the same way for every planner (wall clock, in the process that plans):
 
 - environment time: the cloud to the stem model (`build_environment_model`), done once per scene
   and shared by all planners; its own column.
 - plan time: the stem model to the plan. OPS: sub-spaces, pose and waypoints (and the paths of the
-  fallback sub-spaces it needed). A baseline: the goal configurations it takes from OPS (OPS's plan
-  time) plus its three OMPL queries, their simplification and the time parameterisation.
+  fallback sub-spaces it needed). A baseline: its goal configurations, its OMPL queries, their
+  simplification and the time parameterisation.
 - rollout time (OPS only): computing the task-priority controller closed-loop through the
   waypoints. The controller is the execution: on the arm it runs tick by tick while the arm moves
   (about 1 ms of each 8 ms tick), so it is reported beside the plan time, not in it.
@@ -29,27 +30,22 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from harvestd.benchmarking.checks import GroundTruthJudge, cycle_floor
+from harvestd.benchmarking.checks import cycle_floor
 from harvestd.benchmarking.report import RunRecord
+from harvestd.benchmarking.truth.judge import TruthJudge
+from harvestd.benchmarking.truth.verdict import TruthCache, TruthProblem, TruthVerdict, settle_all
 from harvestd.config import Config
-from harvestd.control.baselines import (
-    BaselinePlan,
-    BaselinePool,
-    BaselineQuery,
-    goals_from_ops,
-    pick_deadline_s,
-    with_goal_time,
-)
-from harvestd.control.collision import RobotCapsules
+from harvestd.control.baselines import BaselinePlan, BaselinePool, BaselineQuery, PickTask, pick_deadline_s
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.ops import OpsPlan, OpsPlanner
 from harvestd.control.pick_plan import plan_pick_ops
-from sim_drivers.greenhouse import PickScene, pick_scene
+from sim_drivers.scene_families import BenchScene, bench_scene
 
 FloatArray = NDArray[np.float64]
 Progress = Callable[[str], None]
@@ -67,9 +63,21 @@ class PlannedPick:
     q: FloatArray | None  # (T, 6) every dt
     phase: tuple[str, ...] | None
     cycle_time_s: float  # environment + plan + the trajectory's duration
+    trajectory_s: float = math.nan  # the trajectory's duration
     environment_time_s: float = math.nan  # the cloud to the stem model (the scene's, shared by all planners)
     rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run
     plan_cpu_s: float = math.nan  # the plan time in CPU time of the planning thread (process, for a baseline)
+
+
+def truth_problem(scene: BenchScene, config: Config) -> TruthProblem:
+    return TruthProblem(
+        stems=scene.stems,
+        ground_z=scene.ground_z,
+        pick_point=(float(scene.pick_point[0]), float(scene.pick_point[1]), float(scene.pick_point[2])),
+        q_init=tuple(float(v) for v in scene.q_init),
+        config=config,
+        seed=scene.seed,
+    )
 
 
 def run_bench(
@@ -79,85 +87,99 @@ def run_bench(
     planners: Sequence[str],
     workers: int,
     progress: Progress,
+    truth_cache: Path | None = None,
 ) -> list[RunRecord]:
+    started = time.perf_counter()
+    cases = [bench_scene(first_seed + i, config) for i in range(scenes)]
+    problems = [truth_problem(scene, config) for scene in cases]
+    verdicts: dict[int, TruthVerdict] = {}
+    cache = TruthCache(truth_cache) if truth_cache is not None else None
+    for done, (index, verdict) in enumerate(settle_all(problems, cache, workers), 1):
+        verdicts[index] = verdict
+        scene = cases[index]
+        progress(f"truth {done}/{scenes} seed {scene.seed} ({scene.family.value}): {verdict.feasibility.value}")
+
     kinematics = ArmKinematics.from_config(config)
-    judge = GroundTruthJudge(kinematics, RobotCapsules.from_tool_config(config.tool))
     ops = OpsPlanner(config, kinematics)
-    cases: list[PickScene] = []
     picks: dict[tuple[str, int], PlannedPick] = {}
     queries: list[BaselineQuery] = []
-    ops_plans: dict[int, OpsPlan] = {}
+    environment: dict[int, float] = {}
     baselines = [p for p in planners if p != "ops"]
-    started = time.perf_counter()
-    for i in range(scenes):
-        scene = pick_scene(first_seed + i, config)
-        cases.append(scene)
+    for i, scene in enumerate(cases):
         ops_plan, ops_pick = _plan_ops(config, ops, scene)
-        ops_plans[scene.seed] = ops_plan
+        environment[scene.seed] = ops_plan.environment_time_s
         if "ops" in planners:
             picks["ops", scene.seed] = ops_pick
-        goals = goals_from_ops(ops_plan, kinematics)
+        task = PickTask(
+            tuple(float(v) for v in scene.q_init),
+            (float(scene.pick_point[0]), float(scene.pick_point[1]), float(scene.pick_point[2])),
+            (float(scene.place_point[0]), float(scene.place_point[1]), float(scene.place_point[2])),
+        )
         for name in baselines:
-            if goals is None:
-                picks[name, scene.seed] = _refused(name, f"no goal: OPS refused ({ops_plan.reason})", ops_plan)
-            else:
-                queries.append(BaselineQuery(name, ops_plan.stems, goals, config, scene.seed))  # type: ignore[arg-type]
-        progress(f"scene {i + 1}/{scenes} (seed {scene.seed}): OPS {_outcome(ops_pick)}")
-    environment = {seed: plan.environment_time_s for seed, plan in ops_plans.items()}
+            queries.append(BaselineQuery(name, ops_plan.stems, task, config, scene.seed))  # type: ignore[arg-type]
+        progress(f"scene {i + 1}/{scenes} (seed {scene.seed}, {scene.family.value}): OPS {_outcome(ops_pick)}")
     if queries:
         progress(f"{len(queries)} baseline picks on {workers} worker processes")
         pool = BaselinePool(workers, pick_deadline_s(config))
         for done, (index, plan) in enumerate(pool.run(queries), 1):
             query = queries[index]
-            pick = _from_baseline(
-                with_goal_time(plan, ops_plans[query.seed], environment=False), environment[query.seed]
-            )
+            pick = _from_baseline(plan, environment[query.seed])
             picks[query.planner, query.seed] = pick
             progress(f"{done}/{len(queries)} seed {query.seed} {query.planner}: {_outcome(pick)}")
     records = []
+    judge = TruthJudge(config)
     limits = JointLimits.for_plans(config)
-    for scene in cases:
+    for index, scene in enumerate(cases):
         for name in planners:
-            pick = picks[name, scene.seed]
-            records.append(_judge(judge, limits, config.tool.cut_dwell_s, scene, pick))
+            records.append(
+                _judge(judge, limits, config.tool.cut_dwell_s, scene, verdicts[index], picks[name, scene.seed])
+            )
     progress(f"done in {time.perf_counter() - started:.0f} s")
     return records
 
 
 def _judge(
-    judge: GroundTruthJudge, floor_limits: JointLimits, cut_dwell_s: float, scene: PickScene, pick: PlannedPick
+    judge: TruthJudge,
+    floor_limits: JointLimits,
+    cut_dwell_s: float,
+    scene: BenchScene,
+    verdict: TruthVerdict,
+    pick: PlannedPick,
 ) -> RunRecord:
     """The pick against the scene's truth, with its cycle floor at the limits every planner is timed to."""
+    common = {
+        "planner": pick.planner,
+        "scene_seed": scene.seed,
+        "family": scene.family.value,
+        "truth": verdict.feasibility.value,
+        "truth_reason": verdict.reason,
+        "plan_time_s": pick.plan_time_s,
+        "environment_time_s": pick.environment_time_s,
+        "rollout_time_s": pick.rollout_time_s,
+        "plan_cpu_s": pick.plan_cpu_s,
+    }
     if not pick.ok or pick.q is None or pick.phase is None:
         return RunRecord(
-            planner=pick.planner,
-            scene_seed=scene.seed,
+            **common,  # type: ignore[arg-type]
             planned=False,
             success=False,
             reason=pick.reason or "no plan",
-            plan_time_s=pick.plan_time_s,
-            environment_time_s=pick.environment_time_s,
-            rollout_time_s=pick.rollout_time_s,
-            plan_cpu_s=pick.plan_cpu_s,
             cycle_time_s=math.nan,
+            trajectory_s=math.nan,
             nodes=pick.nodes,
             min_clearance_m=math.nan,
             pick_error_m=math.nan,
             approach_tilt_deg=math.nan,
             collided=False,
         )
-    check = judge.check(pick.q, pick.phase, scene.greenhouse.stems, scene.pick_point)
+    check = judge.check(pick.q, pick.phase, scene.stems, scene.ground_z, scene.pick_point, scene.place_point)
     return RunRecord(
-        planner=pick.planner,
-        scene_seed=scene.seed,
+        **common,  # type: ignore[arg-type]
         planned=True,
         success=check.success,
         reason=check.reason,
-        plan_time_s=pick.plan_time_s,
-        environment_time_s=pick.environment_time_s,
-        rollout_time_s=pick.rollout_time_s,
-        plan_cpu_s=pick.plan_cpu_s,
         cycle_time_s=pick.cycle_time_s,
+        trajectory_s=pick.trajectory_s,
         nodes=pick.nodes,
         min_clearance_m=check.min_clearance_m,
         pick_error_m=check.pick_error_m,
@@ -178,13 +200,10 @@ def _from_baseline(plan: BaselinePlan, environment_time_s: float) -> PlannedPick
         q=None if trajectory is None else trajectory.q,
         phase=None if trajectory is None else trajectory.phase,
         cycle_time_s=environment_time_s + plan.cycle_time_s,
+        trajectory_s=math.nan if trajectory is None else trajectory.duration_s,
         environment_time_s=environment_time_s,
         plan_cpu_s=plan.plan_cpu_s,
     )
-
-
-def _refused(planner: str, reason: str, ops_plan: OpsPlan) -> PlannedPick:
-    return PlannedPick(planner, False, reason, 0.0, 0, None, None, math.nan, ops_plan.environment_time_s)
 
 
 def _outcome(pick: PlannedPick) -> str:
@@ -193,7 +212,7 @@ def _outcome(pick: PlannedPick) -> str:
     return f"planned in {pick.plan_time_s * 1000:.0f} ms, cycle {pick.cycle_time_s:.2f} s"
 
 
-def _plan_ops(config: Config, ops: OpsPlanner, scene: PickScene) -> tuple[OpsPlan, PlannedPick]:
+def _plan_ops(config: Config, ops: OpsPlanner, scene: BenchScene) -> tuple[OpsPlan, PlannedPick]:
     """OPS as `harvestd plan` runs it (`plan_pick_ops`): the pose, then the controller's rollout through the
     waypoints, falling back on the other sub-spaces' best picks when it does not complete."""
     pick, plan, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config, ops)
@@ -204,10 +223,22 @@ def _plan_ops(config: Config, ops: OpsPlanner, scene: PickScene) -> tuple[OpsPla
     if not pick.ok or pick.trajectory is None:
         reason = pick.reason or "no plan"
         return plan, PlannedPick(
-            "ops", False, reason, plan_time, 0, None, None, math.nan, environment, rollout_time, cpu
+            "ops", False, reason, plan_time, 0, None, None, math.nan, math.nan, environment, rollout_time, cpu
         )
     trajectory = pick.trajectory
-    cycle = environment + plan_time + (len(trajectory.q) - 1) * trajectory.dt
+    duration = (len(trajectory.q) - 1) * trajectory.dt
+    cycle = environment + plan_time + duration
     return plan, PlannedPick(
-        "ops", True, None, plan_time, pick.nodes, trajectory.q, trajectory.phase, cycle, environment, rollout_time, cpu
+        "ops",
+        True,
+        None,
+        plan_time,
+        pick.nodes,
+        trajectory.q,
+        trajectory.phase,
+        cycle,
+        duration,
+        environment,
+        rollout_time,
+        cpu,
     )

@@ -1,7 +1,9 @@
-"""`harvestd bench`: the paper's Table 1 on simulated scenes, all planners side by side.
+"""`harvestd bench`: the paper's Table 1 on simulated scene families, all planners side by side.
 
-Progress goes to stderr, the table to stdout; `--out` receives `table.csv` (one row per planner),
-`runs.csv` (one row per planner and scene) and `bench.png` (plan- and cycle-time distributions).
+Each scene's truth (a pick exists, is proven impossible, or is unsettled) comes from
+`harvestd.benchmarking.truth`, which shares no code with the planners, and is kept in `--truth-cache`.
+Progress goes to stderr, the table to stdout; `--out` receives `table.csv` (one row per planner and
+family), `runs.csv` (one row per planner and scene) and `bench.png` (plan- and cycle-time distributions).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ def main(args: argparse.Namespace, config: Config) -> int:
         planners=planners,
         workers=args.workers,
         progress=lambda line: print(line, file=sys.stderr, flush=True),
+        truth_cache=truth_cache_directory(args.truth_cache),
     )
     rows = summarize(records, planners)
     write_csv(out / "table.csv", rows)
@@ -44,6 +47,14 @@ def main(args: argparse.Namespace, config: Config) -> int:
     print(format_table(rows))
     print(f"wrote {out / 'table.csv'}, {out / 'runs.csv'} and {out / 'bench.png'}", file=sys.stderr)
     return 0
+
+
+def truth_cache_directory(text: str | None) -> Path | None:
+    """`--truth-cache`: a directory, 'none', or by default the user's cache directory."""
+    if text is None:
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        return Path(base) / "harvestd" / "truth"
+    return None if text.lower() == "none" else Path(text)
 
 
 def parse_planners(text: str) -> tuple[str, ...]:

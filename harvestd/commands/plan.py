@@ -2,7 +2,8 @@
 
 The scene file's robot model and place point (when given) override the configuration's. `ops` plans
 with OPS and rolls the task-priority controller out through its waypoints; the other planners are
-OMPL's, over OPS's stem model and goal configurations (`harvestd.control.baselines`). A pick OPS
+OMPL's, over the same stem model, to pick configurations of their own (`harvestd.control.baselines`);
+their plans have no sub-space. A pick OPS
 refuses (no feasible sub-space, a pick point out of reach) is still a plan: `ok` false with the
 reason, exit status 0. The plan goes to `-o` or standard output.
 """
@@ -14,7 +15,7 @@ import dataclasses
 import importlib.util
 
 from harvestd.config import Config
-from harvestd.control.pick_plan import PickPlan, plan_pick_ops, subspace_of
+from harvestd.control.pick_plan import PickPlan, plan_pick_ops
 from harvestd.errors import HarvestdError
 from harvestd.plan_file import Scene, read_scene, write_plan
 
@@ -41,16 +42,22 @@ def plan_baseline(planner: str, scene: Scene, config: Config) -> PickPlan:
         raise HarvestdError(f"planner {planner!r} is not available: harvestd.control.baselines is not installed")
     from harvestd.control.baselines import plan_with_ompl
 
-    ops, baseline = plan_with_ompl(planner, scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config)  # type: ignore[arg-type]
-    chosen = ops.chosen if ops.ok else None
+    environment, baseline = plan_with_ompl(
+        planner,  # type: ignore[arg-type]
+        scene.cloud,
+        scene.pick_point,
+        scene.q_init,
+        scene.place_point,
+        config,
+    )
     return PickPlan(
         ok=baseline.ok,
         reason=baseline.reason,
         planner=planner,
         plan_time_s=baseline.plan_time_s,
-        stems=ops.stems,
-        subspace=None if chosen is None else subspace_of(ops, chosen.sub_space, chosen.theta),
-        q_pick=None if chosen is None or not baseline.ok else chosen.q,
+        stems=environment.stems,
+        subspace=None,
+        q_pick=baseline.q_pick if baseline.ok else None,
         nodes=baseline.nodes if baseline.ok else 0,
         trajectory=baseline.trajectory if baseline.ok else None,
     )

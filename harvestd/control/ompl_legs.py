@@ -54,9 +54,9 @@ class _SweptMotionValidator(ob.MotionValidator):
 
 @dataclass(frozen=True)
 class LegResult:
-    """One query's outcome: the simplified via points from start to goal, or why there are none."""
+    """One query's outcome: the simplified via points from start to a goal, or why there are none."""
 
-    path: FloatArray | None  # (n, 6), path[0] = start, path[-1] = goal
+    path: FloatArray | None  # (n, 6), path[0] = start, path[-1] = the goal reached
     nodes: int  # vertices the planner built (AORRTC: motions it accepted into its trees)
     solve_time_s: float  # OMPL's search and the simplification
     reason: str | None = None
@@ -69,7 +69,7 @@ class LegResult:
 def plan_leg(
     planner: BaselineName,
     q_start: ArrayLike,
-    q_goal: ArrayLike,
+    q_goals: ArrayLike,
     check: SweptCheck,
     lower: ArrayLike,
     upper: ArrayLike,
@@ -77,13 +77,15 @@ def plan_leg(
     optimize_s: float,
     simplify_s: float,
 ) -> LegResult:
-    """Plan one collision-free joint-space path with OMPL's `planner`."""
+    """Plan one collision-free joint-space path with OMPL's `planner` from `q_start` to any of `q_goals` (k, 6)."""
     started = time.perf_counter()
     start_q = np.asarray(q_start, dtype=float)
-    goal_q = np.asarray(q_goal, dtype=float)
-    for what, q in (("start", start_q), ("goal", goal_q)):
-        if not bool(check.is_free(q)[0]):
-            return LegResult(None, 0, time.perf_counter() - started, f"the {what} configuration collides")
+    goals_q = np.asarray(q_goals, dtype=float).reshape(-1, 6)
+    if not bool(check.is_free(start_q)[0]):
+        return LegResult(None, 0, time.perf_counter() - started, "the start configuration collides")
+    goals_q = goals_q[check.is_free(goals_q)]
+    if not len(goals_q):
+        return LegResult(None, 0, time.perf_counter() - started, "every goal configuration collides")
     space = ob.RealVectorStateSpace(6)
     bounds = ob.RealVectorBounds(6)
     for j, (lo, hi) in enumerate(zip(np.asarray(lower, float), np.asarray(upper, float), strict=True)):
@@ -95,13 +97,12 @@ def plan_leg(
     validator = _SweptMotionValidator(si, check)
     si.setMotionValidator(validator)
     si.setup()
-    start = space.allocState()
-    goal = space.allocState()
-    for j in range(6):
-        start[j] = float(start_q[j])
-        goal[j] = float(goal_q[j])
     pdef = ob.ProblemDefinition(si)
-    pdef.setStartAndGoalStates(start, goal)
+    pdef.addStartState(_to_state(space, start_q))
+    goal = ob.GoalStates(si)
+    for q in goals_q:
+        goal.addState(_to_state(space, q))
+    pdef.setGoal(goal)
     objective = ob.PathLengthOptimizationObjective(si)
     objective.setCostThreshold(ob.Cost(math.inf))  # any solution satisfies it: stop at the first
     pdef.setOptimizationObjective(objective)
@@ -124,7 +125,8 @@ def plan_leg(
     path = pdef.getSolutionPath()
     _shorten(si, path, simplify_s)
     via = np.array([_to_array(path.getState(k)) for k in range(path.getStateCount())])
-    via[0], via[-1] = start_q, goal_q  # exactly, not as float round-trips through OMPL
+    reached = goals_q[np.argmin(np.abs(goals_q - via[-1]).max(axis=1))]
+    via[0], via[-1] = start_q, reached  # exactly, not as float round-trips through OMPL
     return LegResult(_drop_repeats(via), nodes, time.perf_counter() - started)
 
 
@@ -170,6 +172,13 @@ def _drop_repeats(via: FloatArray) -> FloatArray:
         kept.pop()
     kept.append(via[-1])
     return np.array(kept)
+
+
+def _to_state(space: ob.RealVectorStateSpace, q: FloatArray) -> ob.State:
+    state = space.allocState()
+    for j in range(6):
+        state[j] = float(q[j])
+    return state
 
 
 def _to_array(state: ob.State) -> FloatArray:

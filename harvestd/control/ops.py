@@ -59,6 +59,7 @@ from harvestd.control.subspaces import (
     stem_bearings,
     yaw_samples,
 )
+from harvestd.control.transforms import approach_poses
 from harvestd.vision.environment import EnvironmentModel, build_environment_model
 from harvestd.vision.stems import StemCurve
 
@@ -731,20 +732,6 @@ class OpsPlanner:
         solutions = [self.kinematics.ik(approach_poses(point, float(t))) for t in reachable[order[:_PLACE_TRIED]]]
         self._place_cache[place] = np.concatenate([*solutions, np.zeros((0, 6))])
         return self._place_cache[place]
-
-
-def approach_poses(points: ArrayLike, theta: ArrayLike) -> FloatArray:
-    """Pick poses (..., 4, 4) at `points` (..., 3) and yaws (...): tool z = a(theta), tool y = down, x = y × z."""
-    p = np.asarray(points, dtype=float)
-    t = np.asarray(theta, dtype=float)
-    s, c = np.sin(t), np.cos(t)
-    T = np.zeros((*p.shape[:-1], 4, 4))
-    T[..., 0, 0], T[..., 1, 0] = -c, -s  # x = y × z
-    T[..., 2, 1] = -1.0  # y: down
-    T[..., 0, 2], T[..., 1, 2] = s, -c  # z: the approach axis
-    T[..., :3, 3] = p
-    T[..., 3, 3] = 1.0
-    return T
 
 
 def manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:

@@ -86,11 +86,28 @@ def approach_axis(theta: float) -> FloatArray:
     return np.array([math.sin(theta), -math.cos(theta), 0.0])
 
 
-def approach_pose(point: ArrayLike, theta: float) -> FloatArray:
-    """The pick pose at `point`: tool z = `a(theta)`, tool y = down, tool x = y × z."""
-    z = approach_axis(theta)
-    y = np.array([0.0, 0.0, -1.0])
-    return homogeneous(np.column_stack((np.cross(y, z), y, z)), _three(point, "point"))
+def approach_pose(point: ArrayLike, theta: float, y_up: bool = False) -> FloatArray:
+    """The pick pose at `point`: tool z = `a(theta)`, tool y straight down (or up: the gripper is symmetric
+    about its blades' plane), tool x = y × z."""
+    return approach_poses(_three(point, "point"), theta, y_up)
+
+
+def approach_poses(points: ArrayLike, theta: ArrayLike, y_up: ArrayLike = False) -> FloatArray:
+    """`approach_pose` for points (..., 3), yaws (...) and ways up (...) broadcast together: (..., 4, 4)."""
+    p = np.asarray(points, dtype=float)
+    t = np.asarray(theta, dtype=float)
+    shape = np.broadcast_shapes(p.shape[:-1], t.shape, np.shape(y_up))
+    p = np.broadcast_to(p, (*shape, 3))
+    t = np.broadcast_to(t, shape)
+    sign = np.where(np.broadcast_to(np.asarray(y_up, dtype=bool), shape), 1.0, -1.0)  # tool y's z component
+    s, c = np.sin(t), np.cos(t)
+    T = np.zeros((*shape, 4, 4))
+    T[..., 0, 0], T[..., 1, 0] = c * sign, s * sign  # x = y × z
+    T[..., 2, 1] = sign
+    T[..., 0, 2], T[..., 1, 2] = s, -c  # z: the approach axis
+    T[..., :3, 3] = p
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def _six(values: ArrayLike, what: str) -> FloatArray:
