@@ -21,7 +21,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 
 from harvestd.config import Config
-from harvestd.vision.environment import build_environment_model
+from harvestd.vision.environment import CropBox, build_environment_model
 from sim_drivers.greenhouse import pick_scene
 from sim_drivers.stem_cloud import PIXEL_PITCH, sample_stem_cloud
 
@@ -35,14 +35,14 @@ def main() -> None:
 
     config = Config()
     camera = np.array(config.camera.base_from_camera_xyz)
-    half = np.array(config.environment.crop_half_extent)
     times, cpu, errors, sizes, found, truths = [], [], [], [], 0, 0
     for seed in range(args.scenes):
         scene = pick_scene(seed, config)
         pick = scene.pick_point
         rng = np.random.default_rng(seed)
         pitch = PIXEL_PITCH * np.sqrt(len(scene.cloud) / args.points)  # points scale with 1 / pitch^2
-        cloud = sample_stem_cloud(scene.greenhouse.stems, pick, half, camera, rng, pixel_pitch=pitch)
+        box = CropBox.around(pick, config.environment)
+        cloud = sample_stem_cloud(scene.greenhouse.stems, box, camera, rng, pixel_pitch=pitch)
         sizes.append(len(cloud))
         for _ in range(args.repeats):
             started, started_cpu = time.perf_counter(), time.thread_time()

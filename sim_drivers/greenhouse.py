@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from harvestd.config import Config
+from harvestd.vision.environment import CropBox
 from harvestd.vision.stems import StemCurve
 from sim_drivers.stem_cloud import sample_stem_cloud
 
@@ -213,11 +214,7 @@ def pick_scene(seed: int, config: Config | None = None) -> PickScene:
     index = candidates[min(int(rng.uniform() * len(candidates)), len(candidates) - 1)]
     pick = np.array(greenhouse.trusses[index].pick_point)
     cloud = sample_stem_cloud(
-        greenhouse.stems,
-        pick,
-        np.array(config.environment.crop_half_extent),
-        np.array(config.camera.base_from_camera_xyz),
-        rng,
+        greenhouse.stems, CropBox.around(pick, config.environment), np.array(config.camera.base_from_camera_xyz), rng
     )
     return PickScene(
         seed=seed,

@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from harvestd.benchmarking.truth.arm import LENGTHS, TruthArm, horizontal_rotation
 from harvestd.benchmarking.truth.world import ToolShape, TruthWorld
 from harvestd.config import Config
+from harvestd.vision.environment import CropBox
 from harvestd.vision.stems import StemCurve
 from sim_drivers.greenhouse import GROUND_Z, WIRE_Z, Greenhouse, pick_scene
 from sim_drivers.stem_cloud import OUTLIER_FRACTION, RANGE_NOISE, sample_stem_cloud
@@ -391,8 +392,7 @@ def _scene(
 ) -> BenchScene:
     cloud = sample_stem_cloud(
         stems,
-        pick,
-        np.array(config.environment.crop_half_extent),
+        CropBox.around(pick, config.environment),
         np.array(config.camera.base_from_camera_xyz),
         rng,
         range_noise=RANGE_NOISE * rng.uniform(1.0, 1.4),

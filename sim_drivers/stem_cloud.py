@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from harvestd.vision.environment import CropBox
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
@@ -27,8 +28,7 @@ FLYING_FRACTION = 0.004
 
 def sample_stem_cloud(
     stems: Sequence[StemCurve],
-    centre: FloatArray,
-    half_extent: FloatArray,
+    box: CropBox,
     camera_position: FloatArray,
     rng: np.random.Generator,
     *,
@@ -37,14 +37,14 @@ def sample_stem_cloud(
     outlier_fraction: float = OUTLIER_FRACTION,
     flying_fraction: float = FLYING_FRACTION,
 ) -> FloatArray:
-    """(n, 3) base-frame points of the stems in the box `centre ± half_extent`, seen from `camera_position`."""
-    centre, half, camera = (np.asarray(v, dtype=float) for v in (centre, half_extent, camera_position))
-    lo, hi = centre - half, centre + half
+    """(n, 3) base-frame points of the stems in the crop box, seen from `camera_position`."""
+    camera = np.asarray(camera_position, dtype=float)
+    lo, hi = box.lo, box.hi
     surfaces = []
     for stem in stems:
         z = np.linspace(lo[2], hi[2], 16)
         axis = stem.centre(z)
-        if np.all(np.abs(axis[:, :2] - centre[:2]) > half[:2] + stem.radius):
+        if np.all((axis[:, :2] < lo[:2] - stem.radius) | (axis[:, :2] > hi[:2] + stem.radius)):
             continue
         span = float(np.linalg.norm(axis[-1] - axis[0]))
         distance = float(np.mean(np.linalg.norm(axis - camera, axis=1)))

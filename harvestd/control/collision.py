@@ -346,6 +346,41 @@ class StemSamples:
         distance = np.minimum(axis, horizon) - self.radii - self._margin
         return distance.min(axis=-1) if distance.shape[-1] else np.full(distance.shape[:-1], np.inf)
 
+    def sweep_clearance(
+        self, start: ArrayLike, end: ArrayLike, shift: ArrayLike, z_lo: float, z_hi: float, horizon: float = 0.15
+    ) -> FloatArray:
+        """`strip_clearance` of the parallelogram the horizontal segment start-end (..., 2) sweeps when it is
+        moved by `shift` (..., 2): a gripper carried sideways. Where the shift runs along the segment it is
+        the strip over their union."""
+        levels = (self.z >= z_lo - horizon) & (self.z <= z_hi + horizon)
+        xy, z = self.xy[:, levels], self.z[levels]
+        a = np.asarray(start, dtype=float)
+        u = np.asarray(end, dtype=float) - a
+        v = np.broadcast_to(np.asarray(shift, dtype=float), np.broadcast_shapes(a.shape, u.shape))
+        a, u = np.broadcast_to(a, v.shape), np.broadcast_to(u, v.shape)
+        corners = (a, a + u, a + u + v, a + v)
+        rel = xy - a[..., None, None, :]  # (..., K, Z, 2)
+        det = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+        flat = np.abs(det) <= 1e-12 * np.maximum(np.sum(u * u, axis=-1) * np.sum(v * v, axis=-1), _TINY)
+        safe = np.where(flat, 1.0, det)[..., None, None]
+        s = (rel[..., 0] * v[..., None, None, 1] - rel[..., 1] * v[..., None, None, 0]) / safe
+        t = (u[..., None, None, 0] * rel[..., 1] - u[..., None, None, 1] * rel[..., 0]) / safe
+        inside = ~flat[..., None, None] & (s >= 0.0) & (s <= 1.0) & (t >= 0.0) & (t <= 1.0)
+        planar = np.full(rel.shape[:-1], np.inf)
+        for p, q in zip(corners, (*corners[1:], corners[0]), strict=True):
+            d = q - p
+            dd = np.maximum(np.sum(d * d, axis=-1), _TINY)[..., None, None]
+            r = xy - p[..., None, None, :]
+            f = np.clip((r[..., 0] * d[..., None, None, 0] + r[..., 1] * d[..., None, None, 1]) / dd, 0.0, 1.0)
+            planar = np.minimum(
+                planar, np.hypot(r[..., 0] - f * d[..., None, None, 0], r[..., 1] - f * d[..., None, None, 1])
+            )
+        planar = np.where(inside, 0.0, planar)
+        vertical = np.maximum(0.0, np.maximum(z_lo - z, z - z_hi))
+        axis = np.sqrt(planar * planar + vertical * vertical).min(axis=-1, initial=horizon)
+        distance = np.minimum(axis, horizon) - self.radii - self._margin
+        return distance.min(axis=-1) if distance.shape[-1] else np.full(distance.shape[:-1], np.inf)
+
 
 @dataclass(frozen=True)
 class RobotCapsules:

@@ -60,7 +60,7 @@ from harvestd.control.subspaces import (
     yaw_samples,
 )
 from harvestd.control.transforms import approach_poses
-from harvestd.vision.environment import EnvironmentModel, build_environment_model
+from harvestd.vision.environment import CropBox, EnvironmentModel, build_environment_model
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]
@@ -78,6 +78,10 @@ _LINE_STEP = 0.1  # m between the entry (exit) distances tried when the furthest
 _BRANCH_END_TOLERANCE = 0.01  # m: where the branch ends along the approach line, found to within this
 _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
 _MOVE_CHECKS = 800  # free-space moves a plan checks at most before it stops searching round blocked ones
+# W_C's other ways out: towards the base's axis, turned by these (rad), tried where the approach axis has none.
+_EXIT_TURNS = tuple(math.radians(d) for d in (0.0, -30.0, 30.0, -60.0, 60.0, -90.0, 90.0))
+_EXIT_DISTINCT = math.radians(10.0)  # a way out this near the approach axis's is the one already tried
+_STRAIGHT_EXITS = 3  # yaws with a way out back along their approach axis enough not to look further
 
 
 class Phase(StrEnum):
@@ -89,7 +93,7 @@ class Phase(StrEnum):
 
 @dataclass(frozen=True)
 class Waypoint:
-    """A TCP target: position, approach yaw (tool z horizontal, tool y down), and how to pass it."""
+    """A TCP target: position, approach yaw (tool z horizontal, tool y down or up), and how to pass it."""
 
     name: str  # entry, pick, lift, exit, place
     phase: Phase
@@ -98,6 +102,7 @@ class Waypoint:
     holding_truss: bool
     stop: bool  # come to rest there (pick, place) rather than pass through
     joints: tuple[float, ...] | None = None  # reach it in joint space, in this configuration (free-space moves)
+    y_up: bool = False  # the tool's y axis straight up rather than down
 
 
 @dataclass(frozen=True)
@@ -117,13 +122,32 @@ class SubSpace:
 
 @dataclass(frozen=True)
 class PickCandidate:
-    """A scored pick configuration (eq. 5) with its way out."""
+    """A scored pick configuration (eq. 5) with its way out: lifted by `lift`, then out along `exit_direction`."""
 
     sub_space: int
     theta: float
     lift: float
     q: tuple[float, ...]
     score: float
+    y_up: bool = False  # the tool's y axis straight up (the gripper is symmetric about its blades' plane)
+    exit_direction: tuple[float, float] | None = None  # horizontal, unit; None: back along the approach axis
+
+    def way_out(self) -> FloatArray:
+        """The horizontal direction (3,) the truss leaves the plant along, after the lift."""
+        if self.exit_direction is None:
+            return body_direction(self.theta)
+        return np.array([self.exit_direction[0], self.exit_direction[1], 0.0])
+
+
+@dataclass(frozen=True)
+class WaysOut:
+    """Per yaw sample: the least lift with a free way out (NaN if none), the horizontal direction (n, 2) and
+    distance (n,) of that way out, and the clearances found (for the refusal's reason)."""
+
+    lift: FloatArray
+    direction: FloatArray
+    distance: FloatArray
+    check: ExitCheck
 
 
 @dataclass(frozen=True)
@@ -170,6 +194,7 @@ class OpsParams:
     transfer_radius: float  # entry and exit lie this near the base's z axis, if the approach line comes so near
     max_transfer_distance: float  # ... but no further back than this
     sweep: SweepGeometry
+    either_way_up: bool  # pick poses may have the tool's y axis up as well as down
 
     @classmethod
     def from_config(cls, config: Config) -> OpsParams:
@@ -189,6 +214,7 @@ class OpsParams:
             transfer_radius=p.transfer_radius,
             max_transfer_distance=p.max_transfer_distance,
             sweep=SweepGeometry.from_config(config),
+            either_way_up=config.tool.either_way_up,
         )
 
 
@@ -202,9 +228,9 @@ class OpsPlanner:
         self.capsules = RobotCapsules.from_tool_config(config.tool)
         self._place_cache: dict[tuple[float, float, float], FloatArray] = {}
         # Free-space moves already checked, per stem model (one per plan; the pick point comes with it).
-        self._checked_moves: weakref.WeakKeyDictionary[StemObstacles, dict[tuple[bytes, bytes, bool], bool]] = (
-            weakref.WeakKeyDictionary()
-        )
+        self._checked_moves: weakref.WeakKeyDictionary[
+            StemObstacles, dict[tuple[bytes, bytes, bool, float, float], bool]
+        ] = weakref.WeakKeyDictionary()
 
     def plan(
         self,
@@ -283,30 +309,52 @@ class OpsPlanner:
         samples = [yaw_samples(s, p.yaw_step) for s in sectors]
         yaws = np.concatenate(samples)
         owner = np.concatenate([np.full(len(y), i) for i, y in enumerate(samples)])
+        # The yaws the arm reaches at the pick point, either way up where either will do: the sweeps test
+        # only those (the others fall to W_U whatever their way out).
+        ups = (False, True) if p.either_way_up else (False,)
+        at_pick = np.stack([self.kinematics.reachable(approach_poses(pick, yaws, up)) for up in ups], axis=1)
+        live = at_pick.any(axis=1)
         sweeps = Sweeps(stems, pick, p.sweep, p.lifts)
-        entry_back = self._back_distance(pick, yaws, p.entry_distance)
-        exit_back = self._back_distance(pick, yaws, p.exit_distance)
-        exits = sweeps.exits(yaws, exit_back)
-        entry, entry_tip = sweeps.entry_clearance(yaws, entry_back)
+        entry_back = self._back_distance(pick, body_direction(yaws)[:, :2], p.entry_distance)
+        exits = self._ways_out(sweeps, pick, yaws, live)
+        entry, entry_tip = np.full(len(yaws), -np.inf), np.full(len(yaws), -np.inf)
+        entry[live], entry_tip[live] = sweeps.entry_clearance(yaws[live], entry_back[live])
         has_exit = ~np.isnan(exits.lift)
         enters = (entry >= p.sweep.gripper_clearance) & (entry_tip >= p.sweep.d1)
-        shortest = np.ones(len(yaws))  # path() may bring the entry and exit this far in, to keep them on the branch
-        reachable = self._reachable_waypoints(
-            pick, yaws, np.nan_to_num(exits.lift), p.entry_distance * shortest, p.exit_distance * shortest
-        )
+        # Per yaw and way up: the pick pose and the nearest entry, lift and exit reachable.
+        reachable_up = at_pick.copy()
+        for k, up in enumerate(ups):
+            rows = np.flatnonzero(at_pick[:, k] & has_exit & enters)
+            reachable_up[:, k] = False
+            reachable_up[rows, k] = self._reachable_waypoints(
+                pick, yaws[rows], up, exits.lift[rows], exits.direction[rows]
+            )
+        reachable = reachable_up.any(axis=1)
 
-        survivors = np.flatnonzero(has_exit & enters & reachable)
-        poses = approach_poses(np.broadcast_to(pick, (len(survivors), 3)), yaws[survivors])
+        survivors = [
+            (j, up) for j in np.flatnonzero(has_exit & enters) for k, up in enumerate(ups) if reachable_up[j, k]
+        ]
+        poses = np.array([approach_poses(pick, yaws[j], up) for j, up in survivors]).reshape(-1, 4, 4)
         solutions = [self._within_margin(q) for q in self.kinematics.ik_batch(poses, q0)]
-        which = np.concatenate([np.full(len(q), j) for j, q in zip(survivors, solutions, strict=True)] + [[]])
+        which = np.concatenate([np.full(len(q), i) for i, q in enumerate(solutions)] + [[]]).astype(int)
         q_all = np.concatenate([*solutions, np.zeros((0, 6))])
         conditioned = self._conditioned(q_all)
         which, q_all = which[conditioned], q_all[conditioned]
         scores = self._scores(q0, q_all)
-        candidates = [
-            PickCandidate(int(owner[j]), float(yaws[j]), float(exits.lift[j]), tuple(q.tolist()), float(score))
-            for j, q, score in zip(which.astype(int), q_all, scores, strict=True)
-        ]
+        candidates = []
+        for i, q, score in zip(which, q_all, scores, strict=True):
+            j, up = survivors[i]
+            candidates.append(
+                PickCandidate(
+                    int(owner[j]),
+                    float(yaws[j]),
+                    float(exits.lift[j]),
+                    tuple(q.tolist()),
+                    float(score),
+                    up,
+                    (float(exits.direction[j, 0]), float(exits.direction[j, 1])),
+                )
+            )
         obstacles = StemObstacles(stems)
         verdict = self._clear_per_sub_space(candidates, obstacles)
         best = sorted((c for c in verdict.values() if c is not None), key=lambda c: -c.score)
@@ -315,7 +363,7 @@ class OpsPlanner:
         sub_spaces = []
         for i, (sector, yaw) in enumerate(zip(sectors, samples, strict=True)):
             rejection = self._rejection(
-                owner == i, has_exit, enters, reachable, exits, entry, verdict.get(i) is not None
+                owner == i, live, has_exit, enters, reachable, exits, entry, verdict.get(i) is not None
             )
             sub_spaces.append(
                 SubSpace(
@@ -382,25 +430,25 @@ class OpsPlanner:
         whose joint-space moves are free by the cheapest search that frees any of them: the shortest
         Cartesian moves, which are the slow ones, unless a nearer point needs a longer detour.
         """
-        theta, q_pick = candidate.theta, np.array(candidate.q)
+        theta, q_pick, up = candidate.theta, np.array(candidate.q), candidate.y_up
         p = self.params
-        yaw = np.array([theta])
         raised = pick + np.array([0.0, 0.0, candidate.lift])
-        scene = _Surroundings(
-            obstacles, self._row_front(pick), pick, np.asarray(self.config.environment.crop_half_extent)
-        )
+        box = CropBox.around(pick, self.config.environment)
+        scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance)
+        from_start = self._start_surroundings(scene, q_init)
 
         def joint_waypoint(name: str, phase: Phase, q: FloatArray, held: bool, stop: bool) -> Waypoint:
             T = self.kinematics.fk(q)
-            return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()))
+            return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()), bool(T[2, 1] > 0))
 
         # The entry: the nearest to the pick point (the shortest straight move) with a free way from q_init.
         why, offered = "the entry waypoint is not on the pick configuration's IK branch", False
+        back = body_direction(theta)
 
         def entries() -> Iterator[FloatArray]:
             nonlocal why, offered
-            longest = float(self._back_distance(pick, yaw, p.entry_distance)[0])
-            for point, q_entry in self._on_line(pick, theta, q_pick, p.entry_distance, longest):
+            longest = float(self._back_distance(pick, back[None, :2], p.entry_distance)[0])
+            for point, q_entry in self._on_line(pick, theta, up, back, q_pick, p.entry_distance, longest):
                 tip = obstacles.nearest_stem_point(point)
                 if tip is not None and tip.clearance - p.sweep.gripper_radius < p.sweep.d1:
                     why = f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm"
@@ -412,22 +460,28 @@ class OpsPlanner:
                 offered = True
                 yield q_entry
 
-        entry = _first_routed(entries(), lambda q, search: self._transfer(q_init, q, False, scene, True, search))
+        entry = _first_routed(entries(), lambda q, search: self._transfer(q_init, q, False, from_start, True, search))
         if entry is None:
             return "no free way from q_init to the entry" if offered else why
         q_entry, approach = entry
-        q_lift = self._on_branch(raised, theta, q_pick)
+        q_lift = self._on_branch(raised, theta, up, q_pick)
         if q_lift is None:
             return "the lift waypoint is not on the pick configuration's IK branch"
+        if candidate.lift > 0.0:
+            frames = self.kinematics.frame_poses(q_lift)
+            if self.capsules.clearances(frames, obstacles, True, p.arm_clearance)[:4].min() < p.arm_clearance:
+                return "the arm would touch a stem at the lift waypoint"
         if not len(self._place_solutions(_vec3(place))):
             return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
         # The exit: likewise the nearest to the pick point with a free way to the place pose.
         why, offered = "the exit waypoint is not on the pick configuration's IK branch", False
 
+        out = candidate.way_out()
+
         def exits() -> Iterator[tuple[FloatArray, FloatArray, FloatArray]]:
             nonlocal why, offered
-            longest = float(self._back_distance(pick, yaw, p.exit_distance)[0])
-            for point, q_exit in self._on_line(raised, theta, q_lift, p.exit_distance, longest):
+            longest = float(self._back_distance(pick, out[None, :2], p.exit_distance)[0])
+            for point, q_exit in self._on_line(raised, theta, up, out, q_lift, p.exit_distance, longest):
                 frames = self.kinematics.frame_poses(q_exit)
                 if self.capsules.clearances(frames, obstacles, True, p.arm_clearance)[:4].min() < p.arm_clearance:
                     why = "the arm would touch a stem at the exit waypoint"
@@ -441,13 +495,24 @@ class OpsPlanner:
         (exit_point, _, q_place), carry = exit_
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
-        points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True))
+        points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True, y_up=up))
         if candidate.lift > 0.0:
-            points.append(Waypoint("lift", Phase.RETRACT, _vec3(raised), theta, True, True))  # an exact corner
-        points.append(Waypoint("exit", Phase.RETRACT, _vec3(exit_point), theta, True, False))
+            points.append(Waypoint("lift", Phase.RETRACT, _vec3(raised), theta, True, True, y_up=up))  # an exact corner
+        points.append(Waypoint("exit", Phase.RETRACT, _vec3(exit_point), theta, True, False, y_up=up))
         points.extend(joint_waypoint("transfer", Phase.PLACE, q, True, False) for q in carry)
         points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
         return tuple(points), q_place
+
+    def _start_surroundings(self, scene: _Surroundings, q_init: FloatArray) -> _Surroundings:
+        """`scene` for the moves from `q_init`: the volume the arm fills there is free, so they may go as far
+        behind the row's front as the arm is already, and as near the modelled stems as half its clearance."""
+        frames = self.kinematics.frame_poses(q_init)
+        a, b = self.capsules.segments(frames, False)
+        deepest = float(np.min(np.minimum(a[:, 1], b[:, 1]) - self.capsules.radii(False)))
+        clearance = float(self.capsules.clearances(frames, scene.obstacles, False).min())
+        return dataclasses.replace(
+            scene, wall=min(scene.wall, deepest), clearance=min(scene.clearance, max(0.0, 0.5 * clearance))
+        )
 
     def _row_front(self, pick: FloatArray) -> float:
         """The y that free-space moves keep in front of (above) where the camera did not look: the row's
@@ -481,7 +546,7 @@ class OpsPlanner:
         checked = self._checked_moves.setdefault(scene.obstacles, {})
 
         def free(x: FloatArray, y: FloatArray) -> bool:
-            key = (x.tobytes(), y.tobytes(), holding_truss)
+            key = (x.tobytes(), y.tobytes(), holding_truss, scene.wall, scene.clearance)
             if key not in checked:
                 checked[key] = self._free(x, y, holding_truss, scene)
             return checked[key]
@@ -517,11 +582,11 @@ class OpsPlanner:
         if not np.all(_behind_the_row_over_the_box(a[..., :2], b[..., :2], r, scene)):
             return False
         lo, hi = np.minimum(a[..., :2], b[..., :2]) - r[:, None], np.maximum(a[..., :2], b[..., :2]) + r[:, None]
-        box_lo, box_hi = scene.centre[:2] - scene.half_extent[:2], scene.centre[:2] + scene.half_extent[:2]
+        box_lo, box_hi = scene.box.lo[:2], scene.box.hi[:2]
         near = np.any(np.all((hi > box_lo) & (lo < box_hi), axis=-1), axis=1)  # a capsule's bounding box meets it
         if not near.any() or not len(scene.obstacles):
             return True
-        needed = self.params.arm_clearance
+        needed = scene.clearance
         clear = self.capsules.clearances(frames[near], scene.obstacles, holding_truss, exact_below=needed)
         return bool(clear.min() >= needed)
 
@@ -533,17 +598,24 @@ class OpsPlanner:
         return q[inside]
 
     def _on_line(
-        self, start: FloatArray, theta: float, q_ref: FloatArray, shortest: float, longest: float
+        self,
+        start: FloatArray,
+        theta: float,
+        y_up: bool,
+        direction: FloatArray,
+        q_ref: FloatArray,
+        shortest: float,
+        longest: float,
     ) -> Iterator[tuple[FloatArray, FloatArray]]:
-        """Points back along b(theta) from `start`, from `shortest` to `longest` in steps of `_LINE_STEP`,
-        whose configuration is on q_ref's branch and well conditioned, with that configuration. Where
-        the branch ends between two steps (a wrist joint at its limit, often), its last point (to within
-        `_BRANCH_END_TOLERANCE`) comes too: the furthest back, whose moves in joint space are the easiest."""
-        back = body_direction(theta)
+        """Points out along the horizontal `direction` from `start`, from `shortest` to `longest` in steps of
+        `_LINE_STEP`, whose configuration (the gripper at yaw `theta`) is on q_ref's branch and well
+        conditioned, with that configuration. Where the branch ends between two steps (a wrist joint at its
+        limit, often), its last point (to within `_BRANCH_END_TOLERANCE`) comes too: the furthest out,
+        whose moves in joint space are the easiest."""
 
         def on_line(distance: float) -> tuple[FloatArray, FloatArray] | None:
-            point = start + distance * back
-            q = self._on_branch(point, theta, q_ref)
+            point = start + distance * direction
+            q = self._on_branch(point, theta, y_up, q_ref)
             return (point, q) if q is not None and self._conditioned(q[None])[0] else None
 
         count = max(1, math.ceil((longest - shortest) / _LINE_STEP))
@@ -574,14 +646,14 @@ class OpsPlanner:
         frames = self.kinematics.frame_poses_batch(q)
         return task_manipulability(frames, self.kinematics.tool_length) >= self.config.controller.singular_threshold
 
-    def _on_branch(self, point: FloatArray, theta: float, q_ref: FloatArray) -> FloatArray | None:
+    def _on_branch(self, point: FloatArray, theta: float, y_up: bool, q_ref: FloatArray) -> FloatArray | None:
         """The IK solution at the horizontal pose at `point` nearest `q_ref`, if it is on q_ref's branch: no
         joint more than `_BRANCH_STEP` away, and the elbow (q3) on the same side of its singularity at
         zero. The wrist singularity (q5 = 0, where q1 - theta changes sign for these horizontal poses)
         lies across many approaches of this arm; refusing to cross it refused a fifth of the greenhouse
         picks, while the damped least squares crosses it slower but without touching a stem (measured
         on 60 scenes), so the ends' conditioning (`_conditioned`) is what is asked."""
-        solutions = self._within_margin(self.kinematics.ik(approach_poses(point, theta), q_ref))
+        solutions = self._within_margin(self.kinematics.ik(approach_poses(point, theta, y_up), q_ref))
         if not len(solutions):
             return None
         q = solutions[0]
@@ -597,13 +669,14 @@ class OpsPlanner:
         frames = self.kinematics.frame_poses_batch(q.reshape(-1, 6))
         return self.params.mu1 / distance + self.params.mu2 * manipulability(frames, self.kinematics.tool_length)
 
-    def _back_distance(self, pick: FloatArray, yaws: FloatArray, minimum: float) -> FloatArray:
-        """How far back along b(theta) (n,) the entry or exit waypoint lies: at least `minimum`, and further
-        until the approach line comes within `transfer_radius` of the base's z axis (or as near as it
-        comes), up to `max_transfer_distance`. The free-space moves in joint space then begin and end
-        well in front of the row, where the camera's crop knows nothing of the stems."""
+    def _back_distance(self, pick: FloatArray, directions: FloatArray, minimum: float) -> FloatArray:
+        """How far out along horizontal `directions` (n, 2) (b(theta) for the entry) the entry or exit
+        waypoint lies: at least `minimum`, and further until the line comes within `transfer_radius` of the
+        base's z axis (or as near as it comes), up to `max_transfer_distance`. The free-space moves in joint
+        space then begin and end well in front of the row, where the camera's crop knows nothing of the
+        stems."""
         p = self.params
-        b = body_direction(yaws)[:, :2]
+        b = np.asarray(directions, dtype=float).reshape(-1, 2)
         along = b @ pick[:2]  # s at which the line is nearest the axis is -along
         across2 = float(pick[:2] @ pick[:2]) - along**2
         reach = np.sqrt(np.maximum(p.transfer_radius**2 - across2, 0.0))
@@ -612,24 +685,58 @@ class OpsPlanner:
         return np.clip(s, minimum, max(minimum, p.max_transfer_distance))
 
     def _reachable_waypoints(
-        self, pick: FloatArray, yaws: FloatArray, lifts: FloatArray, entry_back: FloatArray, exit_back: FloatArray
+        self, pick: FloatArray, yaws: FloatArray, y_up: bool, lifts: FloatArray, exit_directions: FloatArray
     ) -> NDArray[np.bool_]:
-        """Per yaw: IK solutions exist at the pick pose, the entry, the lift point and the exit."""
+        """Per yaw (tool y up or down): IK solutions exist at the pick pose, the nearest entry, the lift point
+        and the nearest exit (out along `exit_directions` (n, 2))."""
         if not len(yaws):
             return np.zeros(0, dtype=bool)
+        p = self.params
         back = body_direction(yaws)  # (n, 3)
+        out = np.column_stack((exit_directions, np.zeros(len(yaws))))
         raised = pick + lifts[:, None] * np.array([0.0, 0.0, 1.0])
         points = np.stack(
-            (
-                np.broadcast_to(pick, back.shape),
-                pick + entry_back[:, None] * back,
-                raised,
-                raised + exit_back[:, None] * back,
-            ),
+            (np.broadcast_to(pick, back.shape), pick + p.entry_distance * back, raised, raised + p.exit_distance * out),
             1,
         )
-        poses = approach_poses(points, np.broadcast_to(yaws[:, None], points.shape[:2]))
+        poses = approach_poses(points, yaws[:, None], y_up)
         return self.kinematics.reachable(poses).all(axis=1)
+
+    def _ways_out(self, sweeps: Sweeps, pick: FloatArray, yaws: FloatArray, live: BoolArray) -> WaysOut:
+        """W_C's ways out per `live` yaw (NaN lifts elsewhere): back along the approach axis, lifted by the
+        least lift that frees it; where fewer than `_STRAIGHT_EXITS` yaws have one, out towards the base and
+        turned from it by `_EXIT_TURNS` for the others, the gripper keeping its yaw (the first free, least
+        lifted)."""
+        p = self.params
+        back = body_direction(yaws)[:, :2]
+        distance = self._back_distance(pick, back, p.exit_distance)
+        rows = np.flatnonzero(live)
+        tested = sweeps.exits(yaws[rows], distance[rows])
+        lift = np.full(len(yaws), np.nan)
+        best = np.full(len(yaws), -np.inf)
+        lift[rows], best[rows] = tested.lift, tested.truss_clearance
+        along_axis = dataclasses.replace(tested, lift=lift, truss_clearance=best)
+        direction = back.copy()
+        best = best.copy()
+        lift = lift.copy()
+        towards = math.atan2(-pick[1], -pick[0])
+        for turn in _EXIT_TURNS:
+            missing = np.flatnonzero(live & np.isnan(lift))
+            straight = int(np.sum(live & ~np.isnan(lift)))
+            if not len(missing) or straight >= _STRAIGHT_EXITS or along_axis.start_clearance <= 0.0:
+                break
+            u = np.array([math.cos(towards + turn), math.sin(towards + turn)])
+            missing = missing[back[missing] @ u < math.cos(_EXIT_DISTINCT)]  # not the way already tried
+            if not len(missing):
+                continue
+            d = self._back_distance(pick, u[None], p.exit_distance)
+            found = sweeps.exits(yaws[missing], np.full(len(missing), d[0]), u)
+            ok = ~np.isnan(found.lift)
+            lift[missing[ok]] = found.lift[ok]
+            direction[missing[ok]] = u
+            distance[missing[ok]] = d[0]
+            best[missing] = np.maximum(best[missing], found.truss_clearance)
+        return WaysOut(lift, direction, distance, dataclasses.replace(along_axis, truss_clearance=best))
 
     def _alternatives(
         self, chosen: PickCandidate, lower: list[PickCandidate], clear: set[int], obstacles: StemObstacles
@@ -681,15 +788,20 @@ class OpsPlanner:
     def _rejection(
         self,
         mine: NDArray[np.bool_],
+        live: NDArray[np.bool_],
         has_exit: NDArray[np.bool_],
         enters: NDArray[np.bool_],
         reachable: NDArray[np.bool_],
-        exits: ExitCheck,
+        ways_out: WaysOut,
         entry: FloatArray,
         arm_clear: bool,
     ) -> str | None:
-        """Why a sub-space is not in W_D (the first filter, in the paper's order, that removes it)."""
+        """Why a sub-space is not in W_D: out of reach at every yaw, else the first filter, in the paper's
+        order, that removes it."""
         g = self.params.sweep
+        exits = ways_out.check
+        if not (mine & live).any():
+            return "W_U: no IK solution within the joint limits at the pick pose for any yaw"
         if not (mine & has_exit).any():
             if exits.start_clearance <= 0.0:
                 return (
@@ -699,8 +811,8 @@ class OpsPlanner:
             best = float(np.max(exits.truss_clearance[mine]))
             lifted = f", lifted up to {max(self.params.lifts) * 1000:.0f} mm" if max(self.params.lifts) > 0 else ""
             return (
-                f"W_C: no way out for the truss{lifted}: it comes within {best * 1000:.0f} mm of a stem, "
-                f"needs {exits.required * 1000:.0f} mm"
+                f"W_C: no way out for the truss{lifted}, back along the approach axis or towards the base: "
+                f"it comes within {best * 1000:.0f} mm of a stem, needs {exits.required * 1000:.0f} mm"
             )
         if not (mine & has_exit & enters).any():
             best = float(np.max(entry[mine & has_exit]))
@@ -725,11 +837,16 @@ class OpsPlanner:
         if place in self._place_cache:
             return self._place_cache[place]
         point = np.array(place)
-        poses = approach_poses(np.broadcast_to(point, (len(_PLACE_YAWS), 3)), _PLACE_YAWS)
+        poses = approach_poses(point, _PLACE_YAWS)
         reachable = _PLACE_YAWS[self.kinematics.reachable(poses)]
         outward = math.atan2(point[0], -point[1])
         order = np.argsort(np.abs((reachable - outward + math.pi) % (2 * math.pi) - math.pi))
-        solutions = [self.kinematics.ik(approach_poses(point, float(t))) for t in reachable[order[:_PLACE_TRIED]]]
+        ups = (False, True) if self.params.either_way_up else (False,)
+        solutions = [
+            self.kinematics.ik(approach_poses(point, float(t), up))
+            for t in reachable[order[:_PLACE_TRIED]]
+            for up in ups
+        ]
         self._place_cache[place] = np.concatenate([*solutions, np.zeros((0, 6))])
         return self._place_cache[place]
 
@@ -763,13 +880,13 @@ def _jacobian_columns(frames: ArrayLike, tool_length: float) -> FloatArray:
 
 @dataclass(frozen=True)
 class _Surroundings:
-    """What the free-space moves keep clear of: the modelled stems over the camera's crop box, the row's
-    front beyond it."""
+    """What the free-space moves keep clear of: the modelled stems over the camera's crop box (by
+    `clearance`), the row's front (`wall`) beyond it."""
 
     obstacles: StemObstacles
     wall: float
-    centre: FloatArray
-    half_extent: FloatArray
+    box: CropBox
+    clearance: float
 
 
 def _behind_the_row_over_the_box(a: FloatArray, b: FloatArray, radius: FloatArray, scene: _Surroundings) -> BoolArray:
@@ -791,7 +908,7 @@ def _behind_the_row_over_the_box(a: FloatArray, b: FloatArray, radius: FloatArra
     lo = np.minimum(p0, p1) - radius[:, None]
     hi = np.maximum(p0, p1) + radius[:, None]
     hi[..., 1] = np.minimum(hi[..., 1], scene.wall)
-    box_lo, box_hi = scene.centre[:2] - scene.half_extent[:2], scene.centre[:2] + scene.half_extent[:2]
+    box_lo, box_hi = scene.box.lo[:2], scene.box.hi[:2]
     return ~behind | np.all((lo >= box_lo) & (hi <= box_hi), axis=-1)
 
 

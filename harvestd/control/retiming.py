@@ -47,6 +47,7 @@ from harvestd.control.time_parameterization import (
     rest_to_rest,
     time_parameterize,
 )
+from harvestd.vision.environment import CropBox
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -72,8 +73,7 @@ class RowFront:
     which the stem model holds: outside it a capsule must stay in front of (above) the line."""
 
     y: float
-    crop_centre: FloatArray  # (3,)
-    crop_half_extent: FloatArray  # (3,)
+    crop: CropBox
 
 
 @dataclass(frozen=True)
@@ -118,9 +118,9 @@ class _Surroundings:
             a, b = self.capsules.segments(frames, holding_truss)
             radii = self.capsules.radii(holding_truss)
             ends = np.concatenate((a, b), axis=1)  # (n, 2M, 3)
-            centre, half = self.row_front.crop_centre[:2], self.row_front.crop_half_extent[:2]
+            lo, hi = self.row_front.crop.lo[:2], self.row_front.crop.hi[:2]
             # Continuous in q (a test of "inside the box" is not, and slivers slip between samples checked).
-            inside = np.min(half - np.abs(ends[..., :2] - centre), axis=-1)
+            inside = np.min(np.minimum(ends[..., :2] - lo, hi - ends[..., :2]), axis=-1)
             front = ends[..., 1] - np.concatenate((radii, radii)) - self.row_front.y
             row = np.maximum(inside, front).min(axis=-1)
         return _Margins(stems, row)

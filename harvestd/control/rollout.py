@@ -63,6 +63,7 @@ from harvestd.control.task_priority import (
     joint_rates,
 )
 from harvestd.control.time_parameterization import TrajectoryError
+from harvestd.vision.environment import CropBox
 
 FloatArray = NDArray[np.float64]
 _ARRIVED = 1e-6  # rad: a joint-space move has ended (from speed, ruckig may stop a few nanoradians short)
@@ -238,11 +239,7 @@ def _row_front(waypoints: Sequence[Waypoint], config: Config) -> RowFront | None
     pick = next((w for w in waypoints if w.name == "pick"), None)
     if pick is None:
         return None
-    return RowFront(
-        config.planner.row_front_y,
-        np.asarray(pick.position, dtype=float),
-        np.asarray(config.environment.crop_half_extent, dtype=float),
-    )
+    return RowFront(config.planner.row_front_y, CropBox.around(pick.position, config.environment))
 
 
 @dataclass(frozen=True)
@@ -314,6 +311,7 @@ def _target(waypoint: Waypoint, profile: _LineProfile, t: float) -> ControlTarge
         waypoint.holding_truss,
         feedforward=(float(velocity[0]), float(velocity[1]), float(velocity[2])),
         goal=waypoint.position,
+        y_up=waypoint.y_up,
     )
 
 

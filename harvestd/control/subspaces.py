@@ -12,7 +12,8 @@ within `r = r_s + r_g` of the stem's axis point (the Minkowski sum of the two di
 `|theta - phi_i| <= asin(r / l_i)`, `l_i = |P_h,i - P_d|` the horizontal distance. So `r` in eq. 4
 is the stem radius plus the gripper radius, each stem blocks `phi_i ± asin(r_i / l_i)`, and the free
 yaws within `planner.yaw_range_deg` between blocked intervals are the sub-spaces; with `k` stems
-around the pick point there are up to `k + 1` of them. A stem nearer than `r` blocks every yaw.
+around the pick point there are up to `k + 1` of them (`k` all round). A stem nearer than `r` blocks
+every yaw.
 
 Sweeps. The filters test the volumes the gripper and the held truss sweep on straight moves (entry
 along the approach axis; lift; withdrawal along `b(theta)`) against the stem tubes with
@@ -103,7 +104,13 @@ def divide(bearings: Sequence[StemBearing], yaw_range: tuple[float, float]) -> t
             cursor, left = hi, stem
     if cursor < hi_range:
         sectors.append(Sector(cursor, hi_range, left, None))
-    return tuple(s for s in sectors if s.width > 1e-9)
+    sectors = [s for s in sectors if s.width > 1e-9]
+    whole_turn = hi_range - lo_range >= TAU - 1e-9
+    if whole_turn and len(sectors) > 1 and sectors[0].lo <= lo_range and sectors[-1].hi >= hi_range:
+        # All round, the sectors at either end of the range are one, across +-pi.
+        first, last = sectors[0], sectors.pop()
+        sectors[0] = Sector(last.lo - TAU, first.hi, last.left_stem, first.right_stem)
+    return tuple(sectors)
 
 
 def yaw_samples(sector: Sector, step: float) -> FloatArray:
@@ -186,8 +193,10 @@ class Sweeps:
             g.truss_radius
         )
 
-    def exits(self, theta: ArrayLike, distance: ArrayLike) -> ExitCheck:
-        """W_C per yaw: lift the truss by the least lift that frees it, then withdraw it `distance` along b(theta).
+    def exits(self, theta: ArrayLike, distance: ArrayLike, direction: ArrayLike | None = None) -> ExitCheck:
+        """W_C per yaw: lift the truss by the least lift that frees it, then carry it `distance` out
+        horizontally along `direction` (n, 2), unit (b(theta), back along the approach axis, by default),
+        the gripper keeping its yaw.
 
         The truss must keep `min(d2, c0 / 2)` from every stem surface, c0 being its clearance as it hangs
         at the cut: where it hangs nearer than 2 d2 to a stem it may use up half of that gap on its way
@@ -197,6 +206,7 @@ class Sweeps:
         g, p = self.g, self.pick
         thetas = np.atleast_1d(np.asarray(theta, dtype=float))
         b = body_direction(thetas)[:, :2]  # (n, 2)
+        out_direction = b if direction is None else np.broadcast_to(np.asarray(direction, dtype=float), b.shape)
         withdraw = np.broadcast_to(np.asarray(distance, dtype=float), thetas.shape)[:, None]
         start = self.truss_start_clearance()
         required = min(g.d2, 0.5 * start)
@@ -213,13 +223,13 @@ class Sweeps:
             if not open_.any():
                 break
             top = p + np.array([0.0, 0.0, h])
-            bb, out = b[open_], withdraw[open_]
+            bb, out, way = b[open_], withdraw[open_], out_direction[open_]
             truss_up = self.samples.strip_clearance(p[:2], p[:2], p[2] - g.truss_bottom, top[2] - g.truss_top)
             truss_out = self.samples.strip_clearance(
-                top[:2], top[:2] + out * bb, top[2] - g.truss_bottom, top[2] - g.truss_top
+                top[:2], top[:2] + out * way, top[2] - g.truss_bottom, top[2] - g.truss_top
             )
             gripper_up = self.samples.strip_clearance(top[:2], top[:2] + g.tool_length * bb, p[2], top[2])
-            gripper_out = self.samples.strip_clearance(top[:2], top[:2] + (out + g.tool_length) * bb, top[2], top[2])
+            gripper_out = self.samples.sweep_clearance(top[:2], top[:2] + g.tool_length * bb, out * way, top[2], top[2])
             truss = np.minimum(truss_up, truss_out) - g.truss_radius
             gripper = np.minimum(gripper_up, gripper_out) - g.gripper_radius
             free = (truss >= required) & (gripper >= gripper_required[open_])

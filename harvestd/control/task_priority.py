@@ -91,7 +91,7 @@ _MESSAGES = {
 
 @dataclass(frozen=True)
 class ControlTarget:
-    """Where the TCP should go: position, approach yaw (tool z = a(theta) horizontal, tool y down).
+    """Where the TCP should go: position, approach yaw (tool z = a(theta) horizontal, tool y down or up).
 
     The free-space transfers between the waypoints given in joints are no task of this controller: the
     rollout moves them in joint space with ruckig, so the arm arrives in the posture the planner chose.
@@ -103,10 +103,12 @@ class ControlTarget:
     arrival_speed: float = 0.0  # m/s allowed on arrival: 0 to stop there
     feedforward: tuple[float, float, float] | None = None  # m/s: the velocity of a moving reference (position)
     goal: tuple[float, float, float] | None = None  # where a moving reference ends (eq. 7's p_d, eq. 15's e_p)
+    y_up: bool = False  # the tool's y axis straight up rather than down (the gripper is symmetric about it)
 
     def rotation(self) -> FloatArray:
         s, c = math.sin(self.theta), math.cos(self.theta)
-        return np.array([[-c, 0.0, s], [-s, 0.0, -c], [0.0, -1.0, 0.0]])  # columns: y × z, down, a(theta)
+        k = 1.0 if self.y_up else -1.0  # tool y's z component
+        return np.array([[k * c, 0.0, s], [k * s, 0.0, -c], [0.0, k, 0.0]])  # columns: y × z, y, a(theta)
 
 
 @dataclass(frozen=True)

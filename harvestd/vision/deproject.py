@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from harvestd.config import CameraConfig, EnvironmentConfig, ToolConfig
 from harvestd.drivers.camera import CameraIntrinsics, RgbdFrame
+from harvestd.vision.environment import CropBox
 
 FloatArray = NDArray[np.float64]
 
@@ -205,8 +206,7 @@ def obstacle_cloud(
     T = base_from_camera(camera)
     points = points_camera @ T[:3, :3].T + T[:3, 3]
     centre = np.asarray(pick_point, dtype=float).reshape(3)
-    half = np.asarray(environment.crop_half_extent, dtype=float)
-    keep = np.all(np.abs(points - centre) <= half, axis=1)
+    keep = CropBox.around(centre, environment).contains(points)
     if exclude_truss is not None:
         offset = points - centre
         inside = (

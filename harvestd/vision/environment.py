@@ -2,7 +2,8 @@
 
 Pipeline (each stage a small function, reusable and tested alone):
 
-1. `crop_box`: pass-through box of `environment.crop_half_extent` around the pick point.
+1. `crop_box`: the pass-through `CropBox` around the pick point (`environment.crop_half_extent`, and
+   towards the arm to `environment.crop_front_y`).
 2. `voxel_filter`: one centroid per `voxel_size` cube, with the number of raw points behind it. It
    comes before the radius filter and DBSCAN because the later stages scale with the point count and
    a stem cloud after it is a few thousand points.
@@ -86,15 +87,31 @@ def anisotropic_distance(p: ArrayLike, q: ArrayLike, beta: float) -> FloatArray:
     return np.linalg.norm(d, axis=-1) + beta * (np.abs(d[..., 0]) + np.abs(d[..., 1]))
 
 
-def crop_box(points: FloatArray, centre: FloatArray, half_extent: ArrayLike) -> FloatArray:
-    """The points within the axis-aligned box `centre ± half_extent`."""
-    lo = np.asarray(centre, dtype=float) - np.asarray(half_extent, dtype=float)
-    hi = np.asarray(centre, dtype=float) + np.asarray(half_extent, dtype=float)
-    inside = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
-    for axis in (1, 2):
-        inside &= points[:, axis] >= lo[axis]
-        inside &= points[:, axis] <= hi[axis]
-    return points.take(np.flatnonzero(inside), axis=0)
+@dataclass(frozen=True)
+class CropBox:
+    """The pass-through box around a pick point: `crop_half_extent` either side of it, reaching towards the
+    arm (+y) at least to `crop_front_y`, so that what stands between the arm and a pick deep in the row
+    is seen. Outside it the stem model knows nothing."""
+
+    lo: FloatArray  # (3,)
+    hi: FloatArray  # (3,)
+
+    @classmethod
+    def around(cls, pick_point: ArrayLike, config: EnvironmentConfig) -> CropBox:
+        centre = np.asarray(pick_point, dtype=float).reshape(3)
+        half = np.asarray(config.crop_half_extent, dtype=float)
+        lo, hi = centre - half, centre + half
+        hi[1] = max(hi[1], config.crop_front_y)
+        return cls(lo, hi)
+
+    def contains(self, points: ArrayLike) -> NDArray[np.bool_]:
+        p = np.asarray(points, dtype=float)
+        return np.all((p >= self.lo) & (p <= self.hi), axis=-1)
+
+
+def crop_box(points: FloatArray, box: CropBox) -> FloatArray:
+    """The points within the box."""
+    return points.take(np.flatnonzero(box.contains(points)), axis=0)
 
 
 @dataclass(frozen=True)
@@ -689,7 +706,7 @@ def build_environment_model(
         points = points[np.isfinite(points).all(axis=1)]
     centre = np.asarray(pick_point, dtype=float)
     eye = np.asarray(viewpoint, dtype=float)
-    cropped = crop_box(points, centre, config.crop_half_extent)
+    cropped = crop_box(points, CropBox.around(centre, config))
     grid = voxel_filter(cropped, config.voxel_size)
     inlier = radius_outlier_filter(grid.centroids, config.outlier_radius, config.outlier_min_neighbours, grid.counts)
     voxels = grid.centroids[inlier]
