@@ -139,6 +139,7 @@ class PlannerConfig:
     max_transfer_distance: float = _opt(0.45, 0.0, 5.0)
     place_point: tuple[float, ...] = _opt((0.35, 0.15, 0.25), -10.0, 10.0, length=3)
     timeout_s: float = _opt(5.0, POSITIVE, 600.0)
+    fallback_budget_s: float = _opt(0.15, 0.0, 60.0)
     baseline_timeout_s: float = _opt(2.0, POSITIVE, 600.0)
     baseline_optimize_s: float = _opt(0.0, 0.0, 600.0)
     baseline_simplify_s: float = _opt(0.2, 0.0, 60.0)

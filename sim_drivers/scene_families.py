@@ -432,10 +432,22 @@ def _from_greenhouse(seed: int, family: SceneFamily, config: Config) -> BenchSce
 
 def _other_start(rng: np.random.Generator, greenhouse: Greenhouse, target: int, config: Config) -> FloatArray:
     """A start where another job left the arm, clear of the stems by 2 cm: the place pose in some posture,
-    an observation pose in front of the row, or the pick pose of another truss."""
+    an observation pose in front of the row, or the pick pose of another truss. Only where a camera
+    looking at the target sees the space the arm fills: in front of the row's front
+    (`planner.row_front_y`) or in the crop box around the target."""
     arm = TruthArm.from_config(config)
-    world = TruthWorld(arm, ToolShape.from_config(config.tool), greenhouse.stems, greenhouse.ground_z)
+    tool = ToolShape.from_config(config.tool)
+    world = TruthWorld(arm, tool, greenhouse.stems, greenhouse.ground_z)
+    box = CropBox.around(greenhouse.trusses[target].pick_point, config.environment)
     others = [np.array(t.pick_point) for i, t in greenhouse.present() if i != target]
+
+    def seen(q: FloatArray) -> NDArray[np.bool_]:
+        a, b, radii = world.capsules(arm.frames(q), False)
+        front = np.minimum(a[..., 1], b[..., 1]) - radii >= config.planner.row_front_y
+        inside = box.contains(a - radii[:, None]) & box.contains(a + radii[:, None])
+        inside &= box.contains(b - radii[:, None]) & box.contains(b + radii[:, None])
+        return np.all(front | inside, axis=1)
+
     for _ in range(_ATTEMPTS):
         kind = rng.integers(3)
         if kind == 0:
@@ -449,7 +461,7 @@ def _other_start(rng: np.random.Generator, greenhouse: Greenhouse, target: int, 
         seeds = rng.uniform(arm.lower, arm.upper, (12, 6))
         found = arm.solve(R, point, seeds)[0]
         if len(found):
-            found = found[world.clearance(found, False) >= 0.02]
+            found = found[(world.clearance(found, False) >= 0.02) & seen(found)]
         if len(found):
             return found[int(rng.integers(len(found)))]
     raise RuntimeError("no start configuration clear of the stems")

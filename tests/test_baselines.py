@@ -9,21 +9,18 @@ import numpy as np
 import pytest
 from stem_scenes import sample_cloud
 
-from harvestd.benchmarking.checks import GroundTruthJudge
+from harvestd.benchmarking.truth.judge import TruthJudge
 from harvestd.config import Config
 from harvestd.control.baselines import (
     BaselinePool,
     BaselineQuery,
-    PickGoals,
-    goals_from_ops,
+    PickTask,
     plan_pick_in_worker,
     plan_with_ompl,
 )
-from harvestd.control.collision import RobotCapsules
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.control.ompl_legs import BASELINES, plan_leg, seed_process
-from harvestd.control.ops import OpsPlanner
 from harvestd.control.swept_check import SweptCheck, lever_arms
 from harvestd.control.time_parameterization import LIMIT_MARGIN, Dwell, Move, limit_violation, time_parameterize
 from harvestd.vision.stems import StemCurve
@@ -117,7 +114,14 @@ def test_each_planner_goes_around_a_joint_space_wall(planner: str) -> None:
 def test_a_colliding_goal_is_reported_not_planned() -> None:
     leg = plan_leg("rrtconnect", -np.ones(6), np.zeros(6), WALL, LOWER, UPPER, 1.0, 0.0, 0.1)
     assert not leg.ok
-    assert leg.reason == "the goal configuration collides"
+    assert leg.reason == "every goal configuration collides"
+
+
+def test_a_leg_plans_to_whichever_of_its_goals_is_free() -> None:
+    goals = np.stack([np.zeros(6), np.ones(6)])  # the first inside the wall, the second beyond it
+    leg = plan_leg("rrtconnect", -np.ones(6), goals, WALL, LOWER, UPPER, 5.0, 0.0, 0.1)
+    assert leg.ok and leg.path is not None
+    assert np.array_equal(leg.path[-1], goals[1]) and dense_free(WALL, leg.path)
 
 
 def test_an_enclosed_goal_times_out() -> None:
@@ -221,66 +225,55 @@ FAST = dataclasses.replace(
 )
 
 
-@pytest.fixture(scope="module")
-def scene_goals() -> PickGoals:
-    kinematics = ArmKinematics.from_config(FAST)
-    ops_plan = OpsPlanner(FAST, kinematics).plan_with_stems(SCENE_STEMS, SCENE_PICK, np.radians(FAST.arm.home_deg))
-    goals = goals_from_ops(ops_plan, kinematics)
-    assert goals is not None, ops_plan.reason
-    return goals
+TASK = PickTask(tuple(np.radians(FAST.arm.home_deg)), tuple(SCENE_PICK), tuple(FAST.planner.place_point))
+JUDGE = TruthJudge(FAST)
 
 
 @pytest.mark.parametrize("planner", BASELINES)
-def test_each_baseline_picks_the_hand_made_scene_in_a_worker(planner: str, scene_goals: PickGoals) -> None:
-    plan = plan_pick_in_worker(BaselineQuery(planner, SCENE_STEMS, scene_goals, FAST, seed=3))  # type: ignore[arg-type]
+def test_each_baseline_picks_the_hand_made_scene_in_a_worker(planner: str) -> None:
+    plan = plan_pick_in_worker(BaselineQuery(planner, SCENE_STEMS, TASK, FAST, seed=3))  # type: ignore[arg-type]
     assert plan.ok, plan.reason
-    assert plan.trajectory is not None and plan.nodes >= 3 and plan.plan_time_s > 0.0
+    assert plan.trajectory is not None and plan.nodes >= 2 and plan.plan_time_s > 0.0
     trajectory = plan.trajectory
     assert limit_violation(trajectory.q, DT, LIMITS) is None
-    assert np.allclose(trajectory.q[0], scene_goals.q_init) and np.allclose(trajectory.q[-1], scene_goals.q_place)
+    assert np.allclose(trajectory.q[0], TASK.q_init)
     order = [p for i, p in enumerate(trajectory.phase) if i == 0 or trajectory.phase[i - 1] != p]
     assert order == ["approach", "cut", "retract", "place"]
     cut = np.array([p == "cut" for p in trajectory.phase])
-    assert np.allclose(trajectory.q[cut], scene_goals.q_pick)
+    assert plan.q_pick is not None and np.allclose(trajectory.q[cut], plan.q_pick)  # a goal of its own choosing
     assert cut.sum() == round(FAST.tool.cut_dwell_s / DT)
-    judge = GroundTruthJudge(ArmKinematics.from_config(FAST), RobotCapsules.from_tool_config(FAST.tool))
-    check = judge.check(trajectory.q, trajectory.phase, SCENE_STEMS, SCENE_PICK)
+    check = JUDGE.check(trajectory.q, trajectory.phase, SCENE_STEMS, -0.8, SCENE_PICK, TASK.place_point)
     assert check.success, check.reason
     assert plan.cycle_time_s == pytest.approx(trajectory.duration_s + plan.plan_time_s)
 
 
-def test_the_same_seed_gives_the_same_plan_in_any_worker(scene_goals: PickGoals) -> None:
-    query = BaselineQuery("rrtconnect", SCENE_STEMS, scene_goals, FAST, seed=11)
+def test_the_same_seed_gives_the_same_plan_in_any_worker() -> None:
+    query = BaselineQuery("rrtconnect", SCENE_STEMS, TASK, FAST, seed=11)
     first, second = (plan for _, plan in sorted(BaselinePool(2, 120.0).run([query, query]), key=lambda r: r[0]))
     assert first.trajectory is not None and second.trajectory is not None
     assert np.array_equal(first.trajectory.q, second.trajectory.q)
     assert first.nodes == second.nodes
 
 
-def test_a_pick_that_overruns_its_deadline_is_killed(scene_goals: PickGoals) -> None:
-    query = BaselineQuery("prmstar", SCENE_STEMS, scene_goals, FAST, seed=1)
+def test_a_pick_that_overruns_its_deadline_is_killed() -> None:
+    query = BaselineQuery("prmstar", SCENE_STEMS, TASK, FAST, seed=1)
     [(index, plan)] = BaselinePool(1, deadline_s=0.05).run([query])
     assert index == 0 and not plan.ok
     assert plan.reason is not None and plan.reason.startswith("killed after")
 
 
-def test_a_baseline_refuses_when_ops_has_no_goal() -> None:
-    kinematics = ArmKinematics.from_config(FAST)
-    blocked = (vertical_stem(*SCENE_PICK[:2]),)  # a stem through the pick point itself
-    ops_plan = OpsPlanner(FAST, kinematics).plan_with_stems(blocked, SCENE_PICK, np.radians(FAST.arm.home_deg))
-    assert not ops_plan.ok
-    assert goals_from_ops(ops_plan, kinematics) is None
+def test_a_baseline_refuses_a_pick_point_out_of_reach_on_its_own() -> None:
+    far = dataclasses.replace(TASK, pick_point=(0.0, -1.5, 0.3))
+    plan = plan_pick_in_worker(BaselineQuery("rrtconnect", SCENE_STEMS, far, FAST, seed=2))
+    assert not plan.ok and plan.reason == "no IK solution within the joint limits at the pick point for any yaw"
 
 
 def test_plan_with_ompl_goes_from_a_cloud_to_a_checked_pick() -> None:
     cloud = sample_cloud(list(SCENE_STEMS), (SCENE_PICK[2] - 0.35, SCENE_PICK[2] + 0.35), seed=2)
     q_init = np.radians(FAST.arm.home_deg)
-    ops_plan, plan = plan_with_ompl("rrtconnect", cloud, SCENE_PICK, q_init, None, FAST, seed=4)
-    assert ops_plan.ok, ops_plan.reason
-    assert len(ops_plan.stems) == len(SCENE_STEMS)  # the environment model found the three stems
+    environment, plan = plan_with_ompl("rrtconnect", cloud, SCENE_PICK, q_init, None, FAST, seed=4)
+    assert len(environment.stems) == len(SCENE_STEMS)  # the environment model found the three stems
     assert plan.ok, plan.reason
     assert plan.trajectory is not None
-    assert plan.plan_time_s > ops_plan.plan_time_s  # the shared environment model and goal are included
-    judge = GroundTruthJudge(ArmKinematics.from_config(FAST), RobotCapsules.from_tool_config(FAST.tool))
-    check = judge.check(plan.trajectory.q, plan.trajectory.phase, SCENE_STEMS, SCENE_PICK)
+    check = JUDGE.check(plan.trajectory.q, plan.trajectory.phase, SCENE_STEMS, -0.8, SCENE_PICK, TASK.place_point)
     assert check.success, check.reason

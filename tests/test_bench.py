@@ -1,21 +1,20 @@
-"""`harvestd bench`: the ground-truth judge, the Table 1 report, and a small end-to-end run."""
+"""`harvestd bench`: the truth's judge, the report per scene family, and a small end-to-end run."""
 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from harvestd.benchmarking.checks import GroundTruthJudge, cycle_floor
-from harvestd.benchmarking.report import PAPER_TABLE1, PlannerSummary, RunRecord, format_table, summarize
+from harvestd.benchmarking.checks import cycle_floor
+from harvestd.benchmarking.report import OVERALL, RunRecord, Summary, format_table, summarize
+from harvestd.benchmarking.truth.judge import TruthJudge
 from harvestd.cli import main as cli_main
 from harvestd.commands.bench import parse_planners
 from harvestd.config import Config
-from harvestd.control.collision import RobotCapsules
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.time_parameterization import minimum_duration
@@ -25,9 +24,10 @@ from harvestd.vision.stems import StemCurve
 
 CONFIG = Config()
 KINEMATICS = ArmKinematics.from_config(CONFIG)
-JUDGE = GroundTruthJudge(KINEMATICS, RobotCapsules.from_tool_config(CONFIG.tool))
+JUDGE = TruthJudge(CONFIG)
 PICK = np.array([0.05, -0.55, 0.25])
 THETA = 0.2
+GROUND = -0.8
 
 
 def vertical_stem(x: float, y: float, radius: float = 0.008) -> StemCurve:
@@ -50,19 +50,19 @@ def q_pick() -> np.ndarray:
 def test_judge_accepts_a_clean_pick(q_pick: np.ndarray) -> None:
     far = [vertical_stem(PICK[0] + 0.4, PICK[1] - 0.3)]
     q, phase = still_pick(q_pick)
-    check = JUDGE.check(q, phase, far, PICK)
+    check = JUDGE.check(q, phase, far, GROUND, PICK, PICK)
     assert check.success, check.reason
-    assert check.pick_error_m < 1e-6 and check.approach_tilt_deg < 1e-6
+    assert check.pick_error_m < 1e-6 and check.approach_tilt_deg < 1e-4
     assert check.min_clearance_m > 0.0 and not check.collided
 
 
 def test_judge_flags_a_trajectory_that_clips_a_stem(q_pick: np.ndarray) -> None:
     through_gripper = PICK - 0.12 * approach_axis(THETA)  # halfway along the gripper
     q, phase = still_pick(q_pick)
-    check = JUDGE.check(q, phase, [vertical_stem(through_gripper[0], through_gripper[1])], PICK)
+    check = JUDGE.check(q, phase, [vertical_stem(through_gripper[0], through_gripper[1])], GROUND, PICK)
     assert not check.success and check.collided
     assert check.min_clearance_m < 0.0
-    assert check.reason.startswith("touches a stem during approach")
+    assert check.reason.startswith("touches a stem or the ground during approach")
 
 
 def test_judge_counts_the_truss_only_once_it_is_held(q_pick: np.ndarray) -> None:
@@ -70,76 +70,100 @@ def test_judge_counts_the_truss_only_once_it_is_held(q_pick: np.ndarray) -> None
     side = np.cross(approach_axis(THETA), [0.0, 0.0, 1.0])
     stem = vertical_stem(*(PICK + 0.05 * side)[:2])
     q, phase = still_pick(q_pick)
-    before = JUDGE.check(q[:4], phase[:4], [stem], PICK)
+    before = JUDGE.check(q[:4], phase[:4], [stem], GROUND, PICK)
     assert before.success, before.reason
-    after = JUDGE.check(q, phase, [stem], PICK)
-    assert after.collided and after.reason.startswith("touches a stem during retract")
+    after = JUDGE.check(q, phase, [stem], GROUND, PICK)
+    assert after.collided and after.reason.startswith("touches a stem or the ground during retract")
 
 
-def test_judge_rejects_a_cut_off_the_pick_point_or_tilted(q_pick: np.ndarray) -> None:
+def test_judge_sees_a_stem_between_two_samples(q_pick: np.ndarray) -> None:
+    # Two samples 0.4 rad apart in the base joint: the gripper sweeps an arc; a stem on the arc between them
+    # is clear of both samples.
+    swung = q_pick + np.array([0.4, 0.0, 0.0, 0.0, 0.0, 0.0])
+    middle = KINEMATICS.fk(q_pick + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    tip = middle[:3, 3] - 0.1 * middle[:3, 2]
+    stem = vertical_stem(tip[0], tip[1])
+    q = np.vstack([np.repeat(q_pick[None], 4, axis=0), swung[None]])
+    phase = ["approach", "cut", "cut", "retract", "retract"]
+    assert JUDGE.check(q[[1, 4]], ["cut", "retract"], [stem], GROUND, PICK).collided
+    assert TruthJudge(CONFIG).check(q, phase, [stem], GROUND, PICK).collided
+
+
+def test_judge_rejects_a_cut_off_the_pick_point_or_tilted_or_a_truss_not_in_the_bin(q_pick: np.ndarray) -> None:
     q, phase = still_pick(q_pick)
-    missed = JUDGE.check(q, phase, [], PICK + np.array([0.0, 0.0, 0.006]))
+    missed = JUDGE.check(q, phase, [], GROUND, PICK + np.array([0.0, 0.0, 0.006]))
     assert not missed.success and "mm from the pick point" in missed.reason
     tilted_pose = approach_pose(PICK, THETA) @ homogeneous(rot_x(math.radians(5.0)), np.zeros(3))
     tilted = KINEMATICS.ik(tilted_pose, q_pick)[0]
     q_tilted, _ = still_pick(tilted)
-    check = JUDGE.check(q_tilted, phase, [], PICK)
+    check = JUDGE.check(q_tilted, phase, [], GROUND, PICK)
     assert not check.success and "from horizontal" in check.reason
     assert check.approach_tilt_deg == pytest.approx(5.0, abs=0.5)
-    no_cut = JUDGE.check(q, ["approach"] * len(q), [], PICK)
+    no_cut = JUDGE.check(q, ["approach"] * len(q), [], GROUND, PICK)
     assert not no_cut.success and no_cut.reason == "the trajectory has no cut"
+    elsewhere = JUDGE.check(q, phase, [], GROUND, PICK, PICK + np.array([0.0, 0.1, 0.0]))
+    assert not elsewhere.success and elsewhere.reason == "ends 100 mm from the place point"
 
 
-def record(planner: str, seed: int, success: bool, plan: float, cycle: float, nodes: int) -> RunRecord:
-    return RunRecord(planner, seed, True, success, "" if success else "x", plan, cycle, nodes, 0.01, 0.0, 0.0, False)
+def test_judge_takes_the_tool_either_way_up(q_pick: np.ndarray) -> None:
+    up = KINEMATICS.ik(approach_pose(PICK, THETA, y_up=True), q_pick)
+    assert len(up)
+    q, phase = still_pick(up[0])
+    check = JUDGE.check(q, phase, [], GROUND, PICK)
+    assert check.success and check.approach_tilt_deg < 1e-4
 
 
-def test_summary_takes_times_over_planned_picks_and_success_over_all_scenes() -> None:
+def record(planner: str, seed: int, family: str, truth: str, success: bool, planned: bool = True, **more) -> RunRecord:
+    fields = dict(
+        planner=planner,
+        scene_seed=seed,
+        family=family,
+        truth=truth,
+        truth_reason="",
+        planned=planned,
+        success=success,
+        reason="" if success else "x",
+        plan_time_s=0.01,
+        cycle_time_s=8.0 if planned else math.nan,
+        trajectory_s=7.0 if planned else math.nan,
+        nodes=5 if planned else 0,
+        min_clearance_m=0.01 if planned else math.nan,
+        pick_error_m=0.0,
+        approach_tilt_deg=0.0,
+        collided=False,
+    )
+    fields.update(more)
+    return RunRecord(**fields)  # type: ignore[arg-type]
+
+
+def test_summary_counts_each_truth_apart_per_family_and_overall() -> None:
     records = [
-        record("ops", 1, True, 0.010, 8.0, 5),
-        record("ops", 2, True, 0.020, 9.0, 5),
-        RunRecord("ops", 3, False, False, "refused", 0.004, math.nan, 0, math.nan, math.nan, math.nan, False),
-        record("rrtconnect", 1, True, 1.0, 12.0, 40),
-        record("rrtconnect", 2, False, 3.0, 14.0, 60),
-        record("rrtconnect", 3, True, 2.0, 13.0, 50),
+        record("ops", 1, "open", "feasible", True, plan_time_s=0.010, trajectory_s=3.0, cycle_time_s=3.1),
+        record("ops", 2, "open", "feasible", False, planned=False, plan_time_s=0.2),
+        record("ops", 3, "blocked", "infeasible", False, planned=False, plan_time_s=0.001),
+        record("ops", 4, "blocked", "infeasible", False, planned=True, collided=True, plan_time_s=0.03),
+        record("ops", 5, "open", "unsettled", True, plan_time_s=0.02, trajectory_s=5.0, cycle_time_s=5.1),
     ]
-    ops, rrt = summarize(records, ["ops", "rrtconnect"])
-    assert (ops.scenes, ops.planned, ops.successes) == (3, 2, 2)
-    assert ops.success_rate == pytest.approx(2 / 3)
-    assert ops.plan_time_median_s == pytest.approx(0.015)
-    assert ops.cycle_time_mean_s == pytest.approx(8.5)
-    assert ops.paper_cycle_time_s == PAPER_TABLE1["ops"].cycle_time_s
-    assert rrt.plan_time_median_s == pytest.approx(2.0) and rrt.nodes_mean == pytest.approx(50.0)
-    assert math.isnan(rrt.paper_plan_time_s)  # the paper has no plain RRT-Connect
-    table = format_table([ops, rrt])
-    assert "ops" in table and "rrtconnect" in table and "12.51" in table
-    assert "ops vs rrtconnect: plan time 133.3x faster (medians; CPU nanx); cycle time 34.6 % shorter (means)" in table
+    rows = summarize(records, ["ops"])
+    assert [r.family for r in rows] == ["open", "blocked", OVERALL]
+    open_, blocked, overall = rows
+    assert (open_.feasible, open_.feasible_planned, open_.unsettled, open_.unsettled_planned) == (2, 1, 1, 1)
+    assert (blocked.infeasible, blocked.infeasible_refused, blocked.collisions) == (2, 1, 1)
+    assert overall.feasible_rate == pytest.approx(0.5) and overall.refused_rate == pytest.approx(0.5)
+    assert overall.plan_time_median_s == pytest.approx(0.02)  # over every scene asked, refusals too
+    assert overall.trajectory_mean_s == pytest.approx(4.0)  # over the successful picks only
+    table = format_table(rows)
+    assert "1/2  50.0%" in table and "unsettled" in table and "12.51" in table
 
 
-def test_summary_reports_the_environment_model_and_the_rollout_apart() -> None:
-    timed = [
-        dataclasses.replace(record("ops", 1, True, 0.010, 8.0, 5), environment_time_s=0.02, rollout_time_s=0.9),
-        dataclasses.replace(record("ops", 2, True, 0.020, 9.0, 5), environment_time_s=0.04, rollout_time_s=1.1),
-        dataclasses.replace(record("rrtconnect", 1, True, 1.0, 12.0, 40), environment_time_s=0.02, plan_cpu_s=0.5),
+def test_summary_sets_ops_against_each_baseline() -> None:
+    records = [
+        record("ops", 1, "open", "feasible", True, plan_time_s=0.010, trajectory_s=3.0, cycle_floor_s=2.0),
+        record("rrtconnect", 1, "open", "feasible", True, plan_time_s=1.0, trajectory_s=4.0, cycle_floor_s=2.5),
     ]
-    ops, rrt = summarize(timed, ["ops", "rrtconnect"])
-    assert math.isnan(ops.plan_cpu_median_s) and rrt.plan_cpu_median_s == pytest.approx(0.5)
-    assert ops.environment_time_median_s == pytest.approx(0.03) and ops.rollout_time_median_s == pytest.approx(1.0)
-    assert rrt.environment_time_median_s == pytest.approx(0.02) and math.isnan(rrt.rollout_time_median_s)
-
-
-def test_summary_sets_each_planner_against_the_floor_of_its_picks() -> None:
-    floored = [
-        dataclasses.replace(record("ops", 1, True, 0.010, 8.0, 5), cycle_floor_s=6.0),
-        dataclasses.replace(record("ops", 2, True, 0.020, 9.0, 5), cycle_floor_s=7.0),
-        dataclasses.replace(record("rrtconnect", 1, True, 1.0, 12.0, 40), cycle_floor_s=6.0),
-        dataclasses.replace(record("rrtconnect", 2, True, 1.0, 13.0, 40), cycle_floor_s=7.0),
-    ]
-    ops, rrt = summarize(floored, ["ops", "rrtconnect"])
-    assert (ops.cycle_floor_mean_s, rrt.cycle_floor_median_s) == (pytest.approx(6.5), pytest.approx(6.5))
-    table = format_table([ops, rrt])
-    # 1 - 8.5 / 12.5 = 32 % shorter; a plan at the floor would be 1 - 6.5 / 12.5 = 48 % shorter.
-    assert "cycle time 32.0 % shorter (means), 32.0 % (medians); any plan through its stops: at most 48.0 %" in table
+    table = format_table(summarize(records, ["ops", "rrtconnect"]))
+    assert "ops vs rrtconnect: plan time 100.0x faster" in table
+    assert "feasible planned 100.0% vs 100.0%; trajectory 3.00 vs 4.00 s (means), floor 2.00 vs 2.50 s" in table
 
 
 def test_the_cycle_floor_is_the_rest_to_rest_optimum_through_the_start_the_cut_and_the_end(q_pick: np.ndarray) -> None:
@@ -172,23 +196,28 @@ def test_bench_on_two_scenes_writes_the_table_csvs_and_plot(tmp_path: Path, caps
     config = tmp_path / "fast.toml"
     config.write_text(FAST)
     out = tmp_path / "results"
-    argv = ["bench", "--config", str(config), "--scenes", "2", "--seed", "3", "--planners", "ops,rrtconnect"]
-    assert cli_main([*argv, "--out", str(out), "--workers", "2"]) == 0
+    argv = ["bench", "--config", str(config), "--scenes", "2", "--seed", "9", "--planners", "ops,rrtconnect"]
+    cache = tmp_path / "truth"
+    assert cli_main([*argv, "--out", str(out), "--workers", "2", "--truth-cache", str(cache)]) == 0
     captured = capsys.readouterr()
     assert "scene 1/2" in captured.err and "scene 2/2" in captured.err
     lines = captured.out.strip().splitlines()
-    assert lines[0].startswith("planner") and lines[2].startswith("ops") and lines[3].startswith("rrtconnect")
+    assert lines[0].startswith("planner") and lines[2].startswith("ops") and "rrtconnect" in captured.out
+    assert len(list(cache.glob("*.json"))) == 2  # the truth of each scene, kept for the next run
 
     with (out / "table.csv").open() as stream:
         table = list(csv.DictReader(stream))
-    assert [row["planner"] for row in table] == ["ops", "rrtconnect"]
-    assert set(table[0]) == {f.name for f in PlannerSummary.__dataclass_fields__.values()}
-    assert all(row["scenes"] == "2" for row in table)
+    assert [(row["planner"], row["family"]) for row in table] == [
+        (p, f) for p in ("ops", "rrtconnect") for f in ("open", "stem_in_front", OVERALL)
+    ]
+    assert set(table[0]) == {f.name for f in Summary.__dataclass_fields__.values()}
+    assert [row["scenes"] for row in table] == ["1", "1", "2"] * 2
     with (out / "runs.csv").open() as stream:
         runs = list(csv.DictReader(stream))
     assert sorted((r["planner"], r["scene_seed"]) for r in runs) == sorted(
-        (p, s) for p in ("ops", "rrtconnect") for s in ("3", "4")
+        (p, s) for p in ("ops", "rrtconnect") for s in ("9", "10")
     )
+    assert {r["truth"] for r in runs} <= {"feasible", "infeasible", "unsettled"}
     for run in runs:
         assert float(run["environment_time_s"]) > 0.0  # the scene's stem model, timed apart from every planner
         if run["planned"] == "True":

@@ -11,6 +11,7 @@ from stem_scenes import CAMERA, sample_cloud, stem
 from harvestd.config import Config
 from harvestd.vision.environment import (
     NOISE,
+    CropBox,
     StemLimits,
     anisotropic_distance,
     build_environment_model,
@@ -116,7 +117,7 @@ def test_stems_too_close_to_split_become_one_tube_holding_both():
 def test_crop_voxel_and_radius_filters():
     rng = np.random.default_rng(1)
     points = rng.uniform(-1, 1, (5000, 3))
-    cropped = crop_box(points, np.zeros(3), (0.5, 0.2, 0.1))
+    cropped = crop_box(points, CropBox(-np.array([0.5, 0.2, 0.1]), np.array([0.5, 0.2, 0.1])))
     assert np.all(np.abs(cropped) <= [0.5, 0.2, 0.1]) and len(cropped) > 0
     assert len(cropped) == np.count_nonzero(np.all(np.abs(points) <= [0.5, 0.2, 0.1], axis=1))
 

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from harvestd.benchmarking.truth.arm import TruthArm
+from harvestd.benchmarking.truth.proofs import out_of_reach
 from harvestd.config import Config
-from harvestd.control.kinematics import ArmKinematics
-from harvestd.control.transforms import approach_axis, approach_pose
+from harvestd.vision.environment import CropBox
 from harvestd.vision.stems import StemCurve
 from sim_drivers.greenhouse import (
     GROUND_Z,
@@ -19,9 +19,7 @@ from sim_drivers.greenhouse import (
     PICK_DISTANCE,
     RIPE_HEIGHT,
     UNRIPE_HEIGHT,
-    Exit,
     Greenhouse,
-    free_exits,
     generate_greenhouse,
     pick_scene,
     sample_stem_cloud,
@@ -31,8 +29,6 @@ from sim_drivers.stem_cloud import RANGE_NOISE
 
 SEEDS = range(10)
 CONFIG = Config()
-NO_LIFT = dataclasses.replace(CONFIG.planner, max_lift=0.0)
-WITHDRAW = CONFIG.planner.max_transfer_distance  # how far an exit withdraws the truss
 
 
 @pytest.fixture(scope="module")
@@ -111,54 +107,10 @@ def test_every_greenhouse_mixes_ripe_and_unripe(greenhouses: list[Greenhouse]) -
             assert truss.ripe == (truss.ripeness >= 0.7)
 
 
-def test_reachable_yaws_have_ik_solutions_and_most_ripe_trusses_are_reachable(
-    greenhouses: list[Greenhouse],
-) -> None:
-    kinematics = ArmKinematics.from_config(CONFIG)
+def test_no_ripe_truss_lies_provably_out_of_reach(greenhouses: list[Greenhouse]) -> None:
+    arm = TruthArm.from_config(CONFIG)
     ripe = [t for g in greenhouses for t in g.trusses if t.ripe]
-    assert all(t.reachable for t in ripe), "the ripe band is inside the horizontal-approach workspace"
-    for truss in ripe[:12]:
-        for theta in truss.reachable_yaws[::4]:
-            pose = approach_pose(truss.pick_point, theta)
-            solutions = kinematics.ik(pose)
-            assert len(solutions) > 0
-            np.testing.assert_allclose(kinematics.fk(solutions[0]), pose, atol=1e-6)
-
-
-def test_an_exit_is_free_for_gripper_and_truss_along_its_whole_path(greenhouses: list[Greenhouse]) -> None:
-    tool = CONFIG.tool
-    for g in greenhouses[:4]:
-        truss = next(t for t in g.trusses if t.ripe and t.feasible)
-        exit_ = truss.exits[len(truss.exits) // 2]
-        pick, a = np.array(truss.pick_point), approach_axis(exit_.theta)
-        # The path: lift straight up, then withdraw along -a; the truss is a vertical capsule under the TCP.
-        up = np.array([0.0, 0.0, 1.0])
-        lift = [pick + h * up for h in np.linspace(0.0, exit_.lift, 10)]
-        top = pick + exit_.lift * up
-        tcp = np.array(lift + [top - s * a for s in np.linspace(0.0, WITHDRAW, 60)])
-        along = np.linspace(tool.truss_top, tool.truss_bottom, 19)
-        truss_points = (tcp[:, None] - np.outer(along, (0.0, 0.0, 1.0))[None]).reshape(-1, 3)
-        gripper = (top[None] - np.outer(np.linspace(0.0, tool.length, 25), a)).reshape(-1, 3)
-        for stem in g.stems:
-            axis = _axis_samples(stem, pick[2] - 0.3, pick[2] + 0.4, step=0.004)
-            truss_gap = np.linalg.norm(truss_points[:, None] - axis[None], axis=2).min() - stem.radius
-            gripper_gap = np.linalg.norm(gripper[:, None] - axis[None], axis=2).min() - stem.radius
-            assert truss_gap >= tool.truss_radius
-            assert gripper_gap >= tool.radius
-
-
-def test_stems_converging_below_the_pick_point_call_for_a_lift() -> None:
-    pick = np.array([0.0, -0.55, 0.25])
-
-    def stem(x: float, lean: float) -> StemCurve:  # through (x, -0.45) at the pick height, dx/dz = lean
-        return StemCurve((x - lean * pick[2], lean, 0.0, 0.0, 0.0), (-0.45, 0.0, 0.0, 0.0, 0.0), (-0.8, 1.8), 0.008)
-
-    own = StemCurve((0.0, 0.0, 0.0, 0.0, 0.0), (-0.64, 0.0, 0.0, 0.0, 0.0), (-0.8, 1.8), 0.006)  # behind the truss
-    parallel = (own, stem(-0.09, 0.0), stem(0.09, 0.0))
-    converging = (own, stem(-0.09, -0.2), stem(0.09, 0.2))  # 50 mm either side of the way out, 0.2 m down
-    assert free_exits(parallel, pick, (0.0,), CONFIG) == (Exit(0.0, 0.0),)
-    assert free_exits(converging, pick, (0.0,), CONFIG) == (Exit(0.0, 0.15),)
-    assert free_exits(converging, pick, (0.0,), dataclasses.replace(CONFIG, planner=NO_LIFT)) == ()
+    assert ripe and all(out_of_reach(arm, t.pick_point) is None for t in ripe)
 
 
 def test_without_truss_keeps_indices_and_hides_it(greenhouses: list[Greenhouse]) -> None:
@@ -173,11 +125,11 @@ def test_without_truss_keeps_indices_and_hides_it(greenhouses: list[Greenhouse])
 def test_stem_cloud_is_the_camera_facing_surface_with_noise_and_outliers(greenhouses: list[Greenhouse]) -> None:
     g = greenhouses[1]
     centre = np.array(g.trusses[0].pick_point)
-    half = np.array(CONFIG.environment.crop_half_extent)
+    box = CropBox.around(centre, CONFIG.environment)
     camera = np.array(CONFIG.camera.base_from_camera_xyz)
-    cloud = sample_stem_cloud(g.stems, centre, half, camera, np.random.default_rng(0))
+    cloud = sample_stem_cloud(g.stems, box, camera, np.random.default_rng(0))
     assert cloud.shape[1] == 3 and len(cloud) > 1000
-    assert np.all(np.abs(cloud - centre) <= half + 1e-12)
+    assert np.all(box.contains(cloud))
     # Distance of each point to the nearest stem axis, and whether it lies on the camera's side.
     z = np.clip(cloud[:, 2], -0.8, 2.0)
     axes = stem_axes(g.stems, z)  # (S, n, 3)
@@ -197,9 +149,9 @@ def test_stem_cloud_is_the_camera_facing_surface_with_noise_and_outliers(greenho
     assert (towards > -0.5 * radii[nearest])[on_stem].mean() > 0.99  # a whole tube would give 67 %
 
 
-def test_pick_scene_is_a_feasible_ripe_truss_in_the_scene_file_format() -> None:
+def test_pick_scene_is_a_ripe_truss_in_the_scene_file_format() -> None:
     scene = pick_scene(3)
-    assert scene.truss.ripe and scene.truss.feasible
+    assert scene.truss.ripe
     data = scene.to_scene_json()
     assert set(data) == {"version", "robot", "q_init", "pick_point", "place_point", "cloud"}
     assert data["version"] == 1 and data["robot"] == "aubo_i3"
@@ -213,6 +165,5 @@ def test_pick_scene_is_a_feasible_ripe_truss_in_the_scene_file_format() -> None:
 
 def test_pick_scenes_vary_in_difficulty() -> None:
     scenes = [pick_scene(seed) for seed in range(12)]
-    assert len({s.near_stems for s in scenes}) >= 2
-    assert len({len(s.truss.exits) for s in scenes}) >= 4
+    assert len({s.near_stems for s in scenes}) >= 3
     assert all(1 <= s.near_stems <= 4 for s in scenes)

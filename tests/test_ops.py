@@ -15,7 +15,9 @@ from harvestd.control.collision import StemObstacles, clearance
 from harvestd.control.joint_routes import lattice_route, sampled_route
 from harvestd.control.ops import (
     OpsPlanner,
-    _behind_the_row_over_the_box,
+    PlanSearch,
+    Search,
+    _behind_the_row_known,
     _Surroundings,
     approach_poses,
     manipulability,
@@ -23,13 +25,14 @@ from harvestd.control.ops import (
 )
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose
+from harvestd.vision.environment import CropBox
 from sim_drivers.greenhouse import pick_scene
 
 CONFIG = Config()
 PICK = np.array([0.0, -0.55, 0.25])
 Q_INIT = np.radians(CONFIG.arm.home_deg)
 R = 0.008 + CONFIG.tool.radius  # eq. 4's r: stem plus gripper radius
-YAW_RANGE = tuple(math.radians(v) for v in CONFIG.planner.yaw_range_deg)
+YAW_RANGE = (math.radians(-60.0), math.radians(60.0))  # a range short of a whole turn, for eq. 4's sectors
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +76,19 @@ def test_eq4_two_stems_give_three_sub_spaces_between_their_bearings():
     assert np.allclose(np.round(np.degrees(middle) / 5.0), np.degrees(middle) / 5.0)  # on the 5 degree grid
 
 
+def test_all_round_the_sectors_either_side_of_half_a_turn_are_one():
+    s = at_bearing(PICK, 0.0, 0.12)
+    bearings = stem_bearings([s], PICK, CONFIG.tool.radius)
+    [sector] = divide(bearings, (-math.pi, math.pi))
+    half = math.asin(R / 0.12)
+    assert (sector.lo, sector.hi) == pytest.approx((half - 2.0 * math.pi, -half))  # across -pi
+    assert (sector.left_stem, sector.right_stem) == (0, 0)
+    samples = yaw_samples(sector, math.radians(5.0))
+    assert np.all(samples > half - 2.0 * math.pi) and np.all(samples < -half)
+    lo, hi = math.degrees(half) - 360.0, -math.degrees(half)
+    assert len(samples) == math.floor(hi / 5.0) - math.ceil(lo / 5.0) + 1  # every 5 degrees strictly inside
+
+
 def test_a_stem_nearer_than_the_gripper_blocks_everything(planner):
     plan = planner.plan_with_stems([at_bearing(PICK, 40.0, 0.03)], PICK, Q_INIT)
     assert not plan.ok and "no sub-space" in plan.reason and plan.sub_spaces == ()
@@ -81,18 +97,21 @@ def test_a_stem_nearer_than_the_gripper_blocks_everything(planner):
 def test_a_stem_straight_ahead_behind_the_pick_point_blocks_no_yaw(planner):
     plan = planner.plan_with_stems([at_bearing(PICK, 180.0, 0.09)], PICK, Q_INIT)
     assert plan.ok, plan.reason
-    assert len(plan.sub_spaces) == 1 and plan.sub_spaces[0].theta_range == pytest.approx(YAW_RANGE)
+    half = math.asin(R / 0.09)
+    assert len(plan.sub_spaces) == 1 and plan.sub_spaces[0].theta_range == pytest.approx(
+        (-math.pi + half, math.pi - half)
+    )
 
 
 def test_a_stem_straight_ahead_in_front_of_the_pick_point_turns_the_approach_aside(planner):
     plan = planner.plan_with_stems([at_bearing(PICK, 0.0, 0.12)], PICK, Q_INIT)
     assert plan.ok, plan.reason
-    assert [s.bounding_stems for s in plan.sub_spaces] == [(None, 0), (0, None)]
-    assert abs(plan.chosen.theta) > math.asin(R / 0.12)
+    assert [s.bounding_stems for s in plan.sub_spaces] == [(0, 0)]  # all round but the stem's blocked yaws
+    assert abs(math.remainder(plan.chosen.theta, 2.0 * math.pi)) > math.asin(R / 0.12)
     # eq. 6: T_d = fk(q*) is the pick pose: at the pick point, approach axis horizontal along a(theta)
     T = plan.T_pick
     assert np.allclose(T[:3, 3], PICK, atol=1e-9)
-    assert np.allclose(T[:3, :3], approach_pose(PICK, plan.chosen.theta)[:3, :3], atol=1e-9)
+    assert np.allclose(T[:3, :3], approach_pose(PICK, plan.chosen.theta, plan.chosen.y_up)[:3, :3], atol=1e-9)
 
 
 def test_a_narrow_gap_the_truss_cannot_leave_through_is_refused_by_w_c(planner):
@@ -100,8 +119,8 @@ def test_a_narrow_gap_the_truss_cannot_leave_through_is_refused_by_w_c(planner):
     stems = [stem(-0.06, -0.50, z=0.25), stem(0.06, -0.50, z=0.25)]
     plan = planner.plan_with_stems(stems, PICK, Q_INIT)
     assert not plan.ok
-    assert [s.bounding_stems for s in plan.sub_spaces] == [(1, 0)]
-    assert plan.sub_spaces[0].rejection.startswith("W_C: no way out for the truss")
+    [gap] = [s for s in plan.sub_spaces if s.bounding_stems == (1, 0)]  # between them; (0, 1) is behind them
+    assert gap.rejection.startswith("W_C: no way out for the truss")
     assert "W_C" in plan.reason
 
 
@@ -154,15 +173,18 @@ def test_eq5_picks_the_best_scoring_configuration(planner):
     assert plan.chosen.score == pytest.approx(expected)
     place = np.array(CONFIG.planner.place_point)
     better = []
-    for theta in plan.sub_spaces[0].yaws:
-        for q in kin.ik(approach_pose(PICK, theta), Q_INIT):
+    for theta, up in itertools.product(plan.sub_spaces[0].yaws, (False, True)):
+        for q in kin.ik(approach_pose(PICK, theta, up), Q_INIT):
             score = CONFIG.planner.mu1 / np.linalg.norm(Q_INIT - q) + CONFIG.planner.mu2 * kin.manipulability(q)
             if score > plan.chosen.score + 1e-9:
-                better.append((theta, q))
-    # Every better-scoring pick fails the later checks (a reachable, same-branch path to it).
-    for theta, q in better:
-        candidate = dataclasses.replace(plan.chosen, theta=theta, q=tuple(q), lift=0.0)
-        assert isinstance(planner.path(PICK, candidate, Q_INIT, place, StemObstacles([])), str)
+                better.append((theta, up, q))
+    # The chosen pick's moves are straight; every better-scoring pick has none as cheap (a reachable,
+    # same-branch path with straight free-space moves).
+    assert "transfer" not in [w.name for w in plan.waypoints]
+    for theta, up, q in better:
+        candidate = dataclasses.replace(plan.chosen, theta=theta, q=tuple(q), lift=0.0, y_up=up, exit_direction=None)
+        found = planner.path(PICK, candidate, Q_INIT, place, StemObstacles([]), Search.STRAIGHT)
+        assert isinstance(found, str)
 
 
 def test_batch_helpers_match_the_kinematics(planner):
@@ -253,10 +275,10 @@ def test_the_free_space_moves_of_hard_bench_scenes_are_found_and_clear_of_the_tr
     plan = planner.plan(scene.cloud, scene.pick_point, scene.q_init, scene.place_point)
     assert plan.ok, plan.reason
     names = [w.name for w in plan.waypoints]
-    theta, q_pick = plan.chosen.theta, np.array(plan.chosen.q)
+    theta, q_pick, up = plan.chosen.theta, np.array(plan.chosen.q), plan.chosen.y_up
     lift = np.array(scene.pick_point) + np.array([0.0, 0.0, plan.chosen.lift])
-    q_lift = planner._on_branch(lift, theta, q_pick)
-    q_exit = planner._on_branch(np.array(plan.waypoints[names.index("exit")].position), theta, q_lift)
+    q_lift = planner._on_branch(lift, theta, up, q_pick)
+    q_exit = planner._on_branch(np.array(plan.waypoints[names.index("exit")].position), theta, up, q_lift)
     approach = [scene.q_init] + [np.array(w.joints) for w in plan.waypoints[: names.index("entry") + 1]]
     carry = [q_exit] + [np.array(w.joints) for w in plan.waypoints[names.index("exit") + 1 :]]
     true_stems = StemObstacles(scene.greenhouse.stems)
@@ -289,7 +311,8 @@ def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
 
     def free(centre_x: float, box_top: float) -> bool:
         centre = np.array([centre_x, box_top - half[1], tcp[2]])
-        return planner._free(q, q, True, _Surroundings(StemObstacles([]), wall, centre, half))
+        box = CropBox(centre - half, centre + half)
+        return planner._free(q, q, True, _Surroundings(StemObstacles([]), wall, box, CONFIG.planner.arm_clearance))
 
     assert free(tcp[0], tcp[1] + 0.3)  # over the box
     # The box ends 10 mm short of the TCP, less than the truss's radius behind it: the part of the truss
@@ -301,11 +324,13 @@ def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
 
 
 def test_a_capsule_cutting_the_corner_between_the_box_and_the_row_front_is_not_over_known_ground():
-    box = _Surroundings(StemObstacles([]), -0.4, np.array([0.0, -0.6, 0.2]), np.array([0.25, 0.25, 0.3]))
+    centre, half = np.array([0.0, -0.6, 0.2]), np.array([0.25, 0.25, 0.3])
+    box = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005)
     r = np.array([0.03])
 
     def over_known_ground(a: tuple[float, float], b: tuple[float, float]) -> bool:
-        return bool(_behind_the_row_over_the_box(np.array([[a]]), np.array([[b]]), r, box)[0, 0])
+        ends = np.array([[[*a, 0.2]]]), np.array([[[*b, 0.2]]])
+        return bool(_behind_the_row_known(*ends, r, box)[0, 0])
 
     assert over_known_ground((0.0, -0.6), (0.1, -0.5))  # over the box
     assert over_known_ground((0.5, -0.3), (-0.5, -0.3))  # in front of the row, past both sides of the box
@@ -313,3 +338,27 @@ def test_a_capsule_cutting_the_corner_between_the_box_and_the_row_front_is_not_o
     assert not over_known_ground((0.15, -0.5), (0.35, -0.3))
     assert over_known_ground((0.15, -0.5), (0.15, -0.2))  # straight out towards the base: its ends were both fine
     assert not over_known_ground((0.23, -0.5), (0.23, -0.2))  # as near the side as that, it reaches past it
+
+
+def test_the_volume_the_arm_fills_at_the_start_is_known_behind_the_row():
+    centre, half = np.array([0.5, -0.6, 0.2]), np.array([0.1, 0.1, 0.3])
+    start = (np.array([[0.0, -0.5, 0.2]]), np.array([[0.0, -0.3, 0.2]]), np.array([0.045]))
+    scene = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, start)
+    r = np.array([0.03])
+
+    def known(a: tuple[float, float], b: tuple[float, float], around_start: bool = True) -> bool:
+        ends = np.array([[[*a, 0.2]]]), np.array([[[*b, 0.2]]])
+        here = scene if around_start else dataclasses.replace(scene, start=None)
+        return bool(_behind_the_row_known(*ends, r, here)[0, 0])
+
+    assert known((0.0, -0.49), (0.0, -0.35))  # inside the start's wider capsule, 90 mm behind the row
+    assert not known((0.0, -0.49), (0.0, -0.35), around_start=False)
+    assert not known((0.02, -0.49), (0.0, -0.35))  # 20 mm off its axis: its surface leaves the start's
+    assert not known((0.0, -0.55), (0.0, -0.35))  # beyond its end
+
+
+def test_a_truss_fenced_in_by_stems_is_refused_before_the_sampling_fallback(planner):
+    fenced = [at_bearing(PICK, a, 0.09) for a in range(0, 360, 60)]  # six stems 90 mm round: gaps of 60 mm
+    plan = planner.plan_with_stems(fenced, PICK, Q_INIT)
+    assert not plan.ok and "fenced in by stems" in plan.reason
+    assert plan.search is PlanSearch.STRUCTURED

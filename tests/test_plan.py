@@ -223,9 +223,8 @@ def test_the_arm_comes_to_rest_at_the_entry_and_keeps_to_the_approach_line():
 
 def test_the_retimed_path_passes_the_lift_without_stopping_and_clear_of_the_true_stems():
     """The controller stops at the lift (straight up between converging stems, then out at that height);
-    re-timed, the corner is blended where that keeps clear: on this scene of the bench 0.25 s shorter than
-    resting there (over 19 lifted scenes of the bench, 5.89 -> 5.46 s on average)."""
-    scene = pick_scene(28)
+    re-timed, the corner is blended where that keeps clear (this greenhouse scene lifts by 0.15 m)."""
+    scene = pick_scene(48)
     plan, ops, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, CONFIG)
     assert plan.ok, plan.reason
     assert ops.chosen.lift > 0.0

@@ -35,11 +35,12 @@ GREENHOUSE = generate_greenhouse(1, CONFIG.scene.trusses, CONFIG)
 
 
 def ripe_truss() -> tuple[int, np.ndarray, float]:
-    """A ripe truss with a free exit: its index, pick point and a reachable approach yaw."""
+    """A ripe truss within reach: its index, pick point and an approach yaw with an IK solution there."""
     for i, truss in GREENHOUSE.present():
-        if truss.ripe and truss.feasible:
-            return i, np.array(truss.pick_point), truss.exits[0].theta
-    raise AssertionError("seed 1 has no feasible ripe truss")
+        for theta in np.radians(np.arange(-45.0, 46.0, 5.0)):
+            if truss.ripe and len(KINEMATICS.ik(approach_pose(np.array(truss.pick_point), theta), HOME)):
+                return i, np.array(truss.pick_point), float(theta)
+    raise AssertionError("seed 1 has no ripe truss within reach")
 
 
 def ik(T: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ anything samples (`seed_process`), which is why every query runs in a fresh work
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ FloatArray = NDArray[np.float64]
 
 BaselineName = Literal["rrtconnect", "aorrtc", "prmstar"]
 BASELINES: tuple[BaselineName, ...] = ("rrtconnect", "aorrtc", "prmstar")
+_PRM_GOALS = 3  # goals PRM* is tried on, one at a time
 
 
 def seed_process(seed: int) -> None:
@@ -86,6 +88,15 @@ def plan_leg(
     goals_q = goals_q[check.is_free(goals_q)]
     if not len(goals_q):
         return LegResult(None, 0, time.perf_counter() - started, "every goal configuration collides")
+    if planner == "prmstar" and len(goals_q) > 1:
+        # OMPL 2.0.1's PRM* never returns with several goal states: one goal at a time, nearest first.
+        nodes = 0
+        for goal_q in goals_q[np.argsort(np.abs(goals_q - start_q).max(axis=1))][:_PRM_GOALS]:
+            leg = plan_leg(planner, start_q, goal_q, check, lower, upper, timeout_s, optimize_s, simplify_s)
+            nodes += leg.nodes
+            if leg.ok:
+                return dataclasses.replace(leg, nodes=nodes, solve_time_s=time.perf_counter() - started)
+        return LegResult(None, nodes, time.perf_counter() - started, "no path within the time limit")
     space = ob.RealVectorStateSpace(6)
     bounds = ob.RealVectorBounds(6)
     for j, (lo, hi) in enumerate(zip(np.asarray(lower, float), np.asarray(upper, float), strict=True)):

@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from harvestd.config import Config
-from harvestd.control.collision import RobotCapsules, StemObstacles
+from harvestd.control.collision import RobotCapsules, StemObstacles, closest_points_segments
 from harvestd.control.joint_routes import lattice_route, sampled_route
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.subspaces import (
@@ -55,6 +55,7 @@ from harvestd.control.subspaces import (
     Sweeps,
     body_direction,
     divide,
+    fence,
     lift_heights,
     stem_bearings,
     yaw_samples,
@@ -81,7 +82,32 @@ _MOVE_CHECKS = 800  # free-space moves a plan checks at most before it stops sea
 # W_C's other ways out: towards the base's axis, turned by these (rad), tried where the approach axis has none.
 _EXIT_TURNS = tuple(math.radians(d) for d in (0.0, -30.0, 30.0, -60.0, 60.0, -90.0, 90.0))
 _EXIT_DISTINCT = math.radians(10.0)  # a way out this near the approach axis's is the one already tried
-_STRAIGHT_EXITS = 3  # yaws with a way out back along their approach axis enough not to look further
+_FALLBACK_ENTRY = 0.05  # m: the fallback's entries lie at least this far back on the approach axis
+_FALLBACK_PICKS = 6  # pick poses (yaws or ways up apart) the fallback tries at most
+_FALLBACK_MOVES = 120  # moves a fallback's sampled way out checks at most
+_FENCE_HEIGHT = 1.0  # m above the pick point up to which a fence of stems must close the truss in ...
+_FENCE_STEP = 0.02  # m: ... checked at heights this far apart
+_START_SLACK = 0.001  # m: the start's own volume is free to this much beyond its capsules' surfaces
+
+
+class Search(IntEnum):
+    """The searches for a free joint-space move, cheapest first (`OpsPlanner._transfer`)."""
+
+    STRAIGHT = 0
+    GROUPED = 1
+    LATTICE = 2
+    SAMPLED = 3
+
+
+class _OutOfTime(Exception):
+    """The fallback's budget is spent."""
+
+
+class PlanSearch(StrEnum):
+    """Which search found a plan's waypoints: the sub-spaces and their straight moves, or the fallback."""
+
+    STRUCTURED = "structured"
+    SAMPLED = "sampled"
 
 
 class Phase(StrEnum):
@@ -168,6 +194,7 @@ class OpsPlan:
     environment_time_s: float = 0.0  # from the cloud to the stem model (before any planner)
     plan_cpu_s: float = 0.0  # `plan_time_s` in CPU time of the planning thread (less hit by a busy machine)
     environment_cpu_s: float = 0.0  # `environment_time_s` likewise
+    search: PlanSearch = PlanSearch.STRUCTURED  # which search found the waypoints
 
     @property
     def nodes(self) -> int:
@@ -229,7 +256,7 @@ class OpsPlanner:
         self._place_cache: dict[tuple[float, float, float], FloatArray] = {}
         # Free-space moves already checked, per stem model (one per plan; the pick point comes with it).
         self._checked_moves: weakref.WeakKeyDictionary[
-            StemObstacles, dict[tuple[bytes, bytes, bool, float, float], bool]
+            StemObstacles, dict[tuple[bytes, bytes, bool, float, bool], bool]
         ] = weakref.WeakKeyDictionary()
 
     def plan(
@@ -316,7 +343,7 @@ class OpsPlanner:
         live = at_pick.any(axis=1)
         sweeps = Sweeps(stems, pick, p.sweep, p.lifts)
         entry_back = self._back_distance(pick, body_direction(yaws)[:, :2], p.entry_distance)
-        exits = self._ways_out(sweeps, pick, yaws, live)
+        exits = self._ways_out(sweeps, pick, yaws, live, owner)
         entry, entry_tip = np.full(len(yaws), -np.inf), np.full(len(yaws), -np.inf)
         entry[live], entry_tip[live] = sweeps.entry_clearance(yaws[live], entry_back[live])
         has_exit = ~np.isnan(exits.lift)
@@ -355,8 +382,7 @@ class OpsPlanner:
                     (float(exits.direction[j, 0]), float(exits.direction[j, 1])),
                 )
             )
-        obstacles = StemObstacles(stems)
-        verdict = self._clear_per_sub_space(candidates, obstacles)
+        verdict = self._clear_per_sub_space(candidates, StemObstacles(stems))
         best = sorted((c for c in verdict.values() if c is not None), key=lambda c: -c.score)
         chosen = best[0] if best else None
 
@@ -375,22 +401,46 @@ class OpsPlanner:
                 )
             )
         sub_spaces_t = tuple(sub_spaces)
+        obstacles = StemObstacles(stems)
+
+        def fall_back(why: str) -> OpsPlan:
+            """The sampling fallback where the structured search found nothing; refused if it finds nothing."""
+            found = self._fallback(pick, yaws, owner, at_pick, ups, q0, place, obstacles, sweeps)
+            if isinstance(found, str):
+                return refuse(f"{why}; {found}", sub_spaces_t)
+            candidate, waypoints, q_place = found
+            return OpsPlan(
+                ok=True,
+                reason=None,
+                pick_point=_vec3(pick),
+                q_init=tuple(q0.tolist()),
+                stems=stems,
+                sub_spaces=sub_spaces_t,
+                chosen=candidate,
+                alternatives=(),
+                T_pick=self.kinematics.fk(np.array(candidate.q)),
+                q_place=tuple(q_place.tolist()),
+                waypoints=waypoints,
+                plan_time_s=0.0,
+                search=PlanSearch.SAMPLED,
+            )
+
         if chosen is None:
-            return refuse(_no_feasible_reason(sub_spaces_t), sub_spaces_t)
+            return fall_back(_no_feasible_reason(sub_spaces_t))
 
         failures: dict[tuple[int, float], str] = {}
         clear = {id(c) for c in best}
         ranked = [c for c in sorted(candidates, key=lambda c: -c.score) if verdict.get(c.sub_space) is not None]
         ranked = [c for c in ranked if c.score <= verdict[c.sub_space].score]  # checked, or not yet, by the arm test
-        for rank, candidate in enumerate(ranked):
-            if id(candidate) not in clear and not self._arm_clear(candidate, obstacles):
-                continue
-            path = self.path(pick, candidate, q0, place, obstacles)
+        tried = self._clear_ones(ranked, clear, obstacles, _MAX_PATH_TRIES)
+        # The cheapest search that frees any candidate's moves, over the candidates in score order: a
+        # lower candidate whose moves are straight is taken before a better one that needs a detour.
+        for deepest, candidate in ((d, c) for d in Search for c in tried):
+            path = self.path(pick, candidate, q0, place, obstacles, deepest)
             if isinstance(path, str):
-                failures.setdefault((candidate.sub_space, round(math.degrees(candidate.theta))), path)
-                if len(failures) >= _MAX_PATH_TRIES:
-                    break
+                failures[(candidate.sub_space, round(math.degrees(candidate.theta)))] = path
                 continue
+            rank = ranked.index(candidate)
             waypoints, q_place = path
             alternatives = self._alternatives(candidate, ranked[rank + 1 :], clear, obstacles)
             return OpsPlan(
@@ -408,7 +458,7 @@ class OpsPlanner:
                 plan_time_s=0.0,
             )
         described = "; ".join(f"sub-space {i} at {deg} deg: {why}" for (i, deg), why in failures.items())
-        return refuse("no path: " + described, sub_spaces_t)
+        return fall_back("no path: " + described)
 
     def path(
         self,
@@ -417,6 +467,7 @@ class OpsPlanner:
         q_init: FloatArray,
         place: FloatArray,
         obstacles: StemObstacles,
+        deepest: Search = Search.SAMPLED,
     ) -> tuple[tuple[Waypoint, ...], FloatArray] | str:
         """The waypoints of a pick candidate and the place configuration, or why there are none.
 
@@ -460,7 +511,9 @@ class OpsPlanner:
                 offered = True
                 yield q_entry
 
-        entry = _first_routed(entries(), lambda q, search: self._transfer(q_init, q, False, from_start, True, search))
+        entry = _first_routed(
+            entries(), lambda q, search: self._transfer(q_init, q, False, from_start, True, search), deepest
+        )
         if entry is None:
             return "no free way from q_init to the entry" if offered else why
         q_entry, approach = entry
@@ -489,7 +542,9 @@ class OpsPlanner:
                 offered = True
                 yield point, q_exit, self._place_configuration(place, q_exit)
 
-        exit_ = _first_routed(exits(), lambda e, search: self._transfer(e[1], e[2], True, scene, False, search))
+        exit_ = _first_routed(
+            exits(), lambda e, search: self._transfer(e[1], e[2], True, scene, False, search), deepest
+        )
         if exit_ is None:
             return "no free way from the exit to the place pose" if offered else why
         (exit_point, _, q_place), carry = exit_
@@ -503,16 +558,139 @@ class OpsPlanner:
         points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
         return tuple(points), q_place
 
+    def _fallback(
+        self,
+        pick: FloatArray,
+        yaws: FloatArray,
+        owner: NDArray[np.int_],
+        at_pick: BoolArray,
+        ups: tuple[bool, ...],
+        q_init: FloatArray,
+        place: FloatArray,
+        obstacles: StemObstacles,
+        sweeps: Sweeps,
+    ) -> tuple[PickCandidate, tuple[Waypoint, ...], FloatArray] | str:
+        """The sampling fallback over the same model, within `planner.fallback_budget_s`: the best-scoring
+        pick poses at every yaw the arm reaches (either way up), each entered straight along its axis from
+        as little as `_FALLBACK_ENTRY` back (the gripper's sweep clear), reached from the start by any
+        search, and left with the truss held by a sampled joint-space route to the place pose. Refused
+        at once where the model's stems fence the truss in at every height it can be lifted to."""
+        p = self.params
+        started = time.perf_counter()
+        heights = pick[2] - p.sweep.truss_top + np.arange(-p.sweep.truss_bottom, _FENCE_HEIGHT, _FENCE_STEP)
+        fenced = fence(obstacles.stems, pick, p.sweep.truss_radius, heights, p.transfer_radius)
+        if fenced is not None:
+            return f"W_C: the truss is fenced in by stems {'-'.join(map(str, fenced))} at every height it can reach"
+        rows = [(j, up) for j in range(len(yaws)) for k, up in enumerate(ups) if at_pick[j, k]]
+        if not rows:
+            return "sampled fallback: no pick pose within reach"
+        poses = np.array([approach_poses(pick, yaws[j], up) for j, up in rows])
+        solutions = [self._within_margin(q) for q in self.kinematics.ik_batch(poses, q_init)]
+        which = np.concatenate([np.full(len(q), i) for i, q in enumerate(solutions)] + [[]]).astype(int)
+        q_all = np.concatenate([*solutions, np.zeros((0, 6))])
+        good = self._conditioned(q_all)
+        frames = self.kinematics.frame_poses_batch(q_all[good])
+        arm = self.capsules.clearances(frames, obstacles, False, p.arm_clearance).min(axis=1) >= p.arm_clearance
+        which, q_all = which[good][arm], q_all[good][arm]
+        if not len(q_all):
+            return "sampled fallback: the arm would touch a stem at every pick pose within reach"
+        order = np.argsort(-self._scores(q_init, q_all), kind="stable")
+        box = CropBox.around(pick, self.config.environment)
+        scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance)
+        from_start = self._start_surroundings(scene, q_init)
+        tried: list[tuple[float, bool]] = []
+        deadline = started + self.config.planner.fallback_budget_s
+        for i in order:
+            j, up = rows[which[i]]
+            theta = float(yaws[j])
+            if any(u == up and abs(theta - t) < _ALTERNATIVE_YAW_GAP for t, u in tried):
+                continue
+            if len(tried) >= _FALLBACK_PICKS or time.perf_counter() > deadline:
+                break
+            tried.append((theta, up))
+            candidate = PickCandidate(int(owner[j]), theta, 0.0, tuple(q_all[i].tolist()), 0.0, up)
+            try:
+                found = self._sampled_path(pick, candidate, q_init, place, from_start, scene, sweeps, deadline)
+            except _OutOfTime:
+                break
+            if found is not None:
+                return (candidate, *found)
+        elapsed = 1000.0 * (time.perf_counter() - started)
+        return f"sampled fallback: no way in and out found for {len(tried)} pick poses in {elapsed:.0f} ms"
+
+    def _sampled_path(
+        self,
+        pick: FloatArray,
+        candidate: PickCandidate,
+        q_init: FloatArray,
+        place: FloatArray,
+        from_start: _Surroundings,
+        scene: _Surroundings,
+        sweeps: Sweeps,
+        deadline: float,
+    ) -> tuple[tuple[Waypoint, ...], FloatArray] | None:
+        """The fallback's waypoints for one pick pose, or None (`_OutOfTime` past `deadline`)."""
+        p = self.params
+        theta, up, q_pick = candidate.theta, candidate.y_up, np.array(candidate.q)
+        back = body_direction(theta)
+        longest = float(self._back_distance(pick, back[None, :2], p.entry_distance)[0])
+
+        def entries() -> Iterator[FloatArray]:
+            for point, q_entry in self._on_line(pick, theta, up, back, q_pick, _FALLBACK_ENTRY, longest):
+                distance = float(np.linalg.norm(point - pick))
+                if sweeps.entry_clearance(np.array([theta]), np.array([distance]))[0][0] < p.sweep.gripper_clearance:
+                    continue
+                frames = self.kinematics.frame_poses(q_entry)
+                if self.capsules.clearances(frames, scene.obstacles, False, p.arm_clearance).min() < p.arm_clearance:
+                    continue
+                yield q_entry
+
+        entry = _first_routed(
+            entries(),
+            lambda q, search: self._transfer(q_init, q, False, from_start, True, search, deadline),
+            Search.SAMPLED,
+        )
+        if entry is None:
+            return None
+        q_entry, approach = entry
+        at_pick = float(self.capsules.clearances(self.kinematics.frame_poses(q_pick), scene.obstacles, True).min())
+        carry = dataclasses.replace(scene, clearance=min(scene.clearance, max(0.0, 0.5 * at_pick)))
+        q_place = self._place_configuration(place, q_pick)
+        checked = self._checked_moves.setdefault(scene.obstacles, {})
+
+        def free(x: FloatArray, y: FloatArray) -> bool:
+            key = (x.tobytes(), y.tobytes(), True, carry.clearance, False)
+            if key not in checked:
+                if time.perf_counter() > deadline:
+                    raise _OutOfTime
+                checked[key] = self._free(x, y, True, carry)
+            return checked[key]
+
+        m = p.joint_margin
+        lower, upper = self.kinematics.lower + m, self.kinematics.upper - m
+        out = [] if free(q_pick, q_place) else sampled_route(q_pick, q_place, free, lower, upper, _FALLBACK_MOVES)
+        if out is None:
+            return None
+
+        def joint_waypoint(name: str, phase: Phase, q: FloatArray, held: bool, stop: bool) -> Waypoint:
+            T = self.kinematics.fk(q)
+            return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()), bool(T[2, 1] > 0))
+
+        points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
+        points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
+        points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True, y_up=up))
+        points.extend(joint_waypoint("exit", Phase.RETRACT, q, True, False) for q in out)
+        points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
+        return tuple(points), q_place
+
     def _start_surroundings(self, scene: _Surroundings, q_init: FloatArray) -> _Surroundings:
-        """`scene` for the moves from `q_init`: the volume the arm fills there is free, so they may go as far
-        behind the row's front as the arm is already, and as near the modelled stems as half its clearance."""
+        """`scene` for the moves from `q_init`: the volume the arm fills there is free, behind the row's front
+        too, and they may come as near the modelled stems as half the start's clearance."""
         frames = self.kinematics.frame_poses(q_init)
         a, b = self.capsules.segments(frames, False)
-        deepest = float(np.min(np.minimum(a[:, 1], b[:, 1]) - self.capsules.radii(False)))
         clearance = float(self.capsules.clearances(frames, scene.obstacles, False).min())
-        return dataclasses.replace(
-            scene, wall=min(scene.wall, deepest), clearance=min(scene.clearance, max(0.0, 0.5 * clearance))
-        )
+        start = (a, b, self.capsules.radii(False))
+        return dataclasses.replace(scene, clearance=min(scene.clearance, max(0.0, 0.5 * clearance)), start=start)
 
     def _row_front(self, pick: FloatArray) -> float:
         """The y that free-space moves keep in front of (above) where the camera did not look: the row's
@@ -528,33 +706,40 @@ class OpsPlanner:
         scene: _Surroundings,
         turn_last: bool,
         search: Search | None = None,
+        deadline: float | None = None,
     ) -> list[FloatArray] | None:
         """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`) found by
-        one search (all of them, cheapest first, when `search` is None), or None:
+        one search (all of them, cheapest first, when `search` is None), or None (`_OutOfTime` past
+        `deadline`, a `time.perf_counter` value):
 
-        - `Search.DIRECT`: straight if it is free, else in pieces that move groups of joints one after
-          the other: the base joint on its own last (q_b's posture first, at q_a's base angle;
-          `turn_last`) or first, then orders of the base, the shoulder and elbow, and the wrist;
+        - `Search.STRAIGHT`: the straight move, if it is free;
+        - `Search.GROUPED`: in pieces that move groups of joints one after the other: the base joint on
+          its own last (q_b's posture first, at q_a's base angle; `turn_last`) or first, then orders of
+          the base, the shoulder and elbow, and the wrist;
         - `Search.LATTICE`: the shortest free route of single group moves through the arm tucked up
           (`joint_routes.lattice_route`);
         - `Search.SAMPLED`: a route of moves of several joints at once (`joint_routes.sampled_route`),
           where the arm must pull in as it turns.
 
         The plan's move checks are shared (cached per stem model); after `_MOVE_CHECKS` of them only the
-        direct search still runs: the plan has searched long enough, its other candidates' moves are as
+        straight and grouped searches still run: the plan has searched long enough, its other candidates' moves are as
         likely blocked."""
         checked = self._checked_moves.setdefault(scene.obstacles, {})
 
         def free(x: FloatArray, y: FloatArray) -> bool:
-            key = (x.tobytes(), y.tobytes(), holding_truss, scene.wall, scene.clearance)
+            key = (x.tobytes(), y.tobytes(), holding_truss, scene.clearance, scene.start is not None)
             if key not in checked:
+                if deadline is not None and time.perf_counter() > deadline:
+                    raise _OutOfTime
                 checked[key] = self._free(x, y, holding_truss, scene)
             return checked[key]
 
         for level in Search if search is None else (search,):
-            if level is Search.DIRECT:
-                route = _direct_route(q_a, q_b, free, turn_last)
-            elif len(checked) >= _MOVE_CHECKS:
+            if level is Search.STRAIGHT:
+                route = [] if free(q_a, q_b) else None
+            elif level is Search.GROUPED:
+                route = _grouped_route(q_a, q_b, free, turn_last)
+            elif len(checked) >= _MOVE_CHECKS and deadline is None:
                 return None
             elif level is Search.LATTICE:
                 route = lattice_route(q_a, q_b, free)
@@ -570,16 +755,17 @@ class OpsPlanner:
         the stems are known, and keeps `arm_clearance` from the modelled ones. Known, in plan view (the
         stems are near vertical): in front of the row (y above `scene.wall`), and behind it over the
         camera's crop box, whose stems the model has. So the part of a capsule behind the row's front
-        must lie over the box (`_behind_the_row_over_the_box`). A capsule may then leave the box towards
-        the base where the box ends less than its radius in front of the row (it used to be held inside:
-        each capsule end had to be over the box or a whole radius in front of the row), and may not reach
+        must lie over the box, or inside the volume the arm filled at the start (`_behind_the_row_known`).
+        A capsule may then leave the box towards the base where the box ends less than its radius in front
+        of the row (it used to be held inside: each capsule end had to be over the box or a whole radius
+        in front of the row), and may not reach
         past the box's sides behind the row (which ends over the box used to)."""
         count = max(2, math.ceil(float(np.max(np.abs(q_b - q_a))) / _TRANSFER_STEP) + 1)
         q = q_a + np.linspace(0.0, 1.0, count)[:, None] * (q_b - q_a)
         frames = self.kinematics.frame_poses_batch(q)
         a, b = self.capsules.segments(frames, holding_truss)
         r = self.capsules.radii(holding_truss)
-        if not np.all(_behind_the_row_over_the_box(a[..., :2], b[..., :2], r, scene)):
+        if not np.all(_behind_the_row_known(a, b, r, scene)):
             return False
         lo, hi = np.minimum(a[..., :2], b[..., :2]) - r[:, None], np.maximum(a[..., :2], b[..., :2]) + r[:, None]
         box_lo, box_hi = scene.box.lo[:2], scene.box.hi[:2]
@@ -702,11 +888,12 @@ class OpsPlanner:
         poses = approach_poses(points, yaws[:, None], y_up)
         return self.kinematics.reachable(poses).all(axis=1)
 
-    def _ways_out(self, sweeps: Sweeps, pick: FloatArray, yaws: FloatArray, live: BoolArray) -> WaysOut:
+    def _ways_out(
+        self, sweeps: Sweeps, pick: FloatArray, yaws: FloatArray, live: BoolArray, owner: NDArray[np.int_]
+    ) -> WaysOut:
         """W_C's ways out per `live` yaw (NaN lifts elsewhere): back along the approach axis, lifted by the
-        least lift that frees it; where fewer than `_STRAIGHT_EXITS` yaws have one, out towards the base and
-        turned from it by `_EXIT_TURNS` for the others, the gripper keeping its yaw (the first free, least
-        lifted)."""
+        least lift that frees it; in a sub-space (`owner`) where no yaw has one, out towards the base and
+        turned from it by `_EXIT_TURNS`, the gripper keeping its yaw (the first free, least lifted)."""
         p = self.params
         back = body_direction(yaws)[:, :2]
         distance = self._back_distance(pick, back, p.exit_distance)
@@ -720,10 +907,10 @@ class OpsPlanner:
         best = best.copy()
         lift = lift.copy()
         towards = math.atan2(-pick[1], -pick[0])
+        closed = ~np.isin(owner, owner[live & ~np.isnan(lift)])  # the sub-spaces without a straight way out
         for turn in _EXIT_TURNS:
-            missing = np.flatnonzero(live & np.isnan(lift))
-            straight = int(np.sum(live & ~np.isnan(lift)))
-            if not len(missing) or straight >= _STRAIGHT_EXITS or along_axis.start_clearance <= 0.0:
+            missing = np.flatnonzero(live & closed & np.isnan(lift))
+            if not len(missing) or along_axis.start_clearance <= 0.0:
                 break
             u = np.array([math.cos(towards + turn), math.sin(towards + turn)])
             missing = missing[back[missing] @ u < math.cos(_EXIT_DISTINCT)]  # not the way already tried
@@ -755,6 +942,22 @@ class OpsPlanner:
             ):
                 others.append(c)
         return tuple(others[:_ALTERNATIVES])
+
+    def _clear_ones(
+        self, ranked: list[PickCandidate], clear: set[int], obstacles: StemObstacles, count: int
+    ) -> list[PickCandidate]:
+        """The first `count` of `ranked` whose arm is clear of the stems at the pick pose (`clear`: known to
+        be), checked a batch at a time."""
+        found: list[PickCandidate] = []
+        needed = self.params.arm_clearance
+        for start in range(0, len(ranked), count):
+            batch = ranked[start : start + count]
+            frames = self.kinematics.frame_poses_batch(np.array([c.q for c in batch]))
+            free = self.capsules.clearances(frames, obstacles, False, needed).min(axis=1) >= needed
+            found.extend(c for c, ok in zip(batch, free, strict=True) if ok or id(c) in clear)
+            if len(found) >= count:
+                break
+        return found[:count]
 
     def _arm_clear(self, candidate: PickCandidate, obstacles: StemObstacles) -> bool:
         frames = self.kinematics.frame_poses(np.array(candidate.q))
@@ -887,13 +1090,16 @@ class _Surroundings:
     wall: float
     box: CropBox
     clearance: float
+    start: tuple[FloatArray, FloatArray, FloatArray] | None = None  # the start's capsules: ends (M, 3) and radii
 
 
-def _behind_the_row_over_the_box(a: FloatArray, b: FloatArray, radius: FloatArray, scene: _Surroundings) -> BoolArray:
-    """Per capsule (plan-view axis ends a, b (..., M, 2), radii (M,)): its part behind the row's front lies
-    over the crop box, or there is none. The part is bounded by the stretch of the axis whose discs reach
-    behind the front (y at most `wall` + radius, an interval of the segment) grown by the radius and cut
-    at the front; inside the box when that bounding box is."""
+def _behind_the_row_known(a: FloatArray, b: FloatArray, radius: FloatArray, scene: _Surroundings) -> BoolArray:
+    """Per capsule (axis ends a, b (..., M, 3), radii (M,)): its part behind the row's front lies over the
+    crop box, or inside the volume the arm filled at the start (`scene.start`), or there is none. The
+    part is the stretch of the axis whose discs reach behind the front (y at most `wall` + radius, an
+    interval of the segment), grown by the radius. Over the box when its plan-view bounding box, cut at
+    the front, is; inside the start's volume when both its ends lie within one start capsule's radius
+    less its own of that capsule's axis (a capsule is convex)."""
     limit = scene.wall + radius
     dy = b[..., 1] - a[..., 1]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -909,23 +1115,20 @@ def _behind_the_row_over_the_box(a: FloatArray, b: FloatArray, radius: FloatArra
     hi = np.maximum(p0, p1) + radius[:, None]
     hi[..., 1] = np.minimum(hi[..., 1], scene.wall)
     box_lo, box_hi = scene.box.lo[:2], scene.box.hi[:2]
-    return ~behind | np.all((lo >= box_lo) & (hi <= box_hi), axis=-1)
+    known = ~behind | np.all((lo[..., :2] >= box_lo) & (hi[..., :2] <= box_hi), axis=-1)
+    if scene.start is not None and not known.all():
+        starts, ends, start_radii = scene.start
+        d0, _, _ = closest_points_segments(p0[..., None, :], p0[..., None, :], starts, ends)  # (..., M, M0)
+        d1, _, _ = closest_points_segments(p1[..., None, :], p1[..., None, :], starts, ends)
+        room = start_radii + _START_SLACK - radius[:, None]
+        known |= np.any((d0 <= room) & (d1 <= room), axis=-1)
+    return known
 
 
-class Search(IntEnum):
-    """The searches for a free joint-space move, cheapest first (`OpsPlanner._transfer`)."""
-
-    DIRECT = 0
-    LATTICE = 1
-    SAMPLED = 2
-
-
-def _direct_route(
+def _grouped_route(
     q_a: FloatArray, q_b: FloatArray, free: Callable[[FloatArray, FloatArray], bool], turn_last: bool
 ) -> list[FloatArray] | None:
-    """Vias of the straight move (none) if it is free, else of the first free order of group moves."""
-    if free(q_a, q_b):
-        return []
+    """Vias of the first free order of group moves."""
     base, arm, wrist = (0,), (1, 2), (3, 4, 5)
     two = [(arm + wrist, base), (base, arm + wrist)] if turn_last else [(base, arm + wrist), (arm + wrist, base)]
     for order in [*two, (wrist, arm, base), (arm, wrist, base), (base, wrist, arm), (base, arm, wrist)]:
@@ -940,18 +1143,19 @@ def _direct_route(
 
 
 def _first_routed(
-    options: Iterable[_Option], route: Callable[[_Option, Search], list[FloatArray] | None]
+    options: Iterable[_Option], route: Callable[[_Option, Search], list[FloatArray] | None], deepest: Search
 ) -> tuple[_Option, list[FloatArray]] | None:
-    """The first of `options` (in their order of preference) with a route by the cheapest search that
-    finds one for any of them, and that route: a further entry with a direct move is taken before a
-    nearer one that needs the lattice. The options are drawn as the direct search needs them."""
+    """The first of `options` (in their order of preference) with a route by the cheapest search, up to
+    `deepest`, that finds one for any of them, and that route: a further entry with a direct move is
+    taken before a nearer one that needs the lattice. The options are drawn as the direct search needs
+    them."""
     drawn: list[_Option] = []
     for option in options:
         drawn.append(option)
-        vias = route(option, Search.DIRECT)
+        vias = route(option, Search.STRAIGHT)
         if vias is not None:
             return option, vias
-    for search in (Search.LATTICE, Search.SAMPLED):
+    for search in (s for s in Search if Search.STRAIGHT < s <= deepest):
         for option in drawn:
             vias = route(option, search)
             if vias is not None:

@@ -22,8 +22,9 @@ along the approach axis; lift; withdrawal along `b(theta)`) against the stem tub
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -237,3 +238,68 @@ class Sweeps:
             best[index] = np.maximum(best[index], truss)
             lift[index[free]] = h
         return ExitCheck(lift, best, required, start)
+
+
+def fence(
+    stems: Sequence[StemCurve], pick: ArrayLike, truss_radius: float, heights: ArrayLike, outside: float
+) -> tuple[int, ...] | None:
+    """Stems of the model that fence the held truss in: a closed chain of them, each neighbour's axis
+    less than `2 truss_radius` plus both radii from the next at every one of `heights` (the heights the
+    truss's top can reach), winding around the pick point and not around the base's axis, every edge
+    more than `outside` from it (where a way out ends). No way out exists then: between two such stems
+    the truss touches one. None when no chain of up to `_FENCE_CHAIN` stems does."""
+    p = np.asarray(pick, dtype=float)
+    z = np.asarray(heights, dtype=float)
+    axes = axis_points(stems, z)[..., :2]  # (K, Z, 2)
+    near = [i for i in range(len(stems)) if np.hypot(*(axes[i, 0] - p[:2])) <= _FENCE_NEAR]
+    if len(near) < 3:
+        return None
+    xy = axes[near]
+    radii = np.array([stems[i].radius for i in near])
+    gap = np.linalg.norm(xy[:, None] - xy[None], axis=-1) - radii[:, None, None] - radii[None, :, None]
+    closed = np.all(gap < 2.0 * truss_radius, axis=-1)
+    np.fill_diagonal(closed, False)
+    for chain in _chains(closed):
+        polygon = xy[list(chain)]  # (L, Z, 2)
+        if _winding(polygon[:, 0], p[:2]) == 0 or _edge_distance(polygon) <= outside:
+            continue
+        if any(_winding(polygon[:, k], np.zeros(2)) != 0 for k in range(polygon.shape[1])):
+            continue
+        return tuple(near[i] for i in chain)
+    return None
+
+
+_FENCE_NEAR = 0.3  # m: stems this near the pick point (at its height) may fence the truss in
+_FENCE_CHAIN = 8
+
+
+def _chains(adjacent: NDArray[np.bool_]) -> Iterator[tuple[int, ...]]:
+    """Simple cycles of the graph, each once, shortest first, up to `_FENCE_CHAIN` vertices."""
+
+    def of_length(path: list[int], length: int) -> Iterator[tuple[int, ...]]:
+        if len(path) == length:
+            if adjacent[path[-1], path[0]] and path[1] < path[-1]:
+                yield tuple(path)
+            return
+        for nxt in np.flatnonzero(adjacent[path[-1]]):
+            if nxt > path[0] and nxt not in path:
+                yield from of_length([*path, int(nxt)], length)
+
+    for length in range(3, min(len(adjacent), _FENCE_CHAIN) + 1):
+        for first in range(len(adjacent)):
+            yield from itertools.islice(of_length([first], length), 2000)
+
+
+def _winding(polygon: FloatArray, point: FloatArray) -> int:
+    v = polygon - point
+    angles = np.arctan2(v[:, 1], v[:, 0])
+    turns = (np.diff(np.concatenate((angles, angles[:1]))) + math.pi) % TAU - math.pi
+    return round(float(turns.sum()) / TAU)
+
+
+def _edge_distance(polygons: FloatArray) -> float:
+    """The least distance from the base's axis to the edges of the polygons (L, Z, 2)."""
+    a, b = polygons, np.roll(polygons, -1, axis=0)
+    d = b - a
+    t = np.clip(-np.sum(a * d, axis=-1) / np.maximum(np.sum(d * d, axis=-1), 1e-18), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[..., None] * d, axis=-1).min())

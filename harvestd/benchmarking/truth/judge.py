@@ -96,7 +96,8 @@ class TruthJudge:
         return PickCheck(not reason, reason, min_clearance, error, tilt, collided)
 
     def _clearance(self, world: TruthWorld, q: FloatArray, holding: NDArray[np.bool_]) -> FloatArray:
-        """Per sample: its clearance, or the least between it and the next where that is not certified."""
+        """Per sample: its clearance, or the least between it and the one before where that is not certified
+        (with the truss as held at the later one)."""
         clearance = world.clearance(q, holding)
         if len(q) < 2:
             return clearance
@@ -106,5 +107,5 @@ class TruthJudge:
         for i in doubtful:
             count = max(2, math.ceil(float(sweep[i]) / _BETWEEN))
             between = q[i] + np.linspace(0.0, 1.0, count + 1)[1:-1, None] * (q[i + 1] - q[i])
-            clearance[i] = min(clearance[i], float(world.clearance(between, holding[i + 1]).min()))
+            clearance[i + 1] = min(clearance[i + 1], float(world.clearance(between, holding[i + 1]).min()))
         return clearance
