@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from harvestd.benchmarking.truth.arm import TruthArm
 from harvestd.config import Config
-from harvestd.control.kinematics import ArmKinematics
 from sim_drivers.greenhouse import Greenhouse, generate_greenhouse
 
 CUT_TOLERANCE_M = 0.005
@@ -55,7 +55,7 @@ class WorldEvent:
 
 class SimWorld:
     def __init__(self, greenhouse: Greenhouse, config: Config) -> None:
-        self._kinematics = ArmKinematics.from_config(config)
+        self._arm = TruthArm.from_config(config)  # the world's own kinematics, not the planner's
         self._gripper_output = config.tool.gripper_output
         self._cutter_output = config.tool.cutter_output
         self._place_point = np.asarray(config.planner.place_point, dtype=float)
@@ -125,7 +125,9 @@ class SimWorld:
             self._outputs[index] = bool(value)
             if value == was:
                 return
-            T = self._kinematics.fk(np.asarray(q, dtype=float))
+            frames = self._arm.frames(np.asarray(q, dtype=float))
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = frames.tool[0], frames.tcp[0]
             if index == self._cutter_output and value:
                 self._cut(T)
             elif index == self._gripper_output and not value:

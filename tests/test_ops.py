@@ -312,7 +312,8 @@ def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
     def free(centre_x: float, box_top: float) -> bool:
         centre = np.array([centre_x, box_top - half[1], tcp[2]])
         box = CropBox(centre - half, centre + half)
-        return planner._free(q, q, True, _Surroundings(StemObstacles([]), wall, box, CONFIG.planner.arm_clearance))
+        scene = _Surroundings(StemObstacles([]), wall, box, CONFIG.planner.arm_clearance, CONFIG.planner.floor_z)
+        return planner._free(q, q, True, scene)
 
     assert free(tcp[0], tcp[1] + 0.3)  # over the box
     # The box ends 10 mm short of the TCP, less than the truss's radius behind it: the part of the truss
@@ -325,7 +326,7 @@ def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
 
 def test_a_capsule_cutting_the_corner_between_the_box_and_the_row_front_is_not_over_known_ground():
     centre, half = np.array([0.0, -0.6, 0.2]), np.array([0.25, 0.25, 0.3])
-    box = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005)
+    box = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, -0.8)
     r = np.array([0.03])
 
     def over_known_ground(a: tuple[float, float], b: tuple[float, float]) -> bool:
@@ -343,7 +344,7 @@ def test_a_capsule_cutting_the_corner_between_the_box_and_the_row_front_is_not_o
 def test_the_volume_the_arm_fills_at_the_start_is_known_behind_the_row():
     centre, half = np.array([0.5, -0.6, 0.2]), np.array([0.1, 0.1, 0.3])
     start = (np.array([[0.0, -0.5, 0.2]]), np.array([[0.0, -0.3, 0.2]]), np.array([0.045]))
-    scene = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, start)
+    scene = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, -0.8, start)
     r = np.array([0.03])
 
     def known(a: tuple[float, float], b: tuple[float, float], around_start: bool = True) -> bool:
@@ -362,3 +363,41 @@ def test_a_truss_fenced_in_by_stems_is_refused_before_the_sampling_fallback(plan
     plan = planner.plan_with_stems(fenced, PICK, Q_INIT)
     assert not plan.ok and "fenced in by stems" in plan.reason
     assert plan.search is PlanSearch.STRUCTURED
+
+
+def test_free_space_moves_keep_above_the_floor(planner):
+    q = np.radians([-141.0, -7.0, 89.0, -84.0, -166.0, 0.0])  # holding the truss, the TCP about 0.34 m up
+    frames = planner.kinematics.frame_poses(q)
+    lowest = float(planner.capsules.floor_clearances(frames, True, 0.0).min())  # the truss's bottom's height
+    centre, half = frames[6, :3, 3], np.array([1.0, 1.0, 1.0])
+    clear = CONFIG.planner.arm_clearance
+
+    def free(floor_z: float) -> bool:
+        scene = _Surroundings(StemObstacles([]), -10.0, CropBox(centre - half, centre + half), clear, floor_z)
+        return planner._free(q, q, True, scene)
+
+    assert free(lowest - clear - 0.001)
+    assert not free(lowest - clear + 0.001)
+
+
+def test_where_the_sub_spaces_give_no_plan_the_sampling_fallback_finds_one_clear_of_the_true_stems():
+    from harvestd.benchmarking.truth.judge import TruthJudge
+    from harvestd.control.pick_plan import plan_pick_ops
+    from sim_drivers.scene_families import bench_scene
+
+    # No move checks for the sub-spaces' paths at all, all the fallback needs: a converging scene's pick by
+    # the fallback alone.
+    config = dataclasses.replace(
+        CONFIG, planner=dataclasses.replace(CONFIG.planner, search_moves=0, fallback_moves=5000)
+    )
+    scene = bench_scene(20, config)
+    pick, plan, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config)
+    assert pick.ok, pick.reason
+    assert plan.search is PlanSearch.SAMPLED
+    names = [w.name for w in plan.waypoints]
+    assert names[names.index("pick") + 1] == "exit" and names[-1] == "place"
+    assert all(w.joints is not None and w.holding_truss for w in plan.waypoints[names.index("pick") + 1 :])
+    check = TruthJudge(config).check(
+        pick.trajectory.q, pick.trajectory.phase, scene.stems, scene.ground_z, scene.pick_point, scene.place_point
+    )
+    assert check.success, check.reason

@@ -159,7 +159,7 @@ def test_outside_the_crop_box_the_retimed_path_stays_in_front_of_the_row():
         a, b = capsules.segments(kin.frame_poses_batch(q), False)
         return float((np.concatenate((a, b), axis=1)[..., 1] - np.tile(capsules.radii(False), 2)).min())
 
-    row = RowFront(lowest(pick[0]) - 0.005, CropBox(np.array([9.9, 9.9, -0.1]), np.array([10.1, 10.1, 0.1])))
+    row = RowFront(lowest(pick[0]) - 0.005, CropBox(np.array([9.9, 9.9, -0.1]), np.array([10.1, 10.1, 0.1])), -10.0)
     assert lowest(_retime_without_stems(pick).q) < row.y  # the shortcut crosses it
     fenced = _retime_without_stems(pick, row)
     assert lowest(fenced.q) >= row.y - 1e-9

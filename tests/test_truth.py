@@ -194,7 +194,9 @@ def _imports(path: Path) -> set[str]:
 
 def test_the_truth_and_the_worlds_it_judges_share_no_code_with_the_planners():
     truth = sorted((ROOT / "harvestd/benchmarking/truth").glob("*.py"))
-    world = [ROOT / "sim_drivers" / name for name in ("greenhouse.py", "scene_families.py", "stem_cloud.py")]
+    world = [
+        ROOT / "sim_drivers" / name for name in ("greenhouse.py", "scene_families.py", "stem_cloud.py", "world.py")
+    ]
     assert len(truth) >= 7
     for path in [*truth, *world]:
         planner = {n for n in _imports(path) if n.startswith(("harvestd.control", "harvestd.hanging_trusses"))}

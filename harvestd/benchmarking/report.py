@@ -8,6 +8,7 @@ What counts (the truth's verdict on each scene, `truth.verdict`):
 - `unsettled`: scenes neither proven nor shown feasible, reported apart (how many the planner
   planned successfully), counted neither way;
 - `coll`: trajectories that touch a true stem or the ground, whatever the scene;
+- `fb`: successful picks found by OPS's sampling fallback;
 - plan time p50 / p95 over every scene the planner was asked (refusals take time too), the
   stem model to the plan (`env ms`, the cloud to the stem model, is the same for every planner);
 - trajectory and cycle time (environment + plan + trajectory) over the planner's successful picks,
@@ -72,6 +73,7 @@ class RunRecord:
     rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run (the execution, not planning)
     plan_cpu_s: float = math.nan  # the plan time in CPU time (the planning thread's; a baseline's worker process)
     cycle_floor_s: float = math.nan  # `checks.cycle_floor` of the trajectory: no plan through its stops is shorter
+    search: str = ""  # OPS: which of its searches found the plan, `structured` or `sampled`
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,7 @@ class Summary:
     unsettled: int
     unsettled_planned: int
     collisions: int
+    sampled: int  # successful picks OPS's sampling fallback found
     plan_time_median_s: float
     plan_time_p95_s: float
     plan_cpu_median_s: float
@@ -141,6 +144,7 @@ def _summary(planner: str, family: str, group: Sequence[RunRecord]) -> Summary:
         unsettled=len(unsettled),
         unsettled_planned=sum(r.success for r in unsettled),
         collisions=sum(r.collided for r in group),
+        sampled=sum(r.success and r.search == "sampled" for r in group),
         plan_time_median_s=_stat(np.median, plan_times),
         plan_time_p95_s=_stat(lambda a: np.percentile(a, 95), plan_times),
         plan_cpu_median_s=_stat(np.median, _finite([r.plan_cpu_s for r in group])),
@@ -161,7 +165,7 @@ def format_table(rows: Sequence[Summary]) -> str:
     """The table, a block per planner, then OPS against each baseline (overall rows)."""
     header = (
         f"{'planner':<11} {'family':<18} {'feasible planned':>17} {'infeas. refused':>15} {'unsettled':>9} "
-        f"{'coll':>4} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'cpu p50':>7} {'ctrl s':>6} "
+        f"{'coll':>4} {'fb':>3} {'env ms':>6} {'plan ms p50':>11} {'p95':>7} {'cpu p50':>7} {'ctrl s':>6} "
         f"{'traj s mean':>11} {'p50':>5} {'cycle s mean':>12} {'p50':>5} {'floor s mean':>12} {'p50':>5} "
         f"{'nodes':>5} {'clear mm':>8}"
     )
@@ -172,6 +176,7 @@ def format_table(rows: Sequence[Summary]) -> str:
         unsettled = f"{r.unsettled_planned}/{r.unsettled}" if r.unsettled else "-"
         lines.append(
             f"{r.planner:<11} {r.family:<18} {feasible:>17} {refused:>15} {unsettled:>9} {r.collisions:>4} "
+            f"{r.sampled:>3} "
             f"{_f(1000 * r.environment_time_median_s, 6, 1)} {_f(1000 * r.plan_time_median_s, 11, 1)} "
             f"{_f(1000 * r.plan_time_p95_s, 7, 1)} {_f(1000 * r.plan_cpu_median_s, 7, 1)} "
             f"{_f(r.rollout_time_median_s, 6, 2)} {_f(r.trajectory_mean_s, 11, 2)} {_f(r.trajectory_median_s, 5, 2)} "

@@ -67,6 +67,7 @@ class PlannedPick:
     environment_time_s: float = math.nan  # the cloud to the stem model (the scene's, shared by all planners)
     rollout_time_s: float = math.nan  # OPS: the controller's closed-loop run
     plan_cpu_s: float = math.nan  # the plan time in CPU time of the planning thread (process, for a baseline)
+    search: str = ""  # OPS: which of its searches found the plan (`PlanSearch`)
 
 
 def truth_problem(scene: BenchScene, config: Config) -> TruthProblem:
@@ -157,6 +158,7 @@ def _judge(
         "environment_time_s": pick.environment_time_s,
         "rollout_time_s": pick.rollout_time_s,
         "plan_cpu_s": pick.plan_cpu_s,
+        "search": pick.search,
     }
     if not pick.ok or pick.q is None or pick.phase is None:
         return RunRecord(
@@ -241,4 +243,5 @@ def _plan_ops(config: Config, ops: OpsPlanner, scene: BenchScene) -> tuple[OpsPl
         environment,
         rollout_time,
         cpu,
+        plan.search.value,
     )

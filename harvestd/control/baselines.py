@@ -129,7 +129,7 @@ def plan_pick(query: BaselineQuery) -> BaselinePlan:
         finely enough that certified motions keep >= 0 (they keep more than margin - step / 2)."""
 
         def clearance_fn(q: FloatArray) -> FloatArray:
-            return clearance(kinematics, q, obstacles, capsules, holding_truss)
+            return clearance(kinematics, q, obstacles, capsules, holding_truss, floor_z=p.floor_z)
 
         margin = max(0.0, min(p.baseline_clearance, 0.5 * float(clearance_fn(start[None])[0])))
         step = max(_FINEST_STEP, min(p.baseline_check_step, 2.0 * margin))

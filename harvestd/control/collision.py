@@ -417,6 +417,11 @@ class RobotCapsules:
             ends.append(tcp - self.truss_bottom * down)
         return np.stack(starts, axis=-2), np.stack(ends, axis=-2)
 
+    def floor_clearances(self, frames: ArrayLike, holding_truss: bool, floor_z: float) -> FloatArray:
+        """Height (..., M) of every capsule's surface above the floor at `floor_z`."""
+        a, b = self.segments(frames, holding_truss)
+        return np.minimum(a[..., 2], b[..., 2]) - self.radii(holding_truss) - floor_z
+
     def clearances(
         self, frames: ArrayLike, obstacles: StemObstacles, holding_truss: bool, exact_below: float = np.inf
     ) -> FloatArray:
@@ -433,8 +438,10 @@ def clearance(
     capsules: RobotCapsules,
     holding_truss: bool | ArrayLike,
     exact_below: float = np.inf,
+    floor_z: float | None = None,
 ) -> FloatArray:
-    """Smallest signed distance (n,) of the robot (and the truss where held) to the stems, per configuration.
+    """Smallest signed distance (n,) of the robot (and the truss where held) to the stems (and, with
+    `floor_z`, the floor), per configuration.
 
     `holding_truss` is one flag for all configurations or one per configuration; `exact_below` as in
     `StemObstacles.capsule_clearance`.
@@ -442,5 +449,7 @@ def clearance(
     frames = kinematics.frame_poses_batch(np.asarray(q, dtype=float).reshape(-1, 6))
     held = np.broadcast_to(np.asarray(holding_truss, dtype=bool), (len(frames),))
     per_capsule = capsules.clearances(frames, obstacles, holding_truss=True, exact_below=exact_below)  # (n, 5)
+    if floor_z is not None:
+        per_capsule = np.minimum(per_capsule, capsules.floor_clearances(frames, True, floor_z))
     per_capsule[~held, -1] = np.inf
     return per_capsule.min(axis=-1) if len(frames) else np.zeros(0)

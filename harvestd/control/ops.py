@@ -78,6 +78,9 @@ _SINGULAR_AT_ZERO = [2]  # q3 = 0: the stretched elbow (the wrist's, q5 = 0, is 
 _LINE_STEP = 0.1  # m between the entry (exit) distances tried when the furthest is off the branch
 _BRANCH_END_TOLERANCE = 0.01  # m: where the branch ends along the approach line, found to within this
 _MAX_PATH_TRIES = 12  # candidates whose paths are tried before the planner gives up
+_DEEP_OPTIONS = 3  # entries (exits) of a candidate the searches past the straight one are tried on
+_FIRST_TRIES = 4  # the best candidates every search is tried on before the others
+_DISTINCT_POSTURE = 0.35  # rad: candidates nearer than this in every joint (same sub-space, way up) are one posture
 _MOVE_CHECKS = 800  # free-space moves a plan checks at most before it stops searching round blocked ones
 # W_C's other ways out: towards the base's axis, turned by these (rad), tried where the approach axis has none.
 _EXIT_TURNS = tuple(math.radians(d) for d in (0.0, -30.0, 30.0, -60.0, 60.0, -90.0, 90.0))
@@ -99,8 +102,21 @@ class Search(IntEnum):
     SAMPLED = 3
 
 
-class _OutOfTime(Exception):
-    """The fallback's budget is spent."""
+class _OutOfMoves(Exception):
+    """A search's budget of move checks is spent."""
+
+
+@dataclass
+class _Budget:
+    """Move checks a search may still make: effort counted in work, so that a plan does not depend on how
+    busy the machine is."""
+
+    moves: int
+
+    def spend(self) -> None:
+        if self.moves <= 0:
+            raise _OutOfMoves
+        self.moves -= 1
 
 
 class PlanSearch(StrEnum):
@@ -218,6 +234,7 @@ class OpsParams:
     entry_distance: float  # the least distance of the entry waypoint back from the pick point
     exit_distance: float  # the least distance of the exit waypoint back from the pick point
     row_front_y: float  # outside the camera's crop, free-space moves keep the arm in front of (above) this y
+    floor_z: float  # every move keeps the arm and the truss arm_clearance above this
     transfer_radius: float  # entry and exit lie this near the base's z axis, if the approach line comes so near
     max_transfer_distance: float  # ... but no further back than this
     sweep: SweepGeometry
@@ -238,6 +255,7 @@ class OpsParams:
             entry_distance=p.entry_distance,
             exit_distance=p.exit_distance,
             row_front_y=p.row_front_y,
+            floor_z=p.floor_z,
             transfer_radius=p.transfer_radius,
             max_transfer_distance=p.max_transfer_distance,
             sweep=SweepGeometry.from_config(config),
@@ -382,7 +400,8 @@ class OpsPlanner:
                     (float(exits.direction[j, 0]), float(exits.direction[j, 1])),
                 )
             )
-        verdict = self._clear_per_sub_space(candidates, StemObstacles(stems))
+        obstacles = StemObstacles(stems)
+        verdict = self._clear_per_sub_space(candidates, obstacles)
         best = sorted((c for c in verdict.values() if c is not None), key=lambda c: -c.score)
         chosen = best[0] if best else None
 
@@ -401,7 +420,6 @@ class OpsPlanner:
                 )
             )
         sub_spaces_t = tuple(sub_spaces)
-        obstacles = StemObstacles(stems)
 
         def fall_back(why: str) -> OpsPlan:
             """The sampling fallback where the structured search found nothing; refused if it finds nothing."""
@@ -433,10 +451,17 @@ class OpsPlanner:
         ranked = [c for c in sorted(candidates, key=lambda c: -c.score) if verdict.get(c.sub_space) is not None]
         ranked = [c for c in ranked if c.score <= verdict[c.sub_space].score]  # checked, or not yet, by the arm test
         tried = self._clear_ones(ranked, clear, obstacles, _MAX_PATH_TRIES)
-        # The cheapest search that frees any candidate's moves, over the candidates in score order: a
-        # lower candidate whose moves are straight is taken before a better one that needs a detour.
-        for deepest, candidate in ((d, c) for d in Search for c in tried):
-            path = self.path(pick, candidate, q0, place, obstacles, deepest)
+        # The cheapest search that frees any candidate's moves, over the best few candidates in score order,
+        # then over the rest: a lower candidate whose moves are straight is taken before a better one that
+        # needs a detour.
+        first, rest = tried[:_FIRST_TRIES], tried[_FIRST_TRIES:]
+        budget = _Budget(self.config.planner.search_moves)
+        for deepest, candidate in ((d, c) for group in (first, rest) for d in Search for c in group):
+            try:
+                path = self.path(pick, candidate, q0, place, obstacles, deepest, budget)
+            except _OutOfMoves:
+                failures[(candidate.sub_space, round(math.degrees(candidate.theta)))] = "out of search budget"
+                break
             if isinstance(path, str):
                 failures[(candidate.sub_space, round(math.degrees(candidate.theta)))] = path
                 continue
@@ -468,6 +493,7 @@ class OpsPlanner:
         place: FloatArray,
         obstacles: StemObstacles,
         deepest: Search = Search.SAMPLED,
+        budget: _Budget | None = None,
     ) -> tuple[tuple[Waypoint, ...], FloatArray] | str:
         """The waypoints of a pick candidate and the place configuration, or why there are none.
 
@@ -485,7 +511,7 @@ class OpsPlanner:
         p = self.params
         raised = pick + np.array([0.0, 0.0, candidate.lift])
         box = CropBox.around(pick, self.config.environment)
-        scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance)
+        scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance, p.floor_z)
         from_start = self._start_surroundings(scene, q_init)
 
         def joint_waypoint(name: str, phase: Phase, q: FloatArray, held: bool, stop: bool) -> Waypoint:
@@ -512,7 +538,7 @@ class OpsPlanner:
                 yield q_entry
 
         entry = _first_routed(
-            entries(), lambda q, search: self._transfer(q_init, q, False, from_start, True, search), deepest
+            entries(), lambda q, search: self._transfer(q_init, q, False, from_start, True, search, budget), deepest
         )
         if entry is None:
             return "no free way from q_init to the entry" if offered else why
@@ -543,7 +569,7 @@ class OpsPlanner:
                 yield point, q_exit, self._place_configuration(place, q_exit)
 
         exit_ = _first_routed(
-            exits(), lambda e, search: self._transfer(e[1], e[2], True, scene, False, search), deepest
+            exits(), lambda e, search: self._transfer(e[1], e[2], True, scene, False, search, budget), deepest
         )
         if exit_ is None:
             return "no free way from the exit to the place pose" if offered else why
@@ -570,7 +596,7 @@ class OpsPlanner:
         obstacles: StemObstacles,
         sweeps: Sweeps,
     ) -> tuple[PickCandidate, tuple[Waypoint, ...], FloatArray] | str:
-        """The sampling fallback over the same model, within `planner.fallback_budget_s`: the best-scoring
+        """The sampling fallback over the same model, within `planner.fallback_moves` move checks: the best-scoring
         pick poses at every yaw the arm reaches (either way up), each entered straight along its axis from
         as little as `_FALLBACK_ENTRY` back (the gripper's sweep clear), reached from the start by any
         search, and left with the truss held by a sampled joint-space route to the place pose. Refused
@@ -596,22 +622,22 @@ class OpsPlanner:
             return "sampled fallback: the arm would touch a stem at every pick pose within reach"
         order = np.argsort(-self._scores(q_init, q_all), kind="stable")
         box = CropBox.around(pick, self.config.environment)
-        scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance)
+        scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance, p.floor_z)
         from_start = self._start_surroundings(scene, q_init)
         tried: list[tuple[float, bool]] = []
-        deadline = started + self.config.planner.fallback_budget_s
+        budget = _Budget(self.config.planner.fallback_moves)
         for i in order:
             j, up = rows[which[i]]
             theta = float(yaws[j])
             if any(u == up and abs(theta - t) < _ALTERNATIVE_YAW_GAP for t, u in tried):
                 continue
-            if len(tried) >= _FALLBACK_PICKS or time.perf_counter() > deadline:
+            if len(tried) >= _FALLBACK_PICKS or budget.moves <= 0:
                 break
             tried.append((theta, up))
             candidate = PickCandidate(int(owner[j]), theta, 0.0, tuple(q_all[i].tolist()), 0.0, up)
             try:
-                found = self._sampled_path(pick, candidate, q_init, place, from_start, scene, sweeps, deadline)
-            except _OutOfTime:
+                found = self._sampled_path(pick, candidate, q_init, place, from_start, scene, sweeps, budget)
+            except _OutOfMoves:
                 break
             if found is not None:
                 return (candidate, *found)
@@ -627,9 +653,9 @@ class OpsPlanner:
         from_start: _Surroundings,
         scene: _Surroundings,
         sweeps: Sweeps,
-        deadline: float,
+        budget: _Budget,
     ) -> tuple[tuple[Waypoint, ...], FloatArray] | None:
-        """The fallback's waypoints for one pick pose, or None (`_OutOfTime` past `deadline`)."""
+        """The fallback's waypoints for one pick pose, or None (`_OutOfMoves` once `budget` is spent)."""
         p = self.params
         theta, up, q_pick = candidate.theta, candidate.y_up, np.array(candidate.q)
         back = body_direction(theta)
@@ -647,7 +673,7 @@ class OpsPlanner:
 
         entry = _first_routed(
             entries(),
-            lambda q, search: self._transfer(q_init, q, False, from_start, True, search, deadline),
+            lambda q, search: self._transfer(q_init, q, False, from_start, True, search, budget),
             Search.SAMPLED,
         )
         if entry is None:
@@ -661,8 +687,7 @@ class OpsPlanner:
         def free(x: FloatArray, y: FloatArray) -> bool:
             key = (x.tobytes(), y.tobytes(), True, carry.clearance, False)
             if key not in checked:
-                if time.perf_counter() > deadline:
-                    raise _OutOfTime
+                budget.spend()
                 checked[key] = self._free(x, y, True, carry)
             return checked[key]
 
@@ -706,11 +731,11 @@ class OpsPlanner:
         scene: _Surroundings,
         turn_last: bool,
         search: Search | None = None,
-        deadline: float | None = None,
+        budget: _Budget | None = None,
     ) -> list[FloatArray] | None:
         """Via configurations (possibly none) of a free joint-space move from q_a to q_b (`_free`) found by
-        one search (all of them, cheapest first, when `search` is None), or None (`_OutOfTime` past
-        `deadline`, a `time.perf_counter` value):
+        one search (all of them, cheapest first, when `search` is None), or None (`_OutOfMoves` once
+        `budget` is spent):
 
         - `Search.STRAIGHT`: the straight move, if it is free;
         - `Search.GROUPED`: in pieces that move groups of joints one after the other: the base joint on
@@ -729,8 +754,8 @@ class OpsPlanner:
         def free(x: FloatArray, y: FloatArray) -> bool:
             key = (x.tobytes(), y.tobytes(), holding_truss, scene.clearance, scene.start is not None)
             if key not in checked:
-                if deadline is not None and time.perf_counter() > deadline:
-                    raise _OutOfTime
+                if budget is not None:
+                    budget.spend()
                 checked[key] = self._free(x, y, holding_truss, scene)
             return checked[key]
 
@@ -739,7 +764,7 @@ class OpsPlanner:
                 route = [] if free(q_a, q_b) else None
             elif level is Search.GROUPED:
                 route = _grouped_route(q_a, q_b, free, turn_last)
-            elif len(checked) >= _MOVE_CHECKS and deadline is None:
+            elif len(checked) >= _MOVE_CHECKS and budget is None:
                 return None
             elif level is Search.LATTICE:
                 route = lattice_route(q_a, q_b, free)
@@ -766,6 +791,8 @@ class OpsPlanner:
         a, b = self.capsules.segments(frames, holding_truss)
         r = self.capsules.radii(holding_truss)
         if not np.all(_behind_the_row_known(a, b, r, scene)):
+            return False
+        if float(np.min(np.minimum(a[..., 2], b[..., 2]) - r)) - scene.floor_z < scene.clearance:
             return False
         lo, hi = np.minimum(a[..., :2], b[..., :2]) - r[:, None], np.maximum(a[..., :2], b[..., :2]) + r[:, None]
         box_lo, box_hi = scene.box.lo[:2], scene.box.hi[:2]
@@ -947,14 +974,18 @@ class OpsPlanner:
         self, ranked: list[PickCandidate], clear: set[int], obstacles: StemObstacles, count: int
     ) -> list[PickCandidate]:
         """The first `count` of `ranked` whose arm is clear of the stems at the pick pose (`clear`: known to
-        be), checked a batch at a time."""
+        be), checked a batch at a time, each in another posture than those before it (a joint
+        `_DISTINCT_POSTURE` apart, or the other way up, or another sub-space): the moves of a posture next
+        to one that has none are as blocked."""
         found: list[PickCandidate] = []
         needed = self.params.arm_clearance
         for start in range(0, len(ranked), count):
             batch = ranked[start : start + count]
             frames = self.kinematics.frame_poses_batch(np.array([c.q for c in batch]))
             free = self.capsules.clearances(frames, obstacles, False, needed).min(axis=1) >= needed
-            found.extend(c for c, ok in zip(batch, free, strict=True) if ok or id(c) in clear)
+            for c, ok in zip(batch, free, strict=True):
+                if (ok or id(c) in clear) and not any(_same_posture(c, f) for f in found):
+                    found.append(c)
             if len(found) >= count:
                 break
         return found[:count]
@@ -1090,6 +1121,7 @@ class _Surroundings:
     wall: float
     box: CropBox
     clearance: float
+    floor_z: float
     start: tuple[FloatArray, FloatArray, FloatArray] | None = None  # the start's capsules: ends (M, 3) and radii
 
 
@@ -1142,6 +1174,14 @@ def _grouped_route(
     return None
 
 
+def _same_posture(a: PickCandidate, b: PickCandidate) -> bool:
+    return (
+        a.y_up == b.y_up
+        and a.sub_space == b.sub_space
+        and float(np.max(np.abs(np.subtract(a.q, b.q)))) < _DISTINCT_POSTURE
+    )
+
+
 def _first_routed(
     options: Iterable[_Option], route: Callable[[_Option, Search], list[FloatArray] | None], deepest: Search
 ) -> tuple[_Option, list[FloatArray]] | None:
@@ -1155,8 +1195,10 @@ def _first_routed(
         vias = route(option, Search.STRAIGHT)
         if vias is not None:
             return option, vias
+    # The deeper searches only for the nearest two and the furthest (the most tucked): the others lie between.
+    deep = drawn if len(drawn) <= _DEEP_OPTIONS else [*drawn[: _DEEP_OPTIONS - 1], drawn[-1]]
     for search in (s for s in Search if Search.STRAIGHT < s <= deepest):
-        for option in drawn:
+        for option in deep:
             vias = route(option, search)
             if vias is not None:
                 return option, vias

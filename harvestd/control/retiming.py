@@ -74,6 +74,7 @@ class RowFront:
 
     y: float
     crop: CropBox
+    floor_z: float  # the floor below the arm, which stems and capsules alike keep clear of
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,9 @@ class _Surroundings:
             stems = per_capsule.min(axis=-1)
         else:
             stems = np.full(len(q), np.inf)
+        if self.row_front is not None:  # the floor counts as a stem does
+            floor = self.capsules.floor_clearances(frames, holding_truss, self.row_front.floor_z).min(axis=-1)
+            stems = np.minimum(stems, floor)
         row = np.full(len(q), np.inf)
         if self.row_front is not None:
             a, b = self.capsules.segments(frames, holding_truss)

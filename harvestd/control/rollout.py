@@ -239,7 +239,9 @@ def _row_front(waypoints: Sequence[Waypoint], config: Config) -> RowFront | None
     pick = next((w for w in waypoints if w.name == "pick"), None)
     if pick is None:
         return None
-    return RowFront(config.planner.row_front_y, CropBox.around(pick.position, config.environment))
+    return RowFront(
+        config.planner.row_front_y, CropBox.around(pick.position, config.environment), config.planner.floor_z
+    )
 
 
 @dataclass(frozen=True)
