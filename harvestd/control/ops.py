@@ -3,31 +3,37 @@
 Steps, each a typed value:
 
 1. Sub-spaces (eq. 4, `subspaces.divide`): the free approach yaws at the pick height between the
-   stems' blocked intervals, within `planner.yaw_range_deg` (beyond +-60 degrees the way out would run
-   along the row).
-2. Yaw samples every `planner.yaw_step_deg` in each sub-space.
+   stems' blocked intervals, within `planner.yaw_range_deg` (all round by default: the arm's reach
+   decides).
+2. Yaw samples every `planner.yaw_step_deg` in each sub-space; the sweeps test those the arm reaches at
+   the pick point with the tool's y axis down, or up (`tool.either_way_up`).
 3. `W_C`: a sub-space is removed when for none of its yaws the held truss has a way out: lifted by
    the least of 0, `lift_step`, ... `max_lift` (when stems converge below, as in the paper's Fig. 8)
-   and withdrawn to the exit waypoint along -a(theta), the truss keeps `d2` from every stem tube (or
-   half the clearance it hangs at, if less) and the gripper keeps `arm_clearance` (`subspaces.Sweeps`).
+   and carried out to the exit waypoint along -a(theta) or, where no yaw of the sub-space has that,
+   towards the base and turned from it (the gripper keeping its yaw), the truss keeps `d2` from every
+   stem tube (or half the clearance it hangs at, if less) and the gripper `arm_clearance`
+   (`subspaces.Sweeps`).
 4. `W_U`: of the yaws left, a sub-space is removed when for none of them the gripper enters along
    the approach axis (keeping `arm_clearance`, and its tip `d1` at the entry waypoint), the
    closed-form IK has a solution within the joint limits (less `joint_margin_deg`) at the pick pose
-   and the waypoints, and the arm at the pick pose (gripper, wrist, forearm) is clear of the stems.
+   and the waypoints either way up, and the arm at the pick pose (gripper, wrist, forearm) is clear.
 5. Eq. 5: every IK solution of every surviving yaw is scored
    `s = mu1 / ||q_init - q|| + mu2 sqrt(det(J J^T))`; the best is q*, `T_d = fk(q*)` (eq. 6).
 6. Waypoints (`path`): the entry on the approach line, back from the pick point until the line comes
    within `transfer_radius` of the base's axis (at least `entry_distance`), reached in joint space in
    the configuration on q*'s IK branch; the pick (Cartesian, along the approach axis); the lift, if
-   any; the exit on the line at the lift height (likewise); the place pose, the TCP at `place_point`
-   with the approach axis horizontal at the reachable yaw that scores best against the exit (eq. 5
-   again), reached in joint space. The joint-space moves are checked free: clear of the modelled stems
-   over the camera's crop box, in front of the row (`row_front_y`) beyond it; when the straight move
-   is not, in pieces found by the cheapest search that finds any (group moves one after the other,
-   then a lattice through the arm tucked up, then a sampled route: `_transfer`). A candidate without
-   such a path gives way to the next best.
+   any; the exit out along the way W_C found, at the lift height (likewise); the place pose, the TCP
+   at `place_point` with the approach axis horizontal at the reachable yaw that scores best against the
+   exit (eq. 5 again), reached in joint space. The joint-space moves are checked free: clear of the
+   modelled stems over the camera's crop box and of the floor, in front of the row (`row_front_y`)
+   beyond the box, or inside the volume the arm fills at the start; where the straight move is not,
+   in pieces found by the cheapest search that finds any (group moves, a lattice through the arm
+   tucked up, a sampled route: `_transfer`), tried across the best candidates before a costlier one,
+   within `planner.search_moves` move checks.
+7. Where that finds nothing, a sampling fallback over the same model (`_fallback`, within
+   `planner.fallback_moves`), unless the model's stems fence the truss in (`subspaces.fence`).
 
-When no sub-space is feasible, the plan says which filter removed each one.
+When nothing is feasible, the plan says which filter removed each sub-space, and what the fallback found.
 """
 
 from __future__ import annotations
@@ -427,6 +433,15 @@ class OpsPlanner:
             if isinstance(found, str):
                 return refuse(f"{why}; {found}", sub_spaces_t)
             candidate, waypoints, q_place = found
+            return accept(candidate, waypoints, q_place, (), PlanSearch.SAMPLED)
+
+        def accept(
+            candidate: PickCandidate,
+            waypoints: tuple[Waypoint, ...],
+            q_place: FloatArray,
+            alternatives: tuple[PickCandidate, ...],
+            search: PlanSearch,
+        ) -> OpsPlan:
             return OpsPlan(
                 ok=True,
                 reason=None,
@@ -435,12 +450,12 @@ class OpsPlanner:
                 stems=stems,
                 sub_spaces=sub_spaces_t,
                 chosen=candidate,
-                alternatives=(),
+                alternatives=alternatives,
                 T_pick=self.kinematics.fk(np.array(candidate.q)),
                 q_place=tuple(q_place.tolist()),
                 waypoints=waypoints,
                 plan_time_s=0.0,
-                search=PlanSearch.SAMPLED,
+                search=search,
             )
 
         if chosen is None:
@@ -468,20 +483,7 @@ class OpsPlanner:
             rank = ranked.index(candidate)
             waypoints, q_place = path
             alternatives = self._alternatives(candidate, ranked[rank + 1 :], clear, obstacles)
-            return OpsPlan(
-                ok=True,
-                reason=None,
-                pick_point=_vec3(pick),
-                q_init=tuple(q0.tolist()),
-                stems=stems,
-                sub_spaces=sub_spaces_t,
-                chosen=candidate,
-                alternatives=alternatives,
-                T_pick=self.kinematics.fk(np.array(candidate.q)),
-                q_place=tuple(q_place.tolist()),
-                waypoints=waypoints,
-                plan_time_s=0.0,
-            )
+            return accept(candidate, waypoints, q_place, alternatives, PlanSearch.STRUCTURED)
         described = "; ".join(f"sub-space {i} at {deg} deg: {why}" for (i, deg), why in failures.items())
         return fall_back("no path: " + described)
 

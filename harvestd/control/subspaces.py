@@ -16,8 +16,10 @@ around the pick point there are up to `k + 1` of them (`k` all round). A stem ne
 every yaw.
 
 Sweeps. The filters test the volumes the gripper and the held truss sweep on straight moves (entry
-along the approach axis; lift; withdrawal along `b(theta)`) against the stem tubes with
-`StemSamples.strip_clearance`, which never overstates a clearance.
+along the approach axis; lift; withdrawal along `b(theta)` or any horizontal direction, the gripper
+then sweeping a parallelogram) against the stem tubes with `StemSamples.strip_clearance` and
+`sweep_clearance`, which never overstate a clearance. `fence` finds stems that close the truss in at
+every height it can be lifted to.
 """
 
 from __future__ import annotations
