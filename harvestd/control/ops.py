@@ -429,7 +429,7 @@ class OpsPlanner:
 
         def fall_back(why: str) -> OpsPlan:
             """The sampling fallback where the structured search found nothing; refused if it finds nothing."""
-            found = self._fallback(pick, yaws, owner, at_pick, ups, q0, place, obstacles, sweeps)
+            found = self._fallback(pick, yaws, owner, at_pick, ups, q0, place, obstacles, sweeps, exits)
             if isinstance(found, str):
                 return refuse(f"{why}; {found}", sub_spaces_t)
             candidate, waypoints, q_place = found
@@ -496,6 +496,7 @@ class OpsPlanner:
         obstacles: StemObstacles,
         deepest: Search = Search.SAMPLED,
         budget: _Budget | None = None,
+        nearest_entry: float | None = None,
     ) -> tuple[tuple[Waypoint, ...], FloatArray] | str:
         """The waypoints of a pick candidate and the place configuration, or why there are none.
 
@@ -524,12 +525,24 @@ class OpsPlanner:
         why, offered = "the entry waypoint is not on the pick configuration's IK branch", False
         back = body_direction(theta)
 
+        # `nearest_entry` (the fallback's) brings the entry nearer than `entry_distance`, where the gripper's
+        # straight way in is clear (less than d1 from a stem, its tip keeps `arm_clearance` there).
+        shortest = p.entry_distance if nearest_entry is None else nearest_entry
+        tip_clearance = p.sweep.d1 if nearest_entry is None else p.arm_clearance
+
         def entries() -> Iterator[FloatArray]:
             nonlocal why, offered
             longest = float(self._back_distance(pick, back[None, :2], p.entry_distance)[0])
-            for point, q_entry in self._on_line(pick, theta, up, back, q_pick, p.entry_distance, longest):
+            for point, q_entry in self._on_line(pick, theta, up, back, q_pick, shortest, longest):
                 tip = obstacles.nearest_stem_point(point)
-                if tip is not None and tip.clearance - p.sweep.gripper_radius < p.sweep.d1:
+                if nearest_entry is not None:  # the sub-space's test of the way in held from further back
+                    swept = obstacles.capsule_clearance(
+                        pick, point + p.sweep.tool_length * back, p.sweep.gripper_radius
+                    )
+                    if float(swept) < p.sweep.gripper_clearance:
+                        why = "the gripper's straight way in from the entry waypoint would touch a stem"
+                        continue
+                if tip is not None and tip.clearance - p.sweep.gripper_radius < tip_clearance:
                     why = f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm"
                     continue
                 frames = self.kinematics.frame_poses(q_entry)
@@ -597,12 +610,14 @@ class OpsPlanner:
         place: FloatArray,
         obstacles: StemObstacles,
         sweeps: Sweeps,
+        exits: WaysOut,
     ) -> tuple[PickCandidate, tuple[Waypoint, ...], FloatArray] | str:
         """The sampling fallback over the same model, within `planner.fallback_moves` move checks: the best-scoring
-        pick poses at every yaw the arm reaches (either way up), each entered straight along its axis from
-        as little as `_FALLBACK_ENTRY` back (the gripper's sweep clear), reached from the start by any
-        search, and left with the truss held by a sampled joint-space route to the place pose. Refused
-        at once where the model's stems fence the truss in at every height it can be lifted to."""
+        pick poses at every yaw the arm reaches (either way up; those with a way out of W_C's first), each
+        entered straight along its axis from as little as `_FALLBACK_ENTRY` back (the gripper's sweep
+        clear), reached from the start by any search, and left the way W_C found (where it found one) or
+        with the truss held by a sampled joint-space route to the place pose. Refused at once where the
+        model's stems fence the truss in at every height it can be lifted to."""
         p = self.params
         started = time.perf_counter()
         heights = pick[2] - p.sweep.truss_top + np.arange(-p.sweep.truss_bottom, _FENCE_HEIGHT, _FENCE_STEP)
@@ -622,7 +637,9 @@ class OpsPlanner:
         which, q_all = which[good][arm], q_all[good][arm]
         if not len(q_all):
             return "sampled fallback: the arm would touch a stem at every pick pose within reach"
-        order = np.argsort(-self._scores(q_init, q_all), kind="stable")
+        scores = self._scores(q_init, q_all)
+        with_exit = np.array([not np.isnan(exits.lift[rows[w][0]]) for w in which], dtype=bool)
+        order = np.lexsort((-scores, ~with_exit))  # W_C's ways out first, each by score
         box = CropBox.around(pick, self.config.environment)
         scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance, p.floor_z)
         from_start = self._start_surroundings(scene, q_init)
@@ -636,8 +653,17 @@ class OpsPlanner:
             if len(tried) >= _FALLBACK_PICKS or budget.moves <= 0:
                 break
             tried.append((theta, up))
-            candidate = PickCandidate(int(owner[j]), theta, 0.0, tuple(q_all[i].tolist()), 0.0, up)
+            candidate = PickCandidate(int(owner[j]), theta, 0.0, tuple(q_all[i].tolist()), float(scores[i]), up)
             try:
+                if with_exit[i]:  # near entries, W_C's way out
+                    lifted = dataclasses.replace(
+                        candidate, lift=float(exits.lift[j]), exit_direction=tuple(exits.direction[j].tolist())
+                    )
+                    straight = self.path(
+                        pick, lifted, q_init, place, obstacles, Search.SAMPLED, budget, _FALLBACK_ENTRY
+                    )
+                    if not isinstance(straight, str):
+                        return (lifted, *straight)
                 found = self._sampled_path(pick, candidate, q_init, place, from_start, scene, sweeps, budget)
             except _OutOfMoves:
                 break
