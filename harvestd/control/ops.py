@@ -367,11 +367,11 @@ class OpsPlanner:
         live = at_pick.any(axis=1)
         sweeps = Sweeps(stems, pick, p.sweep, p.lifts)
         entry_back = self._back_distance(pick, body_direction(yaws)[:, :2], p.entry_distance)
-        exits = self._ways_out(sweeps, pick, yaws, live, owner)
         entry, entry_tip = np.full(len(yaws), -np.inf), np.full(len(yaws), -np.inf)
         entry[live], entry_tip[live] = sweeps.entry_clearance(yaws[live], entry_back[live])
-        has_exit = ~np.isnan(exits.lift)
         enters = (entry >= p.sweep.gripper_clearance) & (entry_tip >= p.sweep.d1)
+        exits = self._ways_out(sweeps, pick, yaws, live, owner, enters)
+        has_exit = ~np.isnan(exits.lift)
         # Per yaw and way up: the pick pose and the nearest entry, lift and exit reachable.
         reachable_up = at_pick.copy()
         for k, up in enumerate(ups):
@@ -944,11 +944,18 @@ class OpsPlanner:
         return self.kinematics.reachable(poses).all(axis=1)
 
     def _ways_out(
-        self, sweeps: Sweeps, pick: FloatArray, yaws: FloatArray, live: BoolArray, owner: NDArray[np.int_]
+        self,
+        sweeps: Sweeps,
+        pick: FloatArray,
+        yaws: FloatArray,
+        live: BoolArray,
+        owner: NDArray[np.int_],
+        enters: BoolArray,
     ) -> WaysOut:
         """W_C's ways out per `live` yaw (NaN lifts elsewhere): back along the approach axis, lifted by the
-        least lift that frees it; in a sub-space (`owner`) where no yaw has one, out towards the base and
-        turned from it by `_EXIT_TURNS`, the gripper keeping its yaw (the first free, least lifted)."""
+        least lift that frees it; for the yaws the gripper `enters` at, in a sub-space (`owner`) where no
+        yaw has one, out towards the base and turned from it by `_EXIT_TURNS`, the gripper keeping its yaw
+        (the first free, least lifted)."""
         p = self.params
         back = body_direction(yaws)[:, :2]
         distance = self._back_distance(pick, back, p.exit_distance)
@@ -964,7 +971,7 @@ class OpsPlanner:
         towards = math.atan2(-pick[1], -pick[0])
         closed = ~np.isin(owner, owner[live & ~np.isnan(lift)])  # the sub-spaces without a straight way out
         for turn in _EXIT_TURNS:
-            missing = np.flatnonzero(live & closed & np.isnan(lift))
+            missing = np.flatnonzero(live & enters & closed & np.isnan(lift))
             if not len(missing) or along_axis.start_clearance <= 0.0:
                 break
             u = np.array([math.cos(towards + turn), math.sin(towards + turn)])
