@@ -952,14 +952,14 @@ class OpsPlanner:
         owner: NDArray[np.int_],
         enters: BoolArray,
     ) -> WaysOut:
-        """W_C's ways out per `live` yaw (NaN lifts elsewhere): back along the approach axis, lifted by the
-        least lift that frees it; for the yaws the gripper `enters` at, in a sub-space (`owner`) where no
-        yaw has one, out towards the base and turned from it by `_EXIT_TURNS`, the gripper keeping its yaw
-        (the first free, least lifted)."""
+        """W_C's ways out per yaw the arm reaches (`live`) and the gripper `enters` at (NaN lifts elsewhere):
+        back along the approach axis, lifted by the least lift that frees it; in a sub-space (`owner`)
+        where no yaw has one, out towards the base and turned from it by `_EXIT_TURNS`, the gripper keeping
+        its yaw (the first free, least lifted)."""
         p = self.params
         back = body_direction(yaws)[:, :2]
         distance = self._back_distance(pick, back, p.exit_distance)
-        rows = np.flatnonzero(live)
+        rows = np.flatnonzero(live & enters)
         tested = sweeps.exits(yaws[rows], distance[rows])
         lift = np.full(len(yaws), np.nan)
         best = np.full(len(yaws), -np.inf)
@@ -1065,31 +1065,32 @@ class OpsPlanner:
         entry: FloatArray,
         arm_clear: bool,
     ) -> str | None:
-        """Why a sub-space is not in W_D: out of reach at every yaw, else the first filter, in the paper's
-        order, that removes it."""
+        """Why a sub-space is not in W_D: out of reach at every yaw, the gripper unable to enter at any, no
+        way out for the truss (W_C), the waypoints out of reach, the arm touching a stem at the pick pose:
+        the first that removes it."""
         g = self.params.sweep
         exits = ways_out.check
         if not (mine & live).any():
             return "W_U: no IK solution within the joint limits at the pick pose for any yaw"
+        if not (mine & live & enters).any():
+            best = float(np.max(entry[mine & live]))
+            return (
+                f"W_U: the gripper cannot enter: its clearance on the way in is at best {best * 1000:.0f} mm "
+                f"(needs {g.gripper_clearance * 1000:.0f} mm, and d1 = {g.d1 * 1000:.0f} mm at the entry waypoint)"
+            )
         if not (mine & has_exit).any():
             if exits.start_clearance <= 0.0:
                 return (
                     f"W_C: the truss as it hangs at the pick point already overlaps a stem "
                     f"({exits.start_clearance * 1000:.0f} mm)"
                 )
-            best = float(np.max(exits.truss_clearance[mine]))
+            best = float(np.max(exits.truss_clearance[mine & live & enters]))
             lifted = f", lifted up to {max(self.params.lifts) * 1000:.0f} mm" if max(self.params.lifts) > 0 else ""
             return (
                 f"W_C: no way out for the truss{lifted}, back along the approach axis or towards the base: "
                 f"it comes within {best * 1000:.0f} mm of a stem, needs {exits.required * 1000:.0f} mm"
             )
-        if not (mine & has_exit & enters).any():
-            best = float(np.max(entry[mine & has_exit]))
-            return (
-                f"W_U: the gripper cannot enter: its clearance on the way in is at best {best * 1000:.0f} mm "
-                f"(needs {g.gripper_clearance * 1000:.0f} mm, and d1 = {g.d1 * 1000:.0f} mm at the entry waypoint)"
-            )
-        if not (mine & has_exit & enters & reachable).any():
+        if not (mine & has_exit & reachable).any():
             return "W_U: no IK solution within the joint limits at the pick pose and waypoints for any yaw"
         if not arm_clear:
             return "W_U: the arm would touch a stem at every reachable pick pose"
