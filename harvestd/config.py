@@ -102,7 +102,7 @@ class DetectorConfig:
 
 @dataclass(frozen=True)
 class EnvironmentConfig:
-    crop_half_extent: tuple[float, ...] = _opt((0.25, 0.25, 0.30), POSITIVE, 5.0, length=3)
+    crop_half_extent: tuple[float, ...] = _opt((0.50, 0.25, 0.30), POSITIVE, 5.0, length=3)
     crop_front_y: float = _opt(-0.40, -10.0, 10.0)
     outlier_radius: float = _opt(0.012, POSITIVE, 1.0)
     outlier_min_neighbours: int = _opt(4, 1, 1000)
