@@ -66,6 +66,7 @@ from harvestd.control.subspaces import (
     stem_bearings,
     yaw_samples,
 )
+from harvestd.control.swept_check import lever_arms
 from harvestd.control.transforms import approach_poses
 from harvestd.vision.environment import CropBox, EnvironmentModel, build_environment_model
 from harvestd.vision.stems import StemCurve
@@ -96,6 +97,8 @@ _FALLBACK_PICKS = 6  # pick poses (yaws or ways up apart) the fallback tries at 
 _FALLBACK_MOVES = 120  # moves a fallback's sampled way out checks at most
 _FENCE_HEIGHT = 1.0  # m above the pick point up to which a fence of stems must close the truss in ...
 _FENCE_STEP = 0.02  # m: ... checked at heights this far apart
+_CERTIFY_STEP = 0.002  # m of sweep below which a step between free samples is taken as free
+_CERTIFY_EXACT = 0.05  # m: clearances up to this above the needed one are computed exactly (they certify steps)
 _START_SLACK = 0.001  # m: the start's own volume is free to this much beyond its capsules' surfaces
 
 
@@ -277,6 +280,8 @@ class OpsPlanner:
         self.kinematics = kinematics or ArmKinematics.from_config(config)
         self.params = OpsParams.from_config(config)
         self.capsules = RobotCapsules.from_tool_config(config.tool)
+        levers = lever_arms(self.kinematics.dh.a, self.kinematics.dh.d, config.tool.length)
+        self._levers, self._levers_held = levers, levers + config.tool.truss_bottom
         self._place_cache: dict[tuple[float, float, float], FloatArray] = {}
         # Free-space moves already checked, per stem model (one per plan; the pick point comes with it).
         self._checked_moves: weakref.WeakKeyDictionary[
@@ -732,6 +737,9 @@ class OpsPlanner:
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True, y_up=up))
+        # From the pick configuration itself, exactly: the controller converges onto the pick pose, not onto
+        # q_pick's joints (the yaw is its free task), and the checked moves start from there.
+        points.append(joint_waypoint("exit", Phase.RETRACT, q_pick, True, True))
         points.extend(joint_waypoint("exit", Phase.RETRACT, q, True, False) for q in out)
         points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
         return tuple(points), q_place
@@ -805,7 +813,8 @@ class OpsPlanner:
 
     def _free(self, q_a: FloatArray, q_b: FloatArray, holding_truss: bool, scene: _Surroundings) -> bool:
         """The straight joint-space move, sampled every `_TRANSFER_STEP`, is free: every capsule stays where
-        the stems are known, and keeps `arm_clearance` from the modelled ones. Known, in plan view (the
+        the stems are known, and keeps `arm_clearance` (`scene.clearance`) from the modelled ones, between
+        the samples too (`_certified`). Known, in plan view (the
         stems are near vertical): in front of the row (y above `scene.wall`), and behind it over the
         camera's crop box, whose stems the model has. So the part of a capsule behind the row's front
         must lie over the box, or inside the volume the arm filled at the start (`_behind_the_row_known`).
@@ -828,8 +837,40 @@ class OpsPlanner:
         if not near.any() or not len(scene.obstacles):
             return True
         needed = scene.clearance
-        clear = self.capsules.clearances(frames[near], scene.obstacles, holding_truss, exact_below=needed)
-        return bool(clear.min() >= needed)
+        clear = np.full(len(q), np.inf)
+        exact = needed + _CERTIFY_EXACT
+        clear[near] = self.capsules.clearances(frames[near], scene.obstacles, holding_truss, exact).min(axis=1)
+        if clear.min() < needed:
+            return False
+        return self._certified(q, clear, holding_truss, scene.obstacles, needed)
+
+    def _certified(
+        self, q: FloatArray, clear: FloatArray, holding_truss: bool, obstacles: StemObstacles, needed: float
+    ) -> bool:
+        """Between samples `q` (n, 6) whose clearances `clear` keep `needed`, the straight moves keep it too:
+        no capsule point moves more than `sweep` (the joints' lever arms, `swept_check.lever_arms`), so a
+        step whose ends keep `needed` with (c_a - needed) + (c_b - needed) >= sweep is free all along; one
+        that is not is cut in four, down to steps of `_CERTIFY_STEP` of sweep."""
+        levers = self._levers_held if holding_truss else self._levers
+        a, b, c_a, c_b = q[:-1], q[1:], clear[:-1], clear[1:]
+        fractions = np.arange(1, 4) / 4.0
+        while len(a):
+            sweep = np.abs(b - a) @ levers
+            open_ = ((c_a - needed) + (c_b - needed) < sweep) & (sweep > _CERTIFY_STEP)
+            a, b, c_a, c_b = a[open_], b[open_], c_a[open_], c_b[open_]
+            if not len(a):
+                return True
+            inner = a[:, None] + fractions[None, :, None] * (b - a)[:, None]  # (m, 3, 6)
+            frames = self.kinematics.frame_poses_batch(inner.reshape(-1, 6))
+            exact = needed + _CERTIFY_EXACT
+            c_inner = self.capsules.clearances(frames, obstacles, holding_truss, exact).min(axis=1).reshape(-1, 3)
+            if c_inner.min() < needed:
+                return False
+            nodes = np.concatenate((a[:, None], inner, b[:, None]), axis=1)
+            values = np.concatenate((c_a[:, None], c_inner, c_b[:, None]), axis=1)
+            a, b = nodes[:, :-1].reshape(-1, 6), nodes[:, 1:].reshape(-1, 6)
+            c_a, c_b = values[:, :-1].reshape(-1), values[:, 1:].reshape(-1)
+        return True
 
     def _within_margin(self, q: FloatArray) -> FloatArray:
         """The configurations (n, 6) at least `joint_margin` inside every joint limit (the controller may
