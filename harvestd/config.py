@@ -177,7 +177,6 @@ class ControllerConfig:
     pick_position_tolerance: float = _opt(0.0005, POSITIVE, 1.0)
     angle_tolerance_deg: float = _opt(1.0, POSITIVE, 90.0)
     limit_margin_deg: float = _opt(1.0, 0.0, 45.0)
-    via_joint_tolerance_deg: float = _opt(3.0, POSITIVE, 90.0)
     settle_speed: float = _opt(0.05, POSITIVE, 10.0)
     via_tolerance: float = _opt(0.005, POSITIVE, 1.0)
     via_angle_tolerance_deg: float = _opt(2.0, POSITIVE, 90.0)

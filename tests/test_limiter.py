@@ -104,6 +104,24 @@ def test_a_move_toward_a_goal_from_rest_keeps_to_the_straight_line_and_arrives_a
     assert_within_limits(path)
 
 
+def test_a_move_toward_a_goal_keeps_to_the_line_when_the_joints_limit_ratios_differ():
+    """Joints whose speed, acceleration and jerk limits stand in different ratios cannot share one profile
+    shape under ruckig's phase synchronisation alone; the move must still keep to the line."""
+    start = np.zeros(6)
+    goal = np.array([0.0, 1.33, 0.0, 0.0, -1.44, -0.79])
+    limiter = JointLimiter(LIMITS, DT, start)
+    q = [start]
+    for _ in range(2000):
+        if limiter.at_rest and np.array_equal(limiter.q, goal):
+            break
+        q.append(limiter.step_toward(goal))
+    path = np.array(q)
+    assert np.allclose(path[-1], goal, atol=1e-9) and limiter.at_rest
+    share = path @ goal / float(goal @ goal)
+    assert np.max(np.abs(path - np.outer(share, goal))) < 1e-6
+    assert_within_limits(path)
+
+
 def test_a_move_toward_a_goal_starts_from_the_current_motion():
     """Moving at speed when the goal is set: the move brakes within the limits instead of jumping."""
     limiter = JointLimiter(LIMITS, DT, np.zeros(6))

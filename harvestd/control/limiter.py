@@ -39,6 +39,9 @@ if TYPE_CHECKING:
 
 FloatArray = NDArray[np.float64]
 
+# A joint moving less than this (rad) counts as still; its limits keep a floor so ruckig accepts them.
+_STILL = 1e-9
+
 
 @dataclass(frozen=True)
 class JointLimits:
@@ -104,18 +107,17 @@ class JointLimiter:
         self._otg = Ruckig(6, dt)
         self._inp = InputParameter(6)
         self._out = OutputParameter(6)
-        self._inp.max_velocity = list(limits.max_velocity)
-        self._inp.max_acceleration = list(limits.max_acceleration)
-        self._inp.max_jerk = list(limits.max_jerk)
+        self._set_limits(self._vmax, self._amax, self._jmax)
         self._brake = InputParameter(6)
         self._brake.control_interface = ControlInterface.Velocity
-        self._brake.max_velocity = self._inp.max_velocity
-        self._brake.max_acceleration = self._inp.max_acceleration
-        self._brake.max_jerk = self._inp.max_jerk
+        self._brake.max_velocity = list(limits.max_velocity)
+        self._brake.max_acceleration = list(limits.max_acceleration)
+        self._brake.max_jerk = list(limits.max_jerk)
         self._brake.target_velocity = [0.0] * 6
         self._brake.target_acceleration = [0.0] * 6
         self._brake_otg = Ruckig(6)
         self._brake_trajectory = Trajectory(6)
+        self._toward: tuple[FloatArray, tuple[FloatArray, FloatArray, FloatArray]] | None = None
         self.reset(q0)
 
     @property
@@ -140,10 +142,12 @@ class JointLimiter:
         self._inp.current_velocity = [0.0] * 6 if qd is None else [float(x) for x in qd]
         self._inp.current_acceleration = [0.0] * 6 if qdd is None else [float(x) for x in qdd]
         self._otg.reset()
+        self._toward = None
 
     def step_velocity(self, qd_wish: FloatArray) -> FloatArray:
         """The next joint position when the controller asks for joint velocity `qd_wish`."""
         qd_wish = _finite(qd_wish, "velocity command")
+        self._toward = None
         self._inp.control_interface = ControlInterface.Velocity
         self._inp.synchronization = Synchronization.Time
         self._inp.target_velocity = [float(x) for x in np.clip(qd_wish, -self._vmax, self._vmax)]
@@ -152,21 +156,55 @@ class JointLimiter:
         return self._update()
 
     def step_toward(self, q_goal: FloatArray) -> FloatArray:
-        """The next joint position of the time-optimal move to rest at `q_goal`, every joint arriving together
-        and, from rest, along the straight line in joint space (ruckig's phase synchronisation)."""
+        """The next joint position of the move to rest at `q_goal`, every joint arriving together and, from
+        rest, along the straight line in joint space.
+
+        ruckig's phase synchronisation keeps to the line only when every joint's profile can be a scaled copy
+        of the slowest one's; when the joints' limit ratios differ it falls back to time synchronisation,
+        which leaves the line (the free-space segment OPS checked). Limits proportional to each joint's
+        share of the move make the scaled copy always possible: the move is as fast as the limiting joint
+        allows, and straight.
+        """
+        goal = np.clip(_finite(q_goal, "goal"), self._lower, self._upper)
         self._inp.control_interface = ControlInterface.Position
         self._inp.synchronization = Synchronization.Phase
-        self._inp.target_position = [float(x) for x in np.clip(_finite(q_goal, "goal"), self._lower, self._upper)]
+        self._inp.target_position = [float(x) for x in goal]
         self._inp.target_velocity = [0.0] * 6
         self._inp.target_acceleration = [0.0] * 6
         self._inp.minimum_duration = None
-        return self._update()
+        if self._toward is None or not np.array_equal(self._toward[0], goal):
+            # The proportional limits are fixed when a move starts from rest and kept until it ends; a move
+            # begun in motion (a stop, a new goal) keeps the full limits, as no line holds there.
+            self._toward = (goal, self._along(goal - self.q) if self.at_rest else (self._vmax, self._amax, self._jmax))
+        self._set_limits(*self._toward[1])
+        try:
+            return self._update()
+        finally:
+            self._set_limits(self._vmax, self._amax, self._jmax)
+
+    def _along(self, delta: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Speed, acceleration and jerk limits proportional to |delta|, each as high as every joint allows."""
+        share = np.abs(delta)
+        moving = share > _STILL
+        if not np.any(moving):
+            return self._vmax, self._amax, self._jmax
+        scaled = []
+        for limit in (self._vmax, self._amax, self._jmax):
+            rate = float(np.min(limit[moving] / share[moving]))
+            scaled.append(np.maximum(share * rate, _STILL * limit))
+        return scaled[0], scaled[1], scaled[2]
+
+    def _set_limits(self, velocity: FloatArray, acceleration: FloatArray, jerk: FloatArray) -> None:
+        self._inp.max_velocity = [float(x) for x in velocity]
+        self._inp.max_acceleration = [float(x) for x in acceleration]
+        self._inp.max_jerk = [float(x) for x in jerk]
 
     def step_track(
         self, q_target: FloatArray, qd_target: FloatArray | None = None, qdd_target: FloatArray | None = None
     ) -> FloatArray:
         """The next joint position toward a stream sample, arriving one period later if the limits allow."""
         q_target = np.clip(_finite(q_target, "position target"), self._lower, self._upper)
+        self._toward = None
         qd_target = np.zeros(6) if qd_target is None else _finite(qd_target, "velocity target")
         qdd_target = np.zeros(6) if qdd_target is None else _finite(qdd_target, "acceleration target")
         self._inp.control_interface = ControlInterface.Position
@@ -199,6 +237,7 @@ class JointLimiter:
         if not self._try_update() or not self._can_brake_within_range(
             self._out.new_position, self._out.new_velocity, self._out.new_acceleration
         ):
+            self._set_limits(self._vmax, self._amax, self._jmax)
             self._inp.control_interface = ControlInterface.Velocity
             self._inp.target_velocity = [0.0] * 6
             self._inp.target_acceleration = [0.0] * 6
@@ -211,7 +250,7 @@ class JointLimiter:
     def _try_update(self) -> bool:
         try:
             return self._otg.update(self._inp, self._out) in (Result.Working, Result.Finished)
-        except RuckigError:
+        except (RuckigError, ValueError):  # ValueError: a result code the binding has no name for (-101)
             return False
 
     def _can_brake_within_range(self, q: list[float], qd: list[float], qdd: list[float]) -> bool:

@@ -7,9 +7,9 @@ class), and the ideal arm is where the limiter says. The free-space transfers be
 in joints are `JointLimiter.step_toward`: ruckig's time-optimal move along the straight joint-space
 segment OPS checked free. Phases, as the plan file labels them:
 
-- approach: q_init -> transfer vias (passed within `via_joint_tolerance_deg`) -> entry (in joint
-  space, to the configuration the planner chose, at rest) -> pick (Cartesian, converged within
-  `pick_position_tolerance`, the angle tolerance, and settled: the cutter closes where this ends);
+- approach: q_init -> transfer vias -> entry (in joint space, from rest to rest at each, to the
+  configuration the planner chose) -> pick (Cartesian, converged within `pick_position_tolerance`,
+  the angle tolerance, and settled: the cutter closes where this ends);
 - cut: braking to rest and holding for `tool.cut_dwell_s` at the pick pose;
 - retract: holding the truss, -> lift (if any, an exact corner) -> exit, Cartesian;
 - place: -> transfer vias -> the place pose (in joint space), at rest.
@@ -131,20 +131,16 @@ def rollout(
             ok, reason, trajectory, dict(statuses), tuple(segments), pick_error, pick_tilt, time.perf_counter() - start
         )
 
-    for index, waypoint in enumerate(waypoints):
+    for waypoint in waypoints:
         first = len(samples)
         if waypoint.joints is not None:
             # In joint space (the free-space transfers): ruckig's time-optimal move along the straight line
-            # OPS checked free, at rest where a straight Cartesian move starts (the entry) or the arm stops.
-            # A velocity command braking on the joint error alone had the arm arrive at the entry at up to
-            # 1.4 rad/s: the line's tracking could not absorb it (seed 3: the TCP left the line by 9 cm
-            # and joint 4 ran to its limit). The re-timing blends the corners again, within its tolerance.
-            onto_line = index + 1 < len(waypoints) and waypoints[index + 1].joints is None
+            # OPS checked free, from rest to rest at each via: passing a via in motion cuts its corner, off
+            # the lines OPS certified, into stems. The re-timing blends the corners again where that keeps clear.
             goal = np.asarray(waypoint.joints, dtype=float)
-            tolerance = 0.0 if waypoint.stop or onto_line else math.radians(c.via_joint_tolerance_deg)
             for tick in range(timeout + 1):
                 error = float(np.max(np.abs(goal - q)))
-                if error <= max(tolerance, _ARRIVED) and (tolerance > 0.0 or limiter.at_rest):
+                if error <= _ARRIVED and limiter.at_rest:
                     break
                 if tick == timeout:
                     return finish(
