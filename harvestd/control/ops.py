@@ -566,10 +566,8 @@ class OpsPlanner:
         q_lift = self._on_branch(raised, theta, up, q_pick)
         if q_lift is None:
             return "the lift waypoint is not on the pick configuration's IK branch"
-        if candidate.lift > 0.0:
-            frames = self.kinematics.frame_poses(q_lift)
-            if self.capsules.clearances(frames, obstacles, True, p.arm_clearance)[:4].min() < p.arm_clearance:
-                return "the arm would touch a stem at the lift waypoint"
+        if candidate.lift > 0.0 and not self._arm_clear_holding(q_lift, obstacles):
+            return "the arm would touch a stem at the lift waypoint"
         if not len(self._place_solutions(_vec3(place))):
             return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
         # The exit: likewise the nearest to the pick point with a free way to the place pose.
@@ -581,8 +579,7 @@ class OpsPlanner:
             nonlocal why, offered
             longest = float(self._back_distance(pick, out[None, :2], p.exit_distance)[0])
             for point, q_exit in self._on_line(raised, theta, up, out, q_lift, p.exit_distance, longest):
-                frames = self.kinematics.frame_poses(q_exit)
-                if self.capsules.clearances(frames, obstacles, True, p.arm_clearance)[:4].min() < p.arm_clearance:
+                if not self._arm_clear_holding(q_exit, obstacles):
                     why = "the arm would touch a stem at the exit waypoint"
                     continue
                 offered = True
@@ -726,9 +723,28 @@ class OpsPlanner:
 
         m = p.joint_margin
         lower, upper = self.kinematics.lower + m, self.kinematics.upper - m
-        out = [] if free(q_pick, q_place) else sampled_route(q_pick, q_place, free, lower, upper, _FALLBACK_MOVES)
-        if out is None:
+
+        def way_out() -> tuple[float, FloatArray, list[FloatArray]] | None:
+            """(lift, q it starts from, sampled route to q_place): from the highest free lift straight up
+            (above stems that converge below the truss the way is open), else from q_pick itself."""
+            starts: list[tuple[float, FloatArray]] = []
+            for lift in sweeps.free_lifts(theta)[::-1]:
+                q_lift = self._on_branch(pick + np.array([0.0, 0.0, lift]), theta, up, q_pick)
+                if q_lift is not None and self._arm_clear_holding(q_lift, scene.obstacles):
+                    starts.append((float(lift), q_lift))
+                    break
+            starts.append((0.0, q_pick))
+            for lift, q_from in starts:
+                direct = free(q_from, q_place)
+                route = [] if direct else sampled_route(q_from, q_place, free, lower, upper, _FALLBACK_MOVES)
+                if route is not None:
+                    return lift, q_from, route
             return None
+
+        found = way_out()
+        if found is None:
+            return None
+        lift, q_from, out = found
 
         def joint_waypoint(name: str, phase: Phase, q: FloatArray, held: bool, stop: bool) -> Waypoint:
             T = self.kinematics.fk(q)
@@ -739,7 +755,10 @@ class OpsPlanner:
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True, y_up=up))
         # From the pick configuration itself, exactly: the controller converges onto the pick pose, not onto
         # q_pick's joints (the yaw is its free task), and the checked moves start from there.
-        points.append(joint_waypoint("exit", Phase.RETRACT, q_pick, True, True))
+        if lift > 0.0:  # straight up, as `Sweeps.free_lifts` checked
+            raised = pick + np.array([0.0, 0.0, lift])
+            points.append(Waypoint("lift", Phase.RETRACT, _vec3(raised), theta, True, True, y_up=up))
+        points.append(joint_waypoint("exit", Phase.RETRACT, q_from, True, True))
         points.extend(joint_waypoint("exit", Phase.RETRACT, q, True, False) for q in out)
         points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
         return tuple(points), q_place
@@ -1065,6 +1084,12 @@ class OpsPlanner:
             if len(found) >= count:
                 break
         return found[:count]
+
+    def _arm_clear_holding(self, q: FloatArray, obstacles: StemObstacles) -> bool:
+        """The arm's capsules (not the gripper's or the truss's, which W_C's sweeps judge) clear at q."""
+        frames = self.kinematics.frame_poses(q)
+        needed = self.params.arm_clearance
+        return bool(self.capsules.clearances(frames, obstacles, True, needed)[:4].min() >= needed)
 
     def _arm_clear(self, candidate: PickCandidate, obstacles: StemObstacles) -> bool:
         frames = self.kinematics.frame_poses(np.array(candidate.q))

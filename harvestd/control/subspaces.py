@@ -227,19 +227,47 @@ class Sweeps:
                 break
             top = p + np.array([0.0, 0.0, h])
             bb, out, way = b[open_], withdraw[open_], out_direction[open_]
-            truss_up = self.samples.strip_clearance(p[:2], p[:2], p[2] - g.truss_bottom, top[2] - g.truss_top)
+            truss_up, gripper_up = self._lift_clearances(bb, h)
             truss_out = self.samples.strip_clearance(
                 top[:2], top[:2] + out * way, top[2] - g.truss_bottom, top[2] - g.truss_top
             )
-            gripper_up = self.samples.strip_clearance(top[:2], top[:2] + g.tool_length * bb, p[2], top[2])
             gripper_out = self.samples.sweep_clearance(top[:2], top[:2] + g.tool_length * bb, out * way, top[2], top[2])
-            truss = np.minimum(truss_up, truss_out) - g.truss_radius
-            gripper = np.minimum(gripper_up, gripper_out) - g.gripper_radius
+            truss = np.minimum(truss_up, truss_out - g.truss_radius)
+            gripper = np.minimum(gripper_up, gripper_out - g.gripper_radius)
             free = (truss >= required) & (gripper >= gripper_required[open_])
             index = np.flatnonzero(open_)
             best[index] = np.maximum(best[index], truss)
             lift[index[free]] = h
         return ExitCheck(lift, best, required, start)
+
+    def free_lifts(self, theta: float) -> FloatArray:
+        """The lifts of `lifts` (ascending) straight up from the pick pose at yaw `theta` that keep the truss
+        and the gripper as clear as `exits` asks, up to the first that does not: the ways out a sampled
+        route may start from."""
+        g, p = self.g, self.pick
+        b = body_direction(np.array([theta]))[:, :2]
+        start = self.truss_start_clearance()
+        required = min(g.d2, 0.5 * start)
+        gripper_required = min(
+            g.gripper_clearance,
+            float(self.samples.strip_clearance(p[:2], p[:2] + g.tool_length * b, p[2], p[2])[0]) - g.gripper_radius,
+        )
+        free = []
+        for h in np.sort(self.lifts[self.lifts > 0.0]):
+            truss, gripper = self._lift_clearances(b, float(h))
+            if start <= 0.0 or truss[0] < required or gripper[0] < gripper_required:
+                break
+            free.append(h)
+        return np.array(free)
+
+    def _lift_clearances(self, b: FloatArray, h: float) -> tuple[FloatArray, FloatArray]:
+        """Per approach direction b (n, 2): the truss's and the gripper's surface clearance as the gripper
+        lifts the truss straight up by h from the pick pose."""
+        g, p = self.g, self.pick
+        top = p + np.array([0.0, 0.0, h])
+        truss = self.samples.strip_clearance(p[:2], p[:2], p[2] - g.truss_bottom, top[2] - g.truss_top)
+        gripper = self.samples.strip_clearance(top[:2], top[:2] + g.tool_length * b, p[2], top[2])
+        return np.broadcast_to(truss - g.truss_radius, (len(b),)), gripper - g.gripper_radius
 
 
 def fence(
