@@ -124,6 +124,20 @@ def test_a_narrow_gap_the_truss_cannot_leave_through_is_refused_by_w_c(planner):
     assert "W_C" in plan.reason
 
 
+def test_w_c_tells_a_gripper_that_blocks_the_way_out_from_a_truss_that_does(planner):
+    # A stem beyond the truss's way out but within the gripper's reach behind it: the truss passes, the gripper
+    # does not. Between the narrow gap's stems the truss itself is stuck, whatever the gripper does.
+    g, out = planner.params.sweep, 0.2
+    behind = PICK[:2] + (out + 0.6 * g.tool_length) * body_direction(np.array([0.0]))[0, :2]
+    gripper_blocked = Sweeps([stem(*behind, z=0.25)], PICK, g, (0.0,)).exits(np.array([0.0]), np.array([out]))
+    assert np.isnan(gripper_blocked.lift[0]) and gripper_blocked.truss_clearance[0] >= gripper_blocked.required
+    assert -g.tool_length < gripper_blocked.gripper_margin[0] < 0.0
+    gap = [stem(-0.06, -0.50, z=0.25), stem(0.06, -0.50, z=0.25)]
+    truss_blocked = Sweeps(gap, PICK, g, (0.0,)).exits(np.array([0.0]), np.array([out]))
+    assert truss_blocked.truss_clearance[0] < truss_blocked.required
+    assert truss_blocked.gripper_margin[0] == -np.inf
+
+
 def converging(lean: float) -> list:
     """Two stems in front of the pick point, 220 mm apart at its height, closing in below by `lean` per metre."""
     pick = np.array([0.12, -0.52, 0.25])

@@ -1023,11 +1023,11 @@ class OpsPlanner:
         tested = sweeps.exits(yaws[rows], distance[rows])
         lift = np.full(len(yaws), np.nan)
         best = np.full(len(yaws), -np.inf)
-        lift[rows], best[rows] = tested.lift, tested.truss_clearance
-        along_axis = dataclasses.replace(tested, lift=lift, truss_clearance=best)
+        margin = np.full(len(yaws), -np.inf)
+        lift[rows], best[rows], margin[rows] = tested.lift, tested.truss_clearance, tested.gripper_margin
+        along_axis = dataclasses.replace(tested, lift=lift, truss_clearance=best, gripper_margin=margin)
         direction = back.copy()
-        best = best.copy()
-        lift = lift.copy()
+        best, margin, lift = best.copy(), margin.copy(), lift.copy()
         towards = math.atan2(-pick[1], -pick[0])
         closed = ~np.isin(owner, owner[live & ~np.isnan(lift)])  # the sub-spaces without a straight way out
         for turn in _EXIT_TURNS:
@@ -1045,7 +1045,9 @@ class OpsPlanner:
             direction[missing[ok]] = u
             distance[missing[ok]] = d[0]
             best[missing] = np.maximum(best[missing], found.truss_clearance)
-        return WaysOut(lift, direction, distance, dataclasses.replace(along_axis, truss_clearance=best))
+            margin[missing] = np.maximum(margin[missing], found.gripper_margin)
+        tried = dataclasses.replace(along_axis, truss_clearance=best, gripper_margin=margin)
+        return WaysOut(lift, direction, distance, tried)
 
     def _alternatives(
         self, chosen: PickCandidate, lower: list[PickCandidate], clear: set[int], obstacles: StemObstacles
@@ -1150,12 +1152,15 @@ class OpsPlanner:
                     f"W_C: the truss as it hangs at the pick point already overlaps a stem "
                     f"({exits.start_clearance * 1000:.0f} mm)"
                 )
-            best = float(np.max(exits.truss_clearance[mine & live & enters]))
+            tried = mine & live & enters
             lifted = f", lifted up to {max(self.params.lifts) * 1000:.0f} mm" if max(self.params.lifts) > 0 else ""
-            return (
-                f"W_C: no way out for the truss{lifted}, back along the approach axis or towards the base: "
-                f"it comes within {best * 1000:.0f} mm of a stem, needs {exits.required * 1000:.0f} mm"
-            )
+            prefix = f"W_C: no way out for the truss{lifted}, back along the approach axis or towards the base: "
+            short = float(np.max(exits.gripper_margin[tried]))
+            if np.isfinite(short):
+                return f"{prefix}the truss would pass, the gripper falls {-short * 1000:.0f} mm short of its clearance"
+            best = float(np.max(exits.truss_clearance[tried]))
+            needs = exits.required * 1000
+            return f"{prefix}the truss comes within {best * 1000:.0f} mm of a stem, needs {needs:.0f} mm"
         if not (mine & has_exit & reachable).any():
             return "W_U: no IK solution within the joint limits at the pick pose and waypoints for any yaw"
         if not arm_clear:

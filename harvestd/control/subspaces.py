@@ -165,6 +165,8 @@ class ExitCheck:
 
     lift: FloatArray  # (n,)
     truss_clearance: FloatArray  # (n,) best over the lifts tried, m
+    gripper_margin: FloatArray  # (n,) the gripper's clearance less what it must keep, best over the lifts
+    # where the truss was clear (-inf where it never was): what blocked those, m
     required: float  # what the truss had to keep: min(d2, half its clearance as it hangs at the cut)
     start_clearance: float  # the truss under the pick point, before it moves
 
@@ -219,8 +221,9 @@ class Sweeps:
         )
         lift = np.full(len(thetas), np.nan)
         best = np.full(len(thetas), -np.inf)
+        margin = np.full(len(thetas), -np.inf)
         if start <= 0.0:
-            return ExitCheck(lift, np.full(len(thetas), start), required, start)
+            return ExitCheck(lift, np.full(len(thetas), start), margin, required, start)
         for h in self.lifts:
             open_ = np.isnan(lift)
             if not open_.any():
@@ -234,11 +237,13 @@ class Sweeps:
             gripper_out = self.samples.sweep_clearance(top[:2], top[:2] + g.tool_length * bb, out * way, top[2], top[2])
             truss = np.minimum(truss_up, truss_out - g.truss_radius)
             gripper = np.minimum(gripper_up, gripper_out - g.gripper_radius)
-            free = (truss >= required) & (gripper >= gripper_required[open_])
+            truss_clear = truss >= required
+            gripper_short = gripper - gripper_required[open_]
             index = np.flatnonzero(open_)
             best[index] = np.maximum(best[index], truss)
-            lift[index[free]] = h
-        return ExitCheck(lift, best, required, start)
+            margin[index[truss_clear]] = np.maximum(margin[index[truss_clear]], gripper_short[truss_clear])
+            lift[index[truss_clear & (gripper_short >= 0.0)]] = h
+        return ExitCheck(lift, best, margin, required, start)
 
     def free_lifts(self, theta: float) -> FloatArray:
         """The lifts of `lifts` (ascending) straight up from the pick pose at yaw `theta` that keep the truss
