@@ -409,9 +409,32 @@ def test_where_the_sub_spaces_give_no_plan_the_sampling_fallback_finds_one_clear
     assert pick.ok, pick.reason
     assert plan.search is PlanSearch.SAMPLED
     names = [w.name for w in plan.waypoints]
-    assert names[names.index("pick") + 1] == "exit" and names[-1] == "place"
-    assert all(w.joints is not None and w.holding_truss for w in plan.waypoints[names.index("pick") + 1 :])
+    after = plan.waypoints[names.index("pick") + 1 :]
+    assert names[-1] == "place" and all(w.holding_truss for w in after)
+    straight = [w.name for w in after if w.joints is None]  # straight up, then out, as the sweeps checked
+    assert straight in ([], ["lift"], ["lift", "exit"]) and all(w.joints is None for w in after[: len(straight)])
+    assert after[len(straight)].name == "exit"  # the joint-space route starts at its checked configuration
     check = TruthJudge(config).check(
+        pick.trajectory.q, pick.trajectory.phase, scene.stems, scene.ground_z, scene.pick_point, scene.place_point
+    )
+    assert check.success, check.reason
+
+
+def test_where_the_arm_cannot_go_back_exit_distance_the_fallback_leaves_by_a_shorter_straight_exit():
+    from harvestd.benchmarking.truth.judge import TruthJudge
+    from harvestd.control.pick_plan import plan_pick_ops
+    from sim_drivers.scene_families import bench_scene
+
+    # Converging stems, the pick 0.55 m from the base's axis: W_C's lift of 0.3 m frees the truss, but the
+    # arm's branch ends 0.10-0.15 m back along the approach axis, short of exit_distance.
+    scene = bench_scene(245, CONFIG)
+    pick, plan, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, CONFIG)
+    assert pick.ok, pick.reason
+    names = [w.name for w in plan.waypoints]
+    lift, exit_ = plan.waypoints[names.index("lift")], plan.waypoints[names.index("exit")]
+    back = math.dist(lift.position, exit_.position)
+    assert 0.05 - 1e-9 <= back < CONFIG.planner.exit_distance and exit_.stop
+    check = TruthJudge(CONFIG).check(
         pick.trajectory.q, pick.trajectory.phase, scene.stems, scene.ground_z, scene.pick_point, scene.place_point
     )
     assert check.success, check.reason

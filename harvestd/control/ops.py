@@ -128,6 +128,16 @@ class _Budget:
         self.moves -= 1
 
 
+@dataclass(frozen=True)
+class _WayOutStart:
+    """Where the fallback's route to the place pose starts: up by `lift` from the pick pose, then straight
+    out to `exit` (None: not out), at configuration q."""
+
+    lift: float
+    exit: FloatArray | None
+    q: FloatArray
+
+
 class PlanSearch(StrEnum):
     """Which search found a plan's waypoints: the sub-spaces and their straight moves, or the fallback."""
 
@@ -526,12 +536,46 @@ class OpsPlanner:
             T = self.kinematics.fk(q)
             return Waypoint(name, phase, _vec3(T[:3, 3]), _yaw_of(T), held, stop, tuple(q.tolist()), bool(T[2, 1] > 0))
 
+        # The lift first: it needs no search.
+        q_lift = self._on_branch(raised, theta, up, q_pick)
+        if q_lift is None:
+            return "the lift waypoint is not on the pick configuration's IK branch"
+        if candidate.lift > 0.0 and not self._arm_clear_holding(q_lift, obstacles):
+            return "the arm would touch a stem at the lift waypoint"
+        if not len(self._place_solutions(_vec3(place))):
+            return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
+        # The exit: the nearest to the pick point with a free way to the place pose (one on the branch is
+        # found before the entry's search spends any moves).
+        exit_why, exit_offered = "the exit waypoint is not on the pick configuration's IK branch", False
+
+        out = candidate.way_out()
+
+        def exits() -> Iterator[tuple[FloatArray, FloatArray, FloatArray]]:
+            nonlocal exit_why, exit_offered
+            longest = float(self._back_distance(pick, out[None, :2], p.exit_distance)[0])
+            points = self._on_line(raised, theta, up, out, q_lift, p.exit_distance, longest)
+            if nearest_entry is not None:  # then nearer, furthest first, where the branch ends before
+                nearer = self._on_line(raised, theta, up, out, q_lift, nearest_entry, p.exit_distance)
+                short = [e for e in nearer if float(np.linalg.norm(e[0] - raised)) < p.exit_distance - 1e-9]
+                points = itertools.chain(points, reversed(short))
+            for point, q_exit in points:
+                if not self._arm_clear_holding(q_exit, obstacles):
+                    exit_why = "the arm would touch a stem at the exit waypoint"
+                    continue
+                exit_offered = True
+                yield point, q_exit, self._place_configuration(place, q_exit)
+
+        exit_options = exits()
+        first_exit = next(exit_options, None)
+        if first_exit is None:
+            return exit_why
         # The entry: the nearest to the pick point (the shortest straight move) with a free way from q_init.
         why, offered = "the entry waypoint is not on the pick configuration's IK branch", False
         back = body_direction(theta)
 
         # `nearest_entry` (the fallback's) brings the entry nearer than `entry_distance`, where the gripper's
-        # straight way in is clear (less than d1 from a stem, its tip keeps `arm_clearance` there).
+        # straight way in is clear (less than d1 from a stem, its tip keeps `arm_clearance` there), and the
+        # exit nearer than `exit_distance` where the arm cannot go as far back (W_C carried the truss further).
         shortest = p.entry_distance if nearest_entry is None else nearest_entry
         tip_clearance = p.sweep.d1 if nearest_entry is None else p.arm_clearance
 
@@ -563,40 +607,24 @@ class OpsPlanner:
         if entry is None:
             return "no free way from q_init to the entry" if offered else why
         q_entry, approach = entry
-        q_lift = self._on_branch(raised, theta, up, q_pick)
-        if q_lift is None:
-            return "the lift waypoint is not on the pick configuration's IK branch"
-        if candidate.lift > 0.0 and not self._arm_clear_holding(q_lift, obstacles):
-            return "the arm would touch a stem at the lift waypoint"
-        if not len(self._place_solutions(_vec3(place))):
-            return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
-        # The exit: likewise the nearest to the pick point with a free way to the place pose.
-        why, offered = "the exit waypoint is not on the pick configuration's IK branch", False
-
-        out = candidate.way_out()
-
-        def exits() -> Iterator[tuple[FloatArray, FloatArray, FloatArray]]:
-            nonlocal why, offered
-            longest = float(self._back_distance(pick, out[None, :2], p.exit_distance)[0])
-            for point, q_exit in self._on_line(raised, theta, up, out, q_lift, p.exit_distance, longest):
-                if not self._arm_clear_holding(q_exit, obstacles):
-                    why = "the arm would touch a stem at the exit waypoint"
-                    continue
-                offered = True
-                yield point, q_exit, self._place_configuration(place, q_exit)
-
         exit_ = _first_routed(
-            exits(), lambda e, search: self._transfer(e[1], e[2], True, scene, False, search, budget), deepest
+            itertools.chain([first_exit], exit_options),
+            lambda e, search: self._transfer(e[1], e[2], True, scene, False, search, budget),
+            deepest,
         )
         if exit_ is None:
-            return "no free way from the exit to the place pose" if offered else why
-        (exit_point, _, q_place), carry = exit_
+            return "no free way from the exit to the place pose" if exit_offered else exit_why
+        (exit_point, q_exit, q_place), carry = exit_
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True, y_up=up))
         if candidate.lift > 0.0:
             points.append(Waypoint("lift", Phase.RETRACT, _vec3(raised), theta, True, True, y_up=up))  # an exact corner
-        points.append(Waypoint("exit", Phase.RETRACT, _vec3(exit_point), theta, True, False, y_up=up))
+        # The fallback's exits may end inside the plant: there the checked moves start from q_exit exactly.
+        exact = nearest_entry is not None
+        points.append(Waypoint("exit", Phase.RETRACT, _vec3(exit_point), theta, True, exact, y_up=up))
+        if exact:
+            points.append(joint_waypoint("exit", Phase.RETRACT, q_exit, True, True))
         points.extend(joint_waypoint("transfer", Phase.PLACE, q, True, False) for q in carry)
         points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
         return tuple(points), q_place
@@ -646,31 +674,34 @@ class OpsPlanner:
         scene = _Surroundings(obstacles, self._row_front(pick), box, p.arm_clearance, p.floor_z)
         from_start = self._start_surroundings(scene, q_init)
         tried: list[tuple[float, bool]] = []
-        budget = _Budget(self.config.planner.fallback_moves)
+        poses_tried: list[tuple[PickCandidate, int]] = []  # with its yaw sample's index
         for i in order:
             j, up = rows[which[i]]
             theta = float(yaws[j])
             if any(u == up and abs(theta - t) < _ALTERNATIVE_YAW_GAP for t, u in tried):
                 continue
-            if len(tried) >= _FALLBACK_PICKS or budget.moves <= 0:
+            if len(tried) >= _FALLBACK_PICKS:
                 break
             tried.append((theta, up))
             candidate = PickCandidate(int(owner[j]), theta, 0.0, tuple(q_all[i].tolist()), float(scores[i]), up)
-            try:
-                if with_exit[i]:  # near entries, W_C's way out
-                    lifted = dataclasses.replace(
-                        candidate, lift=float(exits.lift[j]), exit_direction=tuple(exits.direction[j].tolist())
-                    )
-                    straight = self.path(
-                        pick, lifted, q_init, place, obstacles, Search.SAMPLED, budget, _FALLBACK_ENTRY
-                    )
-                    if not isinstance(straight, str):
-                        return (lifted, *straight)
+            poses_tried.append((candidate, j))
+        budget = _Budget(self.config.planner.fallback_moves)
+        try:
+            for candidate, j in poses_tried:  # near entries, W_C's way out: straight moves, the cheap search
+                if np.isnan(exits.lift[j]):
+                    continue
+                lifted = dataclasses.replace(
+                    candidate, lift=float(exits.lift[j]), exit_direction=tuple(exits.direction[j].tolist())
+                )
+                straight = self.path(pick, lifted, q_init, place, obstacles, Search.SAMPLED, budget, _FALLBACK_ENTRY)
+                if not isinstance(straight, str):
+                    return (lifted, *straight)
+            for candidate, _ in poses_tried:
                 found = self._sampled_path(pick, candidate, q_init, place, from_start, scene, sweeps, budget)
-            except _OutOfMoves:
-                break
-            if found is not None:
-                return (candidate, *found)
+                if found is not None:
+                    return (candidate, *found)
+        except _OutOfMoves:
+            pass
         elapsed = 1000.0 * (time.perf_counter() - started)
         return f"sampled fallback: no way in and out found for {len(tried)} pick poses in {elapsed:.0f} ms"
 
@@ -724,27 +755,43 @@ class OpsPlanner:
         m = p.joint_margin
         lower, upper = self.kinematics.lower + m, self.kinematics.upper - m
 
-        def way_out() -> tuple[float, FloatArray, list[FloatArray]] | None:
-            """(lift, q it starts from, sampled route to q_place): from the highest free lift straight up
-            (above stems that converge below the truss the way is open), else from q_pick itself."""
-            starts: list[tuple[float, FloatArray]] = []
+        def starts() -> Iterator[_WayOutStart]:
+            """Where a route to q_place may start, the easiest first: out of the plant from the highest free
+            lift straight up (above stems that converge below the truss the way is open), back along the
+            approach axis as far as the arm's branch goes; that lift itself; the pick configuration."""
             for lift in sweeps.free_lifts(theta)[::-1]:
-                q_lift = self._on_branch(pick + np.array([0.0, 0.0, lift]), theta, up, q_pick)
-                if q_lift is not None and self._arm_clear_holding(q_lift, scene.obstacles):
-                    starts.append((float(lift), q_lift))
-                    break
-            starts.append((0.0, q_pick))
-            for lift, q_from in starts:
-                direct = free(q_from, q_place)
-                route = [] if direct else sampled_route(q_from, q_place, free, lower, upper, _FALLBACK_MOVES)
+                raised = pick + np.array([0.0, 0.0, lift])
+                q_lift = self._on_branch(raised, theta, up, q_pick)
+                if q_lift is None or not self._arm_clear_holding(q_lift, scene.obstacles):
+                    continue
+                longest = float(self._back_distance(raised, back[None, :2], p.exit_distance)[0])
+                for point, q_exit in reversed(list(self._on_line(raised, theta, up, back, q_lift, 0.0, longest))):
+                    distance = float(np.linalg.norm(point - raised))
+                    out = sweeps.exits(np.array([theta]), np.array([distance]), lifts=np.array([lift]))
+                    carried = distance > 0.0 and not np.isnan(out.lift[0])
+                    if carried and self._arm_clear_holding(q_exit, scene.obstacles):
+                        yield _WayOutStart(float(lift), point, q_exit)
+                        break
+                yield _WayOutStart(float(lift), None, q_lift)
+                break
+            yield _WayOutStart(0.0, None, q_pick)
+
+        def way_out() -> tuple[_WayOutStart, list[FloatArray]] | None:
+            """The first start with a direct free move to q_place, else the first a sampled route leaves from."""
+            tried = list(starts())
+            for start in tried:
+                if free(start.q, q_place):
+                    return start, []
+            for start in tried:
+                route = sampled_route(start.q, q_place, free, lower, upper, _FALLBACK_MOVES)
                 if route is not None:
-                    return lift, q_from, route
+                    return start, route
             return None
 
         found = way_out()
         if found is None:
             return None
-        lift, q_from, out = found
+        start, out = found
 
         def joint_waypoint(name: str, phase: Phase, q: FloatArray, held: bool, stop: bool) -> Waypoint:
             T = self.kinematics.fk(q)
@@ -755,10 +802,12 @@ class OpsPlanner:
         points.append(Waypoint("pick", Phase.APPROACH, _vec3(pick), theta, False, True, y_up=up))
         # From the pick configuration itself, exactly: the controller converges onto the pick pose, not onto
         # q_pick's joints (the yaw is its free task), and the checked moves start from there.
-        if lift > 0.0:  # straight up, as `Sweeps.free_lifts` checked
-            raised = pick + np.array([0.0, 0.0, lift])
+        if start.lift > 0.0:  # straight up, as `Sweeps.free_lifts` checked
+            raised = pick + np.array([0.0, 0.0, start.lift])
             points.append(Waypoint("lift", Phase.RETRACT, _vec3(raised), theta, True, True, y_up=up))
-        points.append(joint_waypoint("exit", Phase.RETRACT, q_from, True, True))
+        if start.exit is not None:  # straight out, as `Sweeps.exits` checked
+            points.append(Waypoint("exit", Phase.RETRACT, _vec3(start.exit), theta, True, True, y_up=up))
+        points.append(joint_waypoint("exit", Phase.RETRACT, start.q, True, True))
         points.extend(joint_waypoint("exit", Phase.RETRACT, q, True, False) for q in out)
         points.append(joint_waypoint("place", Phase.PLACE, q_place, True, True))
         return tuple(points), q_place

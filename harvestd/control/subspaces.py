@@ -198,10 +198,12 @@ class Sweeps:
             g.truss_radius
         )
 
-    def exits(self, theta: ArrayLike, distance: ArrayLike, direction: ArrayLike | None = None) -> ExitCheck:
-        """W_C per yaw: lift the truss by the least lift that frees it, then carry it `distance` out
-        horizontally along `direction` (n, 2), unit (b(theta), back along the approach axis, by default),
-        the gripper keeping its yaw.
+    def exits(
+        self, theta: ArrayLike, distance: ArrayLike, direction: ArrayLike | None = None, lifts: ArrayLike | None = None
+    ) -> ExitCheck:
+        """W_C per yaw: lift the truss by the least of `lifts` (by default those W_C tries) that frees it, then
+        carry it `distance` out horizontally along `direction` (n, 2), unit (b(theta), back along the approach
+        axis, by default), the gripper keeping its yaw.
 
         The truss must keep `min(d2, c0 / 2)` from every stem surface, c0 being its clearance as it hangs
         at the cut: where it hangs nearer than 2 d2 to a stem it may use up half of that gap on its way
@@ -214,17 +216,13 @@ class Sweeps:
         out_direction = b if direction is None else np.broadcast_to(np.asarray(direction, dtype=float), b.shape)
         withdraw = np.broadcast_to(np.asarray(distance, dtype=float), thetas.shape)[:, None]
         start = self.truss_start_clearance()
-        required = min(g.d2, 0.5 * start)
-        gripper_required = np.minimum(
-            g.gripper_clearance,
-            self.samples.strip_clearance(p[:2], p[:2] + g.tool_length * b, p[2], p[2]) - g.gripper_radius,
-        )
+        required, gripper_required = self._required(b, start)
         lift = np.full(len(thetas), np.nan)
         best = np.full(len(thetas), -np.inf)
         margin = np.full(len(thetas), -np.inf)
         if start <= 0.0:
             return ExitCheck(lift, np.full(len(thetas), start), margin, required, start)
-        for h in self.lifts:
+        for h in self.lifts if lifts is None else np.atleast_1d(np.asarray(lifts, dtype=float)):
             open_ = np.isnan(lift)
             if not open_.any():
                 break
@@ -249,21 +247,23 @@ class Sweeps:
         """The lifts of `lifts` (ascending) straight up from the pick pose at yaw `theta` that keep the truss
         and the gripper as clear as `exits` asks, up to the first that does not: the ways out a sampled
         route may start from."""
-        g, p = self.g, self.pick
         b = body_direction(np.array([theta]))[:, :2]
         start = self.truss_start_clearance()
-        required = min(g.d2, 0.5 * start)
-        gripper_required = min(
-            g.gripper_clearance,
-            float(self.samples.strip_clearance(p[:2], p[:2] + g.tool_length * b, p[2], p[2])[0]) - g.gripper_radius,
-        )
+        required, gripper_required = self._required(b, start)
         free = []
         for h in np.sort(self.lifts[self.lifts > 0.0]):
             truss, gripper = self._lift_clearances(b, float(h))
-            if start <= 0.0 or truss[0] < required or gripper[0] < gripper_required:
+            if start <= 0.0 or truss[0] < required or gripper[0] < gripper_required[0]:
                 break
             free.append(h)
         return np.array(free)
+
+    def _required(self, b: FloatArray, start: float) -> tuple[float, FloatArray]:
+        """What the truss (hanging `start` from the stems) and the gripper (per approach direction b (n, 2))
+        must keep on the way out: see `exits`."""
+        g, p = self.g, self.pick
+        at_pick = self.samples.strip_clearance(p[:2], p[:2] + g.tool_length * b, p[2], p[2]) - g.gripper_radius
+        return min(g.d2, 0.5 * start), np.minimum(g.gripper_clearance, at_pick)
 
     def _lift_clearances(self, b: FloatArray, h: float) -> tuple[FloatArray, FloatArray]:
         """Per approach direction b (n, 2): the truss's and the gripper's surface clearance as the gripper
