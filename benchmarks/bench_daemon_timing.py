@@ -53,6 +53,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+from harvestd.benchmarking.machine import CpuWatch
 from harvestd.commands.run import SIMULATOR_PRIORITY, simulator_process, start_realtime
 from harvestd.config import Config, HarvestConfig, RecordConfig, ZenohConfig
 from harvestd.daemon import Daemon
@@ -315,17 +316,6 @@ def watch_cores(seconds: float, period: float, priority: int) -> CoreWatch:
     return CoreWatch(tuple(summaries), np.concatenate(stalls) if stalls else np.zeros((0, 2)))
 
 
-def cpu_times() -> list[int]:
-    """The machine's cumulative CPU times (/proc/stat `cpu` line: user ... steal), in clock ticks."""
-    with open("/proc/stat") as stat:
-        return [int(v) for v in stat.readline().split()[1:9]]
-
-
-def steal_fraction(start: list[int], end: list[int]) -> float:
-    spent = [b - a for a, b in zip(start, end, strict=True)]
-    return spent[7] / sum(spent) if sum(spent) else 0.0
-
-
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -361,7 +351,7 @@ def main() -> None:
     run_seconds = args.minutes * 60.0
     period = 1.0 / Config().servo.rate_hz
     before = machine_baseline(BASELINE_S, period, Config().servo.realtime_priority)
-    steal_start = cpu_times()
+    cpu = CpuWatch.started()
     beside = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
     during = beside.submit(watch_cores, run_seconds + 30.0, period, Config().servo.realtime_priority)
 
@@ -402,7 +392,7 @@ def main() -> None:
             world_events = world.events()
         recorded = Path(record).stat().st_size if record else 0
 
-    steal = steal_fraction(steal_start, cpu_times())
+    steal = cpu.steal()
     cores = during.result()
     beside.shutdown()
     after = machine_baseline(BASELINE_S, period, config.servo.realtime_priority)

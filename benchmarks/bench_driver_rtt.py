@@ -31,6 +31,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+from harvestd.benchmarking.machine import CpuWatch
 from harvestd.config import Config
 from harvestd.drivers.aubo_rpc import AuboRpcClient
 from harvestd.drivers.aubo_sync import AuboSyncClient, Request
@@ -63,12 +64,6 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
-
-
-def cpu_times() -> np.ndarray:
-    """The machine's cumulative CPU time by kind (`/proc/stat`: user nice system idle iowait irq softirq steal)."""
-    with open("/proc/stat") as stat:
-        return np.array(stat.readline().split()[1:9], dtype=float)
 
 
 def start_simulator(port: int) -> subprocess.Popen[str]:
@@ -192,14 +187,13 @@ def main() -> None:
     args = parser.parse_args()
     port = free_port()
     simulator = start_simulator(port)
-    before = cpu_times()
+    cpu = CpuWatch.started()
     try:
         figures = asyncio.run(bench_async(port, args.calls)) + bench_sync(port, args.calls, not args.no_paced)
     finally:
         simulator.terminate()
         simulator.wait(10)
-    spent = cpu_times() - before
-    steal = spent[7] / spent.sum() if spent.sum() else 0.0
+    steal = cpu.steal()
     print(
         f"round trip to `harvestd sim-arm` (separate process, 127.0.0.1:{port}), {os.cpu_count()} cores shared,"
         f" VM steal {steal:.0%} of the machine's CPU time meanwhile"

@@ -46,6 +46,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
+from harvestd.benchmarking.machine import CpuWatch
 from harvestd.config import Config
 from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.drivers.aubo_rpc import AuboRpcClient
@@ -109,18 +110,6 @@ def sine_stream(q0: np.ndarray, seconds: float) -> StreamTrajectory:
     t = np.arange(n)[:, None] * PERIOD
     q = q0 + 0.2 * (1.0 - np.cos(2.0 * math.pi * t / swing)) / 2.0
     return StreamTrajectory.from_samples(q, ["bench"] * n, PERIOD)
-
-
-def cpu_times() -> np.ndarray:
-    """The machine's cumulative CPU time by kind (`/proc/stat`: user nice system idle iowait irq softirq steal)."""
-    with open("/proc/stat") as stat:
-        return np.array(stat.readline().split()[1:9], dtype=float)
-
-
-def steal_share(before: np.ndarray, after: np.ndarray) -> float:
-    """The share of CPU time the VM host took away (steal): its stalls are no fault of the loop."""
-    spent = after - before
-    return float(spent[7] / spent.sum()) if spent.sum() else 0.0
 
 
 def python_load(stop: threading.Event) -> None:
@@ -270,11 +259,11 @@ def main() -> None:
                     for loaded in (False, True):
                         start = control.call("Sim.getState")["servo_log_next"]
                         labels: list[str] = []
-                        before = cpu_times()
+                        cpu = CpuWatch.started()
                         with_load(loaded, lambda: labels.append(runs[variant]()))  # noqa: B023 - called at once
                         name, own = labels[0].split("|")
                         label = f"{name}, {'python load' if loaded else 'idle'}"
-                        steal.setdefault(label, []).append(steal_share(before, cpu_times()))
+                        steal.setdefault(label, []).append(cpu.steal())
                         run = grid_figures(label, servo_log(control, start)[:, 0], PERIOD)
                         figures[label] = figures[label].merged(run) if label in figures else run
                         notes = [f"round {round_ + 1}", f"VM steal {steal[label][-1]:.0%}"] + ([own] if own else [])

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from harvestd.benchmarking.checks import cycle_floor
+from harvestd.benchmarking.machine import CpuWatch
 from harvestd.benchmarking.report import RunRecord
 from harvestd.benchmarking.truth.judge import TruthJudge
 from harvestd.benchmarking.truth.verdict import TruthCache, TruthProblem, TruthVerdict, settle_all
@@ -90,7 +91,7 @@ def run_bench(
     progress: Progress,
     truth_cache: Path | None = None,
 ) -> list[RunRecord]:
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), CpuWatch.started()
     cases = [bench_scene(first_seed + i, config) for i in range(scenes)]
     problems = [truth_problem(scene, config) for scene in cases]
     verdicts: dict[int, TruthVerdict] = {}
@@ -135,7 +136,7 @@ def run_bench(
             records.append(
                 _judge(judge, limits, config.tool.cut_dwell_s, scene, verdicts[index], picks[name, scene.seed])
             )
-    progress(f"done in {time.perf_counter() - started:.0f} s")
+    progress(f"done in {time.perf_counter() - started:.0f} s, VM steal {100 * cpu.steal():.1f} % of the CPU time")
     return records
 
 
