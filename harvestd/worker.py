@@ -41,12 +41,14 @@ from numpy.typing import NDArray
 from harvestd.config import Config
 from harvestd.control.kinematics import DHParams
 from harvestd.control.limiter import JointLimits
+from harvestd.control.rejections import Filter, Reason
 from harvestd.errors import HarvestdError
 from harvestd.outcomes import Outcome
 from harvestd.realtime import make_current_process_ordinary
 from harvestd.vision.stems import StemCurve
 
 if TYPE_CHECKING:
+    from harvestd.control.ops import OpsPlan
     from harvestd.drivers.camera import RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -146,21 +148,22 @@ class Refusal:
 PlanResult = PlannedPick | Refusal
 
 
-def refusal_outcome(reason: str | None, rejections: list[str]) -> Outcome:
+def refusal_outcome(plan: OpsPlan) -> Outcome:
     """Unreachable when only the arm's reach (`W_U`, the place pose) stood in the way, else no sub-space."""
-    if rejections and all(r.startswith("W_U") for r in rejections):
+    rejections = [s.rejection for s in plan.sub_spaces if s.rejection is not None]
+    if rejections and all(r.filter is Filter.W_U for r in rejections):
         return Outcome.UNREACHABLE
-    if not rejections and reason is not None and "place point" in reason:
+    if not rejections and any(r.reason is Reason.PLACE_UNREACHABLE for r in plan.rejections):
         return Outcome.UNREACHABLE
     return Outcome.NO_FEASIBLE_SUBSPACE
 
 
-def refusal_reason(reason: str | None, rejections: list[str]) -> str:
+def refusal_reason(plan: OpsPlan) -> str:
     """The planner's reason, shortened to the filter's words when every sub-space fell to the same one."""
-    distinct = list(dict.fromkeys(rejections))
+    distinct = list(dict.fromkeys(s.rejection for s in plan.sub_spaces if s.rejection is not None))
     if len(distinct) == 1:
-        return distinct[0]
-    return reason or "the planner refused"
+        return str(distinct[0])
+    return plan.reason or "the planner refused"
 
 
 def near_joint_limit(q: FloatArray, limits: JointLimits, margin: float = STREAM_LIMIT_MARGIN_RAD) -> str | None:
@@ -292,8 +295,7 @@ class _WorkerState:
         context = PlanContext(target.point, tuple(ops.stems), cloud)
         if not pick.ok or pick.trajectory is None:
             if not ops.ok:
-                rejections = [s.rejection for s in ops.sub_spaces if s.rejection]
-                outcome, reason = refusal_outcome(ops.reason, rejections), refusal_reason(ops.reason, rejections)
+                outcome, reason = refusal_outcome(ops), refusal_reason(ops)
             else:  # OPS found poses, the controller could not complete any of them on the stem model
                 outcome, reason = Outcome.UNREACHABLE, pick.reason or "the rollout failed"
             return Refusal(context, outcome, reason, elapsed)

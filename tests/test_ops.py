@@ -23,6 +23,7 @@ from harvestd.control.ops import (
     manipulability,
     task_manipulability,
 )
+from harvestd.control.rejections import Filter, Reason, Rejection
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose
 from harvestd.vision.environment import CropBox
@@ -120,7 +121,8 @@ def test_a_narrow_gap_the_truss_cannot_leave_through_is_refused_by_w_c(planner):
     plan = planner.plan_with_stems(stems, PICK, Q_INIT)
     assert not plan.ok
     [gap] = [s for s in plan.sub_spaces if s.bounding_stems == (1, 0)]  # between them; (0, 1) is behind them
-    assert gap.rejection.startswith("W_C: no way out for the truss")
+    assert gap.rejection is not None and (gap.rejection.filter, gap.rejection.reason) == (Filter.W_C, Reason.NO_WAY_OUT)
+    assert str(gap.rejection).startswith("W_C: no way out for the truss")
     assert "W_C" in plan.reason
 
 
@@ -175,7 +177,7 @@ def test_an_unreachable_pick_point_is_refused_by_w_u(planner):
     plan = planner.plan_with_stems([], far, Q_INIT)
     assert not plan.ok
     assert "W_U: no IK solution" in plan.reason
-    assert all(s.rejection.startswith("W_U") for s in plan.sub_spaces)
+    assert all(s.rejection is not None and s.rejection.reason is Reason.NO_IK_AT_PICK for s in plan.sub_spaces)
 
 
 def test_eq5_picks_the_best_scoring_configuration(planner):
@@ -198,7 +200,7 @@ def test_eq5_picks_the_best_scoring_configuration(planner):
     for theta, up, q in better:
         candidate = dataclasses.replace(plan.chosen, theta=theta, q=tuple(q), lift=0.0, y_up=up, exit_direction=None)
         found = planner.path(PICK, candidate, Q_INIT, place, StemObstacles([]), Search.STRAIGHT)
-        assert isinstance(found, str)
+        assert isinstance(found, Rejection) and found.filter is Filter.PATH
 
 
 def test_batch_helpers_match_the_kinematics(planner):
@@ -438,3 +440,19 @@ def test_where_the_arm_cannot_go_back_exit_distance_the_fallback_leaves_by_a_sho
         pick.trajectory.q, pick.trajectory.phase, scene.stems, scene.ground_z, scene.pick_point, scene.place_point
     )
     assert check.success, check.reason
+
+
+def test_a_refusal_is_classed_by_its_typed_rejections_not_its_words(planner):
+    from harvestd.outcomes import Outcome
+    from harvestd.worker import refusal_outcome, refusal_reason
+
+    far = planner.plan_with_stems([], np.array([0.0, -1.5, 0.3]), Q_INIT)
+    assert refusal_outcome(far) is Outcome.UNREACHABLE
+    assert refusal_reason(far) == "W_U: no IK solution within the joint limits at the pick pose for any yaw"
+    gap = planner.plan_with_stems([stem(-0.06, -0.50, z=0.25), stem(0.06, -0.50, z=0.25)], PICK, Q_INIT)
+    assert refusal_outcome(gap) is Outcome.NO_FEASIBLE_SUBSPACE
+    # The place pose out of reach: refused before any sub-space is looked at, as the arm's reach.
+    nowhere = planner.plan_with_stems([], PICK, Q_INIT, np.array([0.0, -2.0, 0.3]))
+    assert not nowhere.ok and nowhere.sub_spaces == () and "place point" in nowhere.reason
+    assert [(r.filter, r.reason) for r in nowhere.rejections] == [(Filter.PLACE, Reason.PLACE_UNREACHABLE)]
+    assert refusal_outcome(nowhere) is Outcome.UNREACHABLE

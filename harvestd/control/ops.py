@@ -55,6 +55,7 @@ from harvestd.config import Config
 from harvestd.control.collision import RobotCapsules, StemObstacles, closest_points_segments
 from harvestd.control.joint_routes import lattice_route, sampled_route
 from harvestd.control.kinematics import ArmKinematics
+from harvestd.control.rejections import Filter, Reason, Rejection
 from harvestd.control.subspaces import (
     ExitCheck,
     SweepGeometry,
@@ -174,7 +175,7 @@ class SubSpace:
     theta_range: tuple[float, float]
     bounding_stems: tuple[int | None, int | None]
     yaws: tuple[float, ...]  # the sampled yaws
-    rejection: str | None  # "W_C: ..." or "W_U: ...", None when it is in W_D
+    rejection: Rejection | None  # by W_U or W_C; None when it is in W_D
 
     @property
     def feasible(self) -> bool:
@@ -214,7 +215,7 @@ class WaysOut:
 @dataclass(frozen=True)
 class OpsPlan:
     ok: bool
-    reason: str | None
+    reason: str | None  # for people: every rejection that led to the refusal
     pick_point: tuple[float, float, float]
     q_init: tuple[float, ...]
     stems: tuple[StemCurve, ...]
@@ -230,6 +231,7 @@ class OpsPlan:
     plan_cpu_s: float = 0.0  # `plan_time_s` in CPU time of the planning thread (less hit by a busy machine)
     environment_cpu_s: float = 0.0  # `environment_time_s` likewise
     search: PlanSearch = PlanSearch.STRUCTURED  # which search found the waypoints
+    rejections: tuple[Rejection, ...] = ()  # a refusal's, besides the sub-spaces': the paths' and the fallback's
 
     @property
     def nodes(self) -> int:
@@ -344,10 +346,13 @@ class OpsPlanner:
         q0 = np.asarray(q_init, dtype=float)
         place = np.asarray(p.place_point if place_point is None else place_point, dtype=float)
 
-        def refuse(reason: str, sub_spaces: tuple[SubSpace, ...] = ()) -> OpsPlan:
+        def refuse(
+            reason: str, sub_spaces: tuple[SubSpace, ...] = (), rejections: tuple[Rejection, ...] = ()
+        ) -> OpsPlan:
             return OpsPlan(
                 ok=False,
                 reason=reason,
+                rejections=rejections,
                 pick_point=_vec3(pick),
                 q_init=tuple(q0.tolist()),
                 stems=stems,
@@ -360,17 +365,23 @@ class OpsPlanner:
                 plan_time_s=0.0,
             )
 
+        if (unplaceable := self._unplaceable(place)) is not None:
+            return refuse(str(unplaceable), rejections=(unplaceable,))
         bearings = stem_bearings(stems, pick, p.sweep.gripper_radius)
         blocking = [b for b in bearings if b.half_width >= math.pi]
         if blocking:
             b = blocking[0]
-            return refuse(
+            blocked = Rejection(
+                Filter.SUB_SPACES,
+                Reason.NO_APPROACH_YAW,
                 f"no sub-space: stem {b.stem} passes {b.distance * 1000:.0f} mm from the pick point, "
-                f"within the gripper's reach of it ({(stems[b.stem].radius + p.sweep.gripper_radius) * 1000:.0f} mm)"
+                f"within the gripper's reach of it ({(stems[b.stem].radius + p.sweep.gripper_radius) * 1000:.0f} mm)",
             )
+            return refuse(str(blocked), rejections=(blocked,))
         sectors = divide(bearings, p.yaw_range)
         if not sectors:
-            return refuse("no sub-space: the stems block every approach yaw in planner.yaw_range_deg")
+            detail = "no sub-space: the stems block every approach yaw in planner.yaw_range_deg"
+            return refuse(detail, rejections=(Rejection(Filter.SUB_SPACES, Reason.NO_APPROACH_YAW, detail),))
 
         samples = [yaw_samples(s, p.yaw_step) for s in sectors]
         yaws = np.concatenate(samples)
@@ -442,11 +453,11 @@ class OpsPlanner:
             )
         sub_spaces_t = tuple(sub_spaces)
 
-        def fall_back(why: str) -> OpsPlan:
+        def fall_back(why: str, failures: tuple[Rejection, ...]) -> OpsPlan:
             """The sampling fallback where the structured search found nothing; refused if it finds nothing."""
             found = self._fallback(pick, yaws, owner, at_pick, ups, q0, place, obstacles, sweeps, exits)
-            if isinstance(found, str):
-                return refuse(f"{why}; {found}", sub_spaces_t)
+            if isinstance(found, Rejection):
+                return refuse(f"{why}; {found}", sub_spaces_t, (*failures, found))
             candidate, waypoints, q_place = found
             return accept(candidate, waypoints, q_place, (), PlanSearch.SAMPLED)
 
@@ -474,9 +485,9 @@ class OpsPlanner:
             )
 
         if chosen is None:
-            return fall_back(_no_feasible_reason(sub_spaces_t))
+            return fall_back(_no_feasible_reason(sub_spaces_t), ())
 
-        failures: dict[tuple[int, float], str] = {}
+        failures: dict[tuple[int, float], Rejection] = {}
         clear = {id(c) for c in best}
         ranked = [c for c in sorted(candidates, key=lambda c: -c.score) if verdict.get(c.sub_space) is not None]
         ranked = [c for c in ranked if c.score <= verdict[c.sub_space].score]  # checked, or not yet, by the arm test
@@ -490,9 +501,11 @@ class OpsPlanner:
             try:
                 path = self.path(pick, candidate, q0, place, obstacles, deepest, budget)
             except _OutOfMoves:
-                failures[(candidate.sub_space, round(math.degrees(candidate.theta)))] = "out of search budget"
+                failures[(candidate.sub_space, round(math.degrees(candidate.theta)))] = _path_rejection(
+                    Reason.OUT_OF_BUDGET, "out of search budget"
+                )
                 break
-            if isinstance(path, str):
+            if isinstance(path, Rejection):
                 failures[(candidate.sub_space, round(math.degrees(candidate.theta)))] = path
                 continue
             rank = ranked.index(candidate)
@@ -500,7 +513,7 @@ class OpsPlanner:
             alternatives = self._alternatives(candidate, ranked[rank + 1 :], clear, obstacles)
             return accept(candidate, waypoints, q_place, alternatives, PlanSearch.STRUCTURED)
         described = "; ".join(f"sub-space {i} at {deg} deg: {why}" for (i, deg), why in failures.items())
-        return fall_back("no path: " + described)
+        return fall_back("no path: " + described, tuple(failures.values()))
 
     def path(
         self,
@@ -512,7 +525,7 @@ class OpsPlanner:
         deepest: Search = Search.SAMPLED,
         budget: _Budget | None = None,
         nearest_entry: float | None = None,
-    ) -> tuple[tuple[Waypoint, ...], FloatArray] | str:
+    ) -> tuple[tuple[Waypoint, ...], FloatArray] | Rejection:
         """The waypoints of a pick candidate and the place configuration, or why there are none.
 
         Inside the plant the moves are Cartesian: entry -> pick along the approach axis, pick -> lift
@@ -539,14 +552,15 @@ class OpsPlanner:
         # The lift first: it needs no search.
         q_lift = self._on_branch(raised, theta, up, q_pick)
         if q_lift is None:
-            return "the lift waypoint is not on the pick configuration's IK branch"
+            return _path_rejection(Reason.OFF_BRANCH, "the lift waypoint is not on the pick configuration's IK branch")
         if candidate.lift > 0.0 and not self._arm_clear_holding(q_lift, obstacles):
-            return "the arm would touch a stem at the lift waypoint"
-        if not len(self._place_solutions(_vec3(place))):
-            return f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
+            return _path_rejection(Reason.ARM_TOUCHES_STEM, "the arm would touch a stem at the lift waypoint")
+        if (unplaceable := self._unplaceable(place)) is not None:
+            return unplaceable
         # The exit: the nearest to the pick point with a free way to the place pose (one on the branch is
         # found before the entry's search spends any moves).
-        exit_why, exit_offered = "the exit waypoint is not on the pick configuration's IK branch", False
+        exit_why = _path_rejection(Reason.OFF_BRANCH, "the exit waypoint is not on the pick configuration's IK branch")
+        exit_offered = False
 
         out = candidate.way_out()
 
@@ -560,7 +574,8 @@ class OpsPlanner:
                 points = itertools.chain(points, reversed(short))
             for point, q_exit in points:
                 if not self._arm_clear_holding(q_exit, obstacles):
-                    exit_why = "the arm would touch a stem at the exit waypoint"
+                    touch = "the arm would touch a stem at the exit waypoint"
+                    exit_why = _path_rejection(Reason.ARM_TOUCHES_STEM, touch)
                     continue
                 exit_offered = True
                 yield point, q_exit, self._place_configuration(place, q_exit)
@@ -570,7 +585,8 @@ class OpsPlanner:
         if first_exit is None:
             return exit_why
         # The entry: the nearest to the pick point (the shortest straight move) with a free way from q_init.
-        why, offered = "the entry waypoint is not on the pick configuration's IK branch", False
+        why = _path_rejection(Reason.OFF_BRANCH, "the entry waypoint is not on the pick configuration's IK branch")
+        offered = False
         back = body_direction(theta)
 
         # `nearest_entry` (the fallback's) brings the entry nearer than `entry_distance`, where the gripper's
@@ -589,14 +605,20 @@ class OpsPlanner:
                         pick, point + p.sweep.tool_length * back, p.sweep.gripper_radius
                     )
                     if float(swept) < p.sweep.gripper_clearance:
-                        why = "the gripper's straight way in from the entry waypoint would touch a stem"
+                        why = _path_rejection(
+                            Reason.GRIPPER_SWEEP_TOUCHES,
+                            "the gripper's straight way in from the entry waypoint would touch a stem",
+                        )
                         continue
                 if tip is not None and tip.clearance - p.sweep.gripper_radius < tip_clearance:
-                    why = f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm"
+                    why = _path_rejection(
+                        Reason.TIP_NEAR_STEM,
+                        f"the tool tip at the entry waypoint would be nearer than d1 = {p.sweep.d1 * 1000:.0f} mm",
+                    )
                     continue
                 frames = self.kinematics.frame_poses(q_entry)
                 if self.capsules.clearances(frames, obstacles, False, p.arm_clearance).min() < p.arm_clearance:
-                    why = "the arm would touch a stem at the entry waypoint"
+                    why = _path_rejection(Reason.ARM_TOUCHES_STEM, "the arm would touch a stem at the entry waypoint")
                     continue
                 offered = True
                 yield q_entry
@@ -605,7 +627,7 @@ class OpsPlanner:
             entries(), lambda q, search: self._transfer(q_init, q, False, from_start, True, search, budget), deepest
         )
         if entry is None:
-            return "no free way from q_init to the entry" if offered else why
+            return _path_rejection(Reason.NO_FREE_WAY, "no free way from q_init to the entry") if offered else why
         q_entry, approach = entry
         exit_ = _first_routed(
             itertools.chain([first_exit], exit_options),
@@ -613,7 +635,9 @@ class OpsPlanner:
             deepest,
         )
         if exit_ is None:
-            return "no free way from the exit to the place pose" if exit_offered else exit_why
+            if exit_offered:
+                return _path_rejection(Reason.NO_FREE_WAY, "no free way from the exit to the place pose")
+            return exit_why
         (exit_point, q_exit, q_place), carry = exit_
         points = [joint_waypoint("transfer", Phase.APPROACH, q, False, False) for q in approach]
         points.append(joint_waypoint("entry", Phase.APPROACH, q_entry, False, False))
@@ -641,7 +665,7 @@ class OpsPlanner:
         obstacles: StemObstacles,
         sweeps: Sweeps,
         exits: WaysOut,
-    ) -> tuple[PickCandidate, tuple[Waypoint, ...], FloatArray] | str:
+    ) -> tuple[PickCandidate, tuple[Waypoint, ...], FloatArray] | Rejection:
         """The sampling fallback over the same model, within `planner.fallback_moves` move checks: the best-scoring
         pick poses at every yaw the arm reaches (either way up; those with a way out of W_C's first), each
         entered straight along its axis from as little as `_FALLBACK_ENTRY` back (the gripper's sweep
@@ -653,10 +677,13 @@ class OpsPlanner:
         heights = pick[2] - p.sweep.truss_top + np.arange(-p.sweep.truss_bottom, _FENCE_HEIGHT, _FENCE_STEP)
         fenced = fence(obstacles.stems, pick, p.sweep.truss_radius, heights, p.transfer_radius)
         if fenced is not None:
-            return f"W_C: the truss is fenced in by stems {'-'.join(map(str, fenced))} at every height it can reach"
+            chain = "-".join(map(str, fenced))
+            return Rejection(
+                Filter.W_C, Reason.FENCED_IN, f"the truss is fenced in by stems {chain} at every height it can reach"
+            )
         rows = [(j, up) for j in range(len(yaws)) for k, up in enumerate(ups) if at_pick[j, k]]
         if not rows:
-            return "sampled fallback: no pick pose within reach"
+            return Rejection(Filter.FALLBACK, Reason.NO_IK_AT_PICK, "sampled fallback: no pick pose within reach")
         poses = np.array([approach_poses(pick, yaws[j], up) for j, up in rows])
         solutions = [self._within_margin(q) for q in self.kinematics.ik_batch(poses, q_init)]
         which = np.concatenate([np.full(len(q), i) for i, q in enumerate(solutions)] + [[]]).astype(int)
@@ -666,7 +693,8 @@ class OpsPlanner:
         arm = self.capsules.clearances(frames, obstacles, False, p.arm_clearance).min(axis=1) >= p.arm_clearance
         which, q_all = which[good][arm], q_all[good][arm]
         if not len(q_all):
-            return "sampled fallback: the arm would touch a stem at every pick pose within reach"
+            detail = "sampled fallback: the arm would touch a stem at every pick pose within reach"
+            return Rejection(Filter.FALLBACK, Reason.ARM_TOUCHES_STEM, detail)
         scores = self._scores(q_init, q_all)
         with_exit = np.array([not np.isnan(exits.lift[rows[w][0]]) for w in which], dtype=bool)
         order = np.lexsort((-scores, ~with_exit))  # W_C's ways out first, each by score
@@ -685,17 +713,24 @@ class OpsPlanner:
             tried.append((theta, up))
             candidate = PickCandidate(int(owner[j]), theta, 0.0, tuple(q_all[i].tolist()), float(scores[i]), up)
             poses_tried.append((candidate, j))
-        budget = _Budget(self.config.planner.fallback_moves)
+        # Near entries and W_C's way out, straight moves inside the plant, for every pose, on half the moves;
+        # then the sampled ways out on what is left.
+        total = self.config.planner.fallback_moves
+        budget = _Budget(total // 2)
         try:
-            for candidate, j in poses_tried:  # near entries, W_C's way out: straight moves, the cheap search
+            for candidate, j in poses_tried:
                 if np.isnan(exits.lift[j]):
                     continue
                 lifted = dataclasses.replace(
                     candidate, lift=float(exits.lift[j]), exit_direction=tuple(exits.direction[j].tolist())
                 )
                 straight = self.path(pick, lifted, q_init, place, obstacles, Search.SAMPLED, budget, _FALLBACK_ENTRY)
-                if not isinstance(straight, str):
+                if not isinstance(straight, Rejection):
                     return (lifted, *straight)
+        except _OutOfMoves:
+            pass
+        budget = _Budget(total - (total // 2 - budget.moves))
+        try:
             for candidate, _ in poses_tried:
                 found = self._sampled_path(pick, candidate, q_init, place, from_start, scene, sweeps, budget)
                 if found is not None:
@@ -703,7 +738,8 @@ class OpsPlanner:
         except _OutOfMoves:
             pass
         elapsed = 1000.0 * (time.perf_counter() - started)
-        return f"sampled fallback: no way in and out found for {len(tried)} pick poses in {elapsed:.0f} ms"
+        detail = f"sampled fallback: no way in and out found for {len(tried)} pick poses in {elapsed:.0f} ms"
+        return Rejection(Filter.FALLBACK, Reason.NO_FREE_WAY, detail)
 
     def _sampled_path(
         self,
@@ -1181,40 +1217,56 @@ class OpsPlanner:
         ways_out: WaysOut,
         entry: FloatArray,
         arm_clear: bool,
-    ) -> str | None:
+    ) -> Rejection | None:
         """Why a sub-space is not in W_D: out of reach at every yaw, the gripper unable to enter at any, no
         way out for the truss (W_C), the waypoints out of reach, the arm touching a stem at the pick pose:
         the first that removes it."""
         g = self.params.sweep
         exits = ways_out.check
         if not (mine & live).any():
-            return "W_U: no IK solution within the joint limits at the pick pose for any yaw"
+            detail = "no IK solution within the joint limits at the pick pose for any yaw"
+            return Rejection(Filter.W_U, Reason.NO_IK_AT_PICK, detail)
         if not (mine & live & enters).any():
             best = float(np.max(entry[mine & live]))
-            return (
-                f"W_U: the gripper cannot enter: its clearance on the way in is at best {best * 1000:.0f} mm "
-                f"(needs {g.gripper_clearance * 1000:.0f} mm, and d1 = {g.d1 * 1000:.0f} mm at the entry waypoint)"
+            return Rejection(
+                Filter.W_U,
+                Reason.GRIPPER_CANNOT_ENTER,
+                f"the gripper cannot enter: its clearance on the way in is at best {best * 1000:.0f} mm "
+                f"(needs {g.gripper_clearance * 1000:.0f} mm, and d1 = {g.d1 * 1000:.0f} mm at the entry waypoint)",
             )
         if not (mine & has_exit).any():
             if exits.start_clearance <= 0.0:
-                return (
-                    f"W_C: the truss as it hangs at the pick point already overlaps a stem "
-                    f"({exits.start_clearance * 1000:.0f} mm)"
+                return Rejection(
+                    Filter.W_C,
+                    Reason.TRUSS_OVERLAPS_STEM,
+                    f"the truss as it hangs at the pick point already overlaps a stem "
+                    f"({exits.start_clearance * 1000:.0f} mm)",
                 )
             tried = mine & live & enters
             lifted = f", lifted up to {max(self.params.lifts) * 1000:.0f} mm" if max(self.params.lifts) > 0 else ""
-            prefix = f"W_C: no way out for the truss{lifted}, back along the approach axis or towards the base: "
+            prefix = f"no way out for the truss{lifted}, back along the approach axis or towards the base: "
             short = float(np.max(exits.gripper_margin[tried]))
             if np.isfinite(short):
-                return f"{prefix}the truss would pass, the gripper falls {-short * 1000:.0f} mm short of its clearance"
+                short_mm = -short * 1000
+                detail = f"{prefix}the truss would pass, the gripper falls {short_mm:.0f} mm short of its clearance"
+                return Rejection(Filter.W_C, Reason.NO_WAY_OUT, detail)
             best = float(np.max(exits.truss_clearance[tried]))
             needs = exits.required * 1000
-            return f"{prefix}the truss comes within {best * 1000:.0f} mm of a stem, needs {needs:.0f} mm"
+            detail = f"{prefix}the truss comes within {best * 1000:.0f} mm of a stem, needs {needs:.0f} mm"
+            return Rejection(Filter.W_C, Reason.NO_WAY_OUT, detail)
         if not (mine & has_exit & reachable).any():
-            return "W_U: no IK solution within the joint limits at the pick pose and waypoints for any yaw"
+            detail = "no IK solution within the joint limits at the pick pose and waypoints for any yaw"
+            return Rejection(Filter.W_U, Reason.NO_IK_AT_WAYPOINTS, detail)
         if not arm_clear:
-            return "W_U: the arm would touch a stem at every reachable pick pose"
+            detail = "the arm would touch a stem at every reachable pick pose"
+            return Rejection(Filter.W_U, Reason.ARM_TOUCHES_STEM, detail)
         return None
+
+    def _unplaceable(self, place: FloatArray) -> Rejection | None:
+        if len(self._place_solutions(_vec3(place))):
+            return None
+        detail = f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
+        return Rejection(Filter.PLACE, Reason.PLACE_UNREACHABLE, detail)
 
     def _place_configuration(self, place: FloatArray, q_pick: FloatArray) -> FloatArray:
         """The best-scoring (eq. 5, from q_pick) horizontal-approach pose at the place point (which has some)."""
@@ -1336,6 +1388,10 @@ def _same_posture(a: PickCandidate, b: PickCandidate) -> bool:
         and a.sub_space == b.sub_space
         and float(np.max(np.abs(np.subtract(a.q, b.q)))) < _DISTINCT_POSTURE
     )
+
+
+def _path_rejection(reason: Reason, detail: str) -> Rejection:
+    return Rejection(Filter.PATH, reason, detail)
 
 
 def _first_routed(

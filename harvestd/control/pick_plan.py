@@ -24,6 +24,7 @@ from harvestd.config import Config
 from harvestd.control.collision import StemObstacles
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.ops import OpsPlan, OpsPlanner
+from harvestd.control.rejections import Rejection
 from harvestd.control.rollout import RolloutResult, rollout
 from harvestd.vision.stems import StemCurve
 
@@ -117,7 +118,7 @@ def plan_pick_ops(
             path = planner.path(pick, candidate, q0, place, obstacles)
             plan_time += time.perf_counter() - started
             plan_cpu += time.thread_time() - started_cpu
-            if isinstance(path, str):
+            if isinstance(path, Rejection):
                 failures.append(f"sub-space {candidate.sub_space}: {path}")
                 attempts.append((candidate, ()))
                 continue
