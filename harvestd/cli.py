@@ -13,7 +13,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from harvestd.config import load_config
+from harvestd.config import is_key_chunk, load_config
 from harvestd.errors import HarvestdError
 
 
@@ -71,7 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim_arm.add_argument("--parent", type=_positive_int, default=None, metavar="PID", help="exit when PID exits")
 
     monitor = command("monitor", "print live telemetry from zenoh")
-    monitor.add_argument("--robot", default=None, metavar="ID", help="robot_id to watch (default from config)")
+    monitor.add_argument(
+        "--robot", type=_robot_id, default=None, metavar="ID", help="robot_id to watch (default from config)"
+    )
     monitor.add_argument(
         "--count",
         type=_non_negative_int,
@@ -113,6 +115,14 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
     return value
+
+
+def _robot_id(text: str) -> str:
+    if not is_key_chunk(text):
+        raise argparse.ArgumentTypeError(
+            f"expected a robot_id: printable, no spaces, '/', '*', '$', '?' or '#', got {text!r}"
+        )
+    return text
 
 
 def _port_or_any(text: str) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import tomllib
 import types
 import typing
@@ -30,6 +31,10 @@ def _opt(
 
 
 POSITIVE = 1e-12  # lower bound for values that must be strictly positive
+BYTE_ORDER_MARK = "\ufeff"
+ENDPOINT_FORM = "<protocol>/<address>[?<metadata>][#<config>]"
+SOCKET_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})  # their address is host:port
+KEY_RESERVED = "/*$?#"  # zenoh's separator, wildcards and reserved characters: never in a key chunk
 
 
 @dataclass(frozen=True)
@@ -280,8 +285,9 @@ def load_config(path: str | Path | None = None) -> Config:
 
 
 def parse_config(text: str, source: str = "config.toml") -> Config:
+    """The configuration in TOML `text`; a byte-order mark before it (some editors write one) is ignored."""
     try:
-        raw = tomllib.loads(text)
+        raw = tomllib.loads(text.removeprefix(BYTE_ORDER_MARK))
     except ValueError as exc:  # TOMLDecodeError, or an integer too long for Python to convert
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
     except RecursionError:
@@ -427,8 +433,32 @@ def _check_cross_field(config: Config, source: str) -> None:
     zenoh_file = config.zenoh.config_file
     if zenoh_file and not Path(zenoh_file).is_file():
         raise ConfigError(f"{source}: zenoh.config_file: no such file: {_show(zenoh_file)}")
-    if not config.robot_id or any(c in config.robot_id for c in "/*$?# "):
+    for key in ("listen", "connect"):
+        for endpoint in getattr(config.zenoh, key):
+            problem = endpoint_problem(endpoint)
+            if problem:
+                raise ConfigError(f"{source}: zenoh.{key}: {_show(endpoint)} is not a zenoh endpoint: {problem}")
+    if not is_key_chunk(config.robot_id):
         raise ConfigError(
-            f"{source}: robot_id: expected a non-empty name without '/', '*', '$', '?', '#' or spaces, "
-            f"got {_show(config.robot_id)}"
+            f"{source}: robot_id: expected a non-empty name of printable characters without spaces, "
+            f"'/', '*', '$', '?' or '#', got {_show(config.robot_id)}"
         )
+
+
+def is_key_chunk(name: str) -> bool:
+    """`name` can stand as one chunk of a zenoh key (`harvestd/<name>/state`), and reads as what it is."""
+    return bool(name) and all(c.isprintable() and not c.isspace() and c not in KEY_RESERVED for c in name)
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why `endpoint` is not a zenoh endpoint, or None; whether zenoh can use it is seen when the session opens."""
+    protocol, slash, rest = endpoint.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if not (slash and protocol and address):
+        return f'expected {ENDPOINT_FORM}, e.g. "tcp/127.0.0.1:7447"'
+    host, colon, port = address.rpartition(":")
+    if protocol in SOCKET_PROTOCOLS and not (colon and host and port.isascii() and port.isdigit()):
+        return f"expected host:port after {protocol}/"
+    if protocol in SOCKET_PROTOCOLS and int(port) > 65535:
+        return f"port {port} is above 65535"
+    return None

@@ -1,12 +1,17 @@
 """Configuration: the shipped config.toml equals the defaults, and every bad value names its key."""
 
+import json
 from pathlib import Path
 
 import pytest
+import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from harvestd.cli import main
-from harvestd.config import Config, load_config, parse_config
+from harvestd.config import Config, is_key_chunk, load_config, parse_config
 from harvestd.errors import ConfigError
+from harvestd.telemetry import keys
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -85,3 +90,71 @@ def test_cli_prints_one_line_and_exits_2(tmp_path, capsys):
 def test_missing_config_file_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_a_file_that_starts_with_a_byte_order_mark_loads(tmp_path):
+    path = tmp_path / "config.toml"
+    path.write_text('robot_id = "row-7"\n[arm]\nport = 40000\n', encoding="utf-8-sig")  # as Notepad saves it
+    assert path.read_bytes().startswith(b"\xef\xbb\xbf")
+    config = load_config(path)
+    assert config.robot_id == "row-7" and config.arm.port == 40000
+
+
+@pytest.mark.parametrize(
+    "robot_id", ["", "a/b", "row*", "$x", "a?b", "a#b", "row 7", "row\t7", "row\x007", "row\u200b7", "row\u00a07"]
+)
+def test_a_robot_id_that_is_no_zenoh_key_chunk_is_refused(robot_id):
+    with pytest.raises(ConfigError, match=r"^config\.toml: robot_id: expected a non-empty name of printable") as info:
+        parse_config(f"robot_id = {json.dumps(robot_id)}\n")
+    assert json.dumps(robot_id) in str(info.value)  # shown escaped, so a zero-width space is visible
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.text(max_size=12))
+def test_every_robot_id_accepted_makes_canonical_zenoh_keys(robot_id):
+    if not is_key_chunk(robot_id):
+        return
+    for key in keys(robot_id).values():
+        assert str(zenoh.KeyExpr(key)) == key
+        assert key.split("/")[1] == robot_id
+
+
+@pytest.mark.parametrize(
+    ("key", "endpoint", "problem"),
+    [
+        ("listen", "garbage", "expected <protocol>/<address>"),
+        ("listen", "/127.0.0.1:7447", "expected <protocol>/<address>"),
+        ("connect", "tcp/", "expected <protocol>/<address>"),
+        ("connect", "tcp/10.0.0.2", "expected host:port after tcp/"),
+        ("listen", "tcp/127.0.0.1:http", "expected host:port after tcp/"),
+        ("listen", "udp/127.0.0.1:70000", "port 70000 is above 65535"),
+    ],
+)
+def test_an_endpoint_that_does_not_parse_names_its_key_and_itself(key, endpoint, problem):
+    with pytest.raises(ConfigError) as info:
+        parse_config(f"[zenoh]\n{key} = [{json.dumps(endpoint)}]\n")
+    message = str(info.value)
+    assert message.startswith(f"config.toml: zenoh.{key}: {json.dumps(endpoint)} is not a zenoh endpoint: {problem}")
+    assert ".rs" not in message and "Json5Err" not in message
+
+
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "tcp/127.0.0.1:7447",
+        "tcp/[::1]:7447",
+        "tcp/0.0.0.0:0#iface=eth0",
+        "tls/harvester.local:7447?prio=1",
+        "unixsock-stream//run/harvestd/zenoh.sock",
+    ],
+)
+def test_an_endpoint_that_parses_is_kept_and_zenoh_parses_it_too(endpoint):
+    assert parse_config(f"[zenoh]\nlisten = [{json.dumps(endpoint)}]\n").zenoh.listen == (endpoint,)
+    zenoh.Config().insert_json5("listen/endpoints", json.dumps([endpoint]))
+
+
+def test_monitor_refuses_a_robot_id_that_is_no_zenoh_key_chunk(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["monitor", "--robot", "row\u200b7", "--count", "1"])
+    assert info.value.code == 2
+    assert "--robot: expected a robot_id: printable, no spaces" in capsys.readouterr().err

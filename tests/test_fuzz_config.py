@@ -44,6 +44,8 @@ CROSS_FIELD = [
     {"camera.base_from_camera_quat_xyzw"},
     {"robot_id"},
     {"zenoh.config_file"},
+    {"zenoh.listen"},  # each endpoint must parse: a rule beyond the type, like robot_id's
+    {"zenoh.connect"},
 ]
 
 
