@@ -21,6 +21,7 @@ import asyncio
 import dataclasses
 import json
 import logging
+import re
 import threading
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
@@ -43,6 +44,8 @@ ANY_LOOPBACK_PORT = "tcp/127.0.0.1:0"  # the fallback when the default port is t
 PUMP_INTERVAL_S = 0.008  # how often the publisher thread drains the sample ring
 REPEAT_INTERVAL_S = 1.0  # `state` repeated and `loop` published this often
 JSON = zenoh.Encoding.APPLICATION_JSON
+RUST_LOCATION = re.compile(r"\s+at /\S+?\.rs:\d+\.?")  # where in zenoh's Rust source an error was raised
+JSON5_WRAPPER = re.compile(r'^Json5Err\(Message \{ msg: "(.*?)", location: .*\}\)$', re.DOTALL)
 
 
 class TelemetryError(HarvestdError):
@@ -130,20 +133,21 @@ def session_config(settings: ZenohConfig, listen: Sequence[str]) -> zenoh.Config
     try:
         config = zenoh.Config.from_file(settings.config_file) if settings.config_file else zenoh.Config()
     except zenoh.ZError as exc:
-        raise TelemetryError(f"zenoh.config_file: {settings.config_file}: {_first_line(exc)}") from None
+        raise TelemetryError(f"zenoh.config_file: {settings.config_file}: {_reason(exc)}") from None
     defaults = zenoh.Config()
     ours = {
-        "mode": settings.mode,
-        "connect/endpoints": list(settings.connect),
-        "listen/endpoints": list(listen) if settings.mode == "peer" else [],
-        "scouting/multicast/enabled": settings.multicast_scouting,
+        "mode": ("zenoh.mode", settings.mode),
+        "connect/endpoints": ("zenoh.connect", list(settings.connect)),
+        "listen/endpoints": ("zenoh.listen", list(listen) if settings.mode == "peer" else []),
+        "scouting/multicast/enabled": ("zenoh.multicast_scouting", settings.multicast_scouting),
     }
-    try:
-        for key, value in ours.items():
-            if config.get_json(key) == defaults.get_json(key):
-                config.insert_json5(key, json.dumps(value))
-    except zenoh.ZError as exc:
-        raise TelemetryError(f"zenoh: invalid [zenoh] settings: {exc}") from None
+    for key, (name, value) in ours.items():
+        if config.get_json(key) != defaults.get_json(key):
+            continue
+        try:
+            config.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise TelemetryError(f"{name}: {json.dumps(value)}: {_reason(exc)}") from None
     return config
 
 
@@ -154,7 +158,7 @@ def open_session(settings: ZenohConfig, listen: Sequence[str] = ()) -> zenoh.Ses
     try:
         return zenoh.open(session_config(settings, listen))
     except zenoh.ZError as exc:
-        raise TelemetryError(f"zenoh: cannot open a session: {_first_line(exc)}") from None
+        raise TelemetryError(f"zenoh: cannot open a session{_endpoints(settings, listen)}: {_reason(exc)}") from None
 
 
 def open_daemon_session(settings: ZenohConfig) -> zenoh.Session:
@@ -191,9 +195,19 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not JSON")
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc)
-    return text.split(" at /", 1)[0].strip()
+def _reason(exc: BaseException) -> str:
+    """zenoh's error as a user can act on it: its first line, without Rust source locations or wrappers."""
+    text = RUST_LOCATION.sub("", str(exc)).strip()
+    unwrapped = JSON5_WRAPPER.match(text)
+    text = unwrapped.group(1) if unwrapped else text
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _endpoints(settings: ZenohConfig, listen: Sequence[str]) -> str:
+    """` (listening on ...; connecting to ...)`: what the session was to do, or nothing when it was neither."""
+    parts = [f"listening on {', '.join(listen)}"] if listen and settings.mode == "peer" else []
+    parts += [f"connecting to {', '.join(settings.connect)}"] if settings.connect else []
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 # --- the daemon's telemetry ----------------------------------------------------------------------------------

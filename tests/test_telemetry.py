@@ -296,6 +296,23 @@ def test_session_errors_name_the_problem():
         open_session(ZenohConfig(), listen=["tcp/not-an-address"])
 
 
+@pytest.mark.parametrize(
+    ("settings", "listen", "message"),
+    [
+        (ZenohConfig(), ["garbage"], 'zenoh.listen: ["garbage"]: Endpoints must be of the form <protocol>/<address>'),
+        (ZenohConfig(connect=("nope",)), [], 'zenoh.connect: ["nope"]: Endpoints must be of the form <protocol>/'),
+        (ZenohConfig(), ["tcp/not-an-address"], "zenoh: cannot open a session (listening on tcp/not-an-address): "),
+        (ZenohConfig(), ["bogus/127.0.0.1:7447"], "zenoh: cannot open a session (listening on bogus/127.0.0.1:7447)"),
+    ],
+)
+def test_session_errors_name_the_endpoint_and_keep_zenohs_internals_out(settings, listen, message):
+    with pytest.raises(TelemetryError) as info:
+        open_session(settings, listen=listen).close()
+    text = str(info.value)
+    assert text.startswith(message), text
+    assert ".rs" not in text and "/.cargo/" not in text and "Json5Err" not in text and "\n" not in text, text
+
+
 def test_the_daemon_falls_back_to_a_free_loopback_port_when_the_default_is_taken(caplog):
     blocker = socket.socket()
     blocker.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
