@@ -1,11 +1,13 @@
 """The harvesting daemon: asyncio owns the drivers, the planner's worker and telemetry, and wires the parts.
 
-Start-up: connect to the controller (bounded retries; unreachable is a `ControllerError`, one line and
-exit 2), power up, read the calibrated kinematics when `arm.use_controller_kinematics`, start the
-perception worker loading, home with moveJoint, arm the servo loop, open telemetry and the recording,
-and tell systemd READY once homed and the worker is loaded. Shutdown (SIGTERM, SIGINT, or the end of a
-`--sim` harvest): the activity is cancelled (a motion brakes), the servo loop brakes and leaves servo
-mode, the recording is closed with its summary, zenoh is closed; exit 0.
+Start-up: the settings the arm does not need are put to use first, before the arm moves (the detector's
+weights found, the recording created, the zenoh session opened: a bad one is one line and exit 2), then
+connect to the controller (bounded retries; unreachable is a `ControllerError`, one line and exit 2),
+power up, read the calibrated kinematics when `arm.use_controller_kinematics`, start the perception
+worker loading, home with moveJoint, arm the servo loop, and tell systemd READY once homed and the
+worker is loaded. Shutdown (SIGTERM, SIGINT, or the end of a `--sim` harvest): the activity is
+cancelled (a motion brakes), the servo loop brakes and leaves servo mode, zenoh is closed, the
+recording is closed with its summary; exit 0.
 
 The state machine (`harvestd.states`) says what the robot does; every change is published on `state`
 (repeated at 1 Hz by telemetry) and logged in the recording. One activity task runs at a time: a
@@ -57,7 +59,7 @@ from harvestd.control.transforms import invert
 from harvestd.drivers.aubo_rpc import AuboRpcClient
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.drivers.aubo_types import AuboConnectionError, AuboError, AuboStateError, RobotMode, SafetyMode
-from harvestd.errors import ControllerError
+from harvestd.errors import ConfigError, ControllerError
 from harvestd.harvest_cycle import CycleFault, HarvestCycle, joint_move
 from harvestd.outcomes import Summary, TrussResult
 from harvestd.realtime import configure_interpreter, set_process_threads
@@ -199,6 +201,7 @@ class Daemon:
 
     async def _start_up(self, stack: contextlib.AsyncExitStack) -> None:
         config = self.config
+        self._open_outputs(stack)
         configure_interpreter(config.servo.switch_interval_s)  # before the worker is spawned: it inherits BLAS=1
         arm = AuboRpcClient.from_config(config.arm)
         try:
@@ -235,15 +238,9 @@ class Daemon:
         self._say(f"homed to {list(config.arm.home_deg)} deg in {seconds:.1f} s")
         await self._start_servo(stack)
         self._raise_daemon_threads(stack)  # from now on no thread here waits long on a preempted GIL holder
-        self._telemetry = Telemetry(config, handler=from_asyncio(asyncio.get_running_loop(), self.command))
-        self._telemetry.open()
-        stack.callback(self._telemetry.close)
-        assert self._servo is not None
+        assert self._servo is not None and self._telemetry is not None
         self._telemetry.follow_servo(self._servo.subscribe(), self._servo.statistics)
-        self._publish(self.states.snapshot)
-        if config.record.path:
-            self._recorder = Recorder(config.record.path, config.record, config.tool).open()
-            stack.callback(self._recorder.close)
+        if self._recorder is not None:
             self._servo.add_sink(self._recorder)
         source = await worker.ready()
         if self._recorder is not None:
@@ -259,6 +256,21 @@ class Daemon:
         realtime = self._servo.realtime.describe()
         notifier.ready(f"homed and idle; servo loop {realtime}")
         self._say(f"ready: servo loop {realtime}, detector {Path(source).name}{record}")
+
+    def _open_outputs(self, stack: contextlib.AsyncExitStack) -> None:
+        """Before the arm moves, the settings it does not need, each put to use: the detector's weights are there,
+        the recording is created, the zenoh session opens (telemetry refuses commands until start-up is done)."""
+        config = self.config
+        weights = config.detector.weights
+        if weights and not Path(weights).is_file():
+            raise ConfigError(f"detector.weights: no such file: {weights}")
+        if config.record.path:
+            self._recorder = Recorder(config.record.path, config.record, config.tool).open()
+            stack.callback(self._recorder.close)
+        self._telemetry = Telemetry(config, handler=from_asyncio(asyncio.get_running_loop(), self.command))
+        self._telemetry.open()
+        stack.callback(self._telemetry.close)
+        self._publish(self.states.snapshot)
 
     def _raise_daemon_threads(self, stack: contextlib.AsyncExitStack) -> None:
         """Every thread of this process to SCHED_FIFO below the servo loop (see the module docstring),

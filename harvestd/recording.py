@@ -23,6 +23,7 @@ chunk; a clean close writes the summary (index, statistics).
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import threading
@@ -120,7 +121,7 @@ class Recorder:
             _keep_previous(self.path)
             self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot write the recording: {exc.strerror or exc}") from None
+            raise RecordingError(f"{self.path}: cannot write the recording: {_why_not(self.path, exc)}") from None
         writer = Writer(self._file, chunk_size=self._settings.chunk_size, compression=_compression())
         writer.start(profile="", library="harvestd")
         schema_ids = {
@@ -302,6 +303,17 @@ class Recorder:
             log.error("recording stopped: %s", self.error)
             return False
         return True
+
+
+def _why_not(path: Path, exc: OSError) -> str:
+    """Why the recording cannot be created at `path`, in the terms of the path given."""
+    if exc.errno == errno.EISDIR:
+        return "it is a folder; give a file name"
+    if exc.errno == errno.ENOENT and not path.parent.exists():
+        return f"no folder {path.parent}"
+    if exc.errno == errno.ENOTDIR:
+        return f"{path.parent} is not a folder"
+    return exc.strerror or str(exc)
 
 
 def _keep_previous(path: Path) -> None:

@@ -108,6 +108,7 @@ class ServoProcess(SampleFanout):
         self._statistics: LoopStats | None = None
         self._realtime = RealtimeStatus("SCHED_OTHER", 0, "not started")
         self._ended: str | None = None  # why the child is gone, once it is
+        self._stopping = False  # stop() was called: the child's end is no fault
 
     # --- lifecycle -----------------------------------------------------------------------------------------
 
@@ -148,6 +149,7 @@ class ServoProcess(SampleFanout):
         process = self._process
         if process is None:
             return
+        self._stopping = True
         with contextlib.suppress(OSError, ValueError):
             self._post(("shutdown",))
         process.join(timeout)
@@ -291,7 +293,7 @@ class ServoProcess(SampleFanout):
         for future in pending.values():
             with contextlib.suppress(concurrent.futures.InvalidStateError):
                 future.set_exception(fault)
-        if self._status.armed:  # it died streaming: a fault for the daemon (after stop() the loop was disarmed)
+        if self._status.armed and not self._stopping:  # it died streaming: a fault for the daemon
             self._status = _Status(False, fault, False)
             self._on_event(fault)
 

@@ -223,9 +223,21 @@ def test_a_message_that_is_not_json_is_dropped_and_counted(tmp_path, caplog):
     assert any(m["level"] == foxglove.WARNING for _, m in messages["/events"])
 
 
-def test_an_unwritable_path_is_a_clear_error(tmp_path):
-    with pytest.raises(RecordingError, match=r"missing/run\.mcap: cannot write the recording: No such file"):
-        Recorder(tmp_path / "missing" / "run.mcap", SETTINGS).open()
+@pytest.mark.parametrize(
+    ("where", "why"),
+    [
+        ("{tmp}", "it is a folder; give a file name"),
+        ("{tmp}/missing/run.mcap", "no folder {tmp}/missing"),
+        ("{tmp}/a-file/run.mcap", "{tmp}/a-file is not a folder"),
+        ("/sys/run.mcap", "Permission denied"),  # sysfs: no new files, whoever asks
+    ],
+)
+def test_a_path_the_recording_cannot_be_created_at_is_a_clear_error(tmp_path, where, why):
+    (tmp_path / "a-file").write_text("")
+    path = where.format(tmp=tmp_path)
+    with pytest.raises(RecordingError) as info:
+        Recorder(path, SETTINGS).open()
+    assert str(info.value) == f"{path}: cannot write the recording: {why.format(tmp=tmp_path)}"
 
 
 KILLED_WRITER = textwrap.dedent(

@@ -1,11 +1,21 @@
-"""The interim `harvestd run`: bring-up against the simulated controller, and the one-line start-up errors."""
+"""The interim `harvestd run`: bring-up against the simulated controller, and the one-line start-up errors.
+
+A setting the daemon needs that is wrong (the recording's path, zenoh's endpoints, the detector's weights)
+is found before the arm moves: against a simulated controller in this process (a real TCP server), the
+arm is still powered off where it started, and the error is the only line on stderr.
+"""
 
 from __future__ import annotations
 
 import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
 
 from harvestd.cli import main
 from harvestd.config import Config
+from sim_drivers.arcs import RobotMode, RobotSnapshot, SimArcsThread
 
 
 def test_run_sim_powers_up_and_homes(tmp_path, capsys):
@@ -52,3 +62,95 @@ def test_a_simulator_port_in_use_is_one_line_and_exit_2(tmp_path, capsys):
     assert (
         capsys.readouterr().err == f"simulated controller: cannot listen on 127.0.0.1:{port}: Address already in use\n"
     )
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class Controller:
+    """The simulated controller in this process, so the test sees what the arm did."""
+
+    def __init__(self) -> None:
+        self.sim = SimArcsThread()
+        self.host, self.port = self.sim.start()
+
+    def state(self) -> RobotSnapshot:
+        return self.sim.state()
+
+
+@pytest.fixture
+def controller() -> Iterator[Controller]:
+    controller = Controller()
+    try:
+        yield controller
+    finally:
+        controller.sim.stop()
+
+
+def settings_file(tmp_path: Path, controller: Controller, listen: str, extra: str = "") -> Path:
+    """The daemon on `controller` (not `--sim`, so it stays in this test's hands), with the simulated camera."""
+    host, port = controller.host, controller.port
+    config = tmp_path / "config.toml"
+    config.write_text(
+        f'[arm]\nhost = "{host}"\nport = {port}\nconnect_retries = 0\n'
+        f'[camera]\ndriver = "sim"\n[zenoh]\nlisten = ["{listen}"]\n{extra}'
+    )
+    return config
+
+
+def busy_endpoint() -> tuple[socket.socket, str]:
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    return busy, f"tcp/127.0.0.1:{busy.getsockname()[1]}"
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("record a folder", "{tmp}: cannot write the recording: it is a folder; give a file name"),
+        ("record in a missing folder", "{tmp}/missing/run.mcap: cannot write the recording: no folder {tmp}/missing"),
+        ("record where nobody may write", "/sys/harvest.mcap: cannot write the recording: Permission denied"),
+        ("weights missing", "detector.weights: no such file: {tmp}/nope.pt"),
+        ("zenoh endpoint taken", "zenoh: cannot open a session (listening on {busy}): "),
+        ("zenoh endpoint garbage", '{config}: zenoh.listen: "garbage" is not a zenoh endpoint: expected '),
+    ],
+)
+def test_a_bad_setting_is_one_line_and_exit_2_before_the_arm_moves(tmp_path, capsys, controller, case, message):
+    busy, taken = busy_endpoint()
+    listen = {"zenoh endpoint taken": taken, "zenoh endpoint garbage": "garbage"}.get(
+        case, f"tcp/127.0.0.1:{free_port()}"
+    )
+    extra = f'[detector]\nweights = "{tmp_path}/nope.pt"\n' if case == "weights missing" else ""
+    config = settings_file(tmp_path, controller, listen, extra)
+    record = {
+        "record a folder": str(tmp_path),
+        "record in a missing folder": f"{tmp_path}/missing/run.mcap",
+        "record where nobody may write": "/sys/harvest.mcap",
+    }.get(case)
+    with busy:
+        status = main(["run", "--config", str(config), *(["--record", record] if record else [])])
+    out, err = capsys.readouterr()
+
+    assert status == 2
+    assert err.count("\n") == 1 and err.startswith(message.format(tmp=tmp_path, busy=taken, config=config)), err
+    assert ".rs" not in err and "Traceback" not in err
+    assert "connected" not in out and "powered up" not in out and "homed" not in out, out
+    arm = controller.state()
+    assert arm.mode is RobotMode.PowerOff and arm.q == (0.0,) * 6  # never powered up, never moved
+    assert arm.counters["moves"] == 0 and arm.counters["servo_accepted"] == 0
+
+
+def test_a_start_up_error_after_homing_is_still_one_line(tmp_path, capsys, controller):
+    weights = tmp_path / "broken.pt"
+    weights.write_bytes(b"not a model")  # there, so found only when the worker loads it, while the arm homes
+    extra = f'[detector]\nweights = "{weights}"\n'
+    config = settings_file(tmp_path, controller, f"tcp/127.0.0.1:{free_port()}", extra)
+    assert main(["run", "--config", str(config)]) == 2
+    out, err = capsys.readouterr()
+    assert err.count("\n") == 1 and str(weights) in err, err
+    assert "fault" not in out and "servo process" not in out + err, out  # its end on the way out is no fault
+    assert controller.state().servo_mode == 0  # and the arm left servo mode
