@@ -7,7 +7,8 @@ power up, read the calibrated kinematics when `arm.use_controller_kinematics`, s
 worker loading, home with moveJoint, arm the servo loop, and tell systemd READY once homed and the
 worker is loaded. Shutdown (SIGTERM, SIGINT, or the end of a `--sim` harvest): the activity is
 cancelled (a motion brakes), the servo loop brakes and leaves servo mode, zenoh is closed, the
-recording is closed with its summary; exit 0.
+recording is closed with its summary; exit 0. A recording the disk cannot take is a warning, and the
+summary line says what the file holds.
 
 The state machine (`harvestd.states`) says what the robot does; every change is published on `state`
 (repeated at 1 Hz by telemetry) and logged in the recording. One activity task runs at a time: a
@@ -176,7 +177,9 @@ class Daemon:
             for signum in (signal.SIGTERM, signal.SIGINT):
                 self._loop.remove_signal_handler(signum)
         assert self.cycle is not None
-        self._say(Summary.of(self.cycle.book.results, self.faults, self.fault_reasons).line())
+        recording = None if self._recorder is None else self._recorder.incomplete
+        notes = () if recording is None else (recording,)
+        self._say(Summary.of(self.cycle.book.results, self.faults, self.fault_reasons, notes).line())
         return 1 if self._ended_in_fault else 0
 
     def request_shutdown(self) -> None:

@@ -166,9 +166,16 @@ class Summary:
     median_cycle_time_s: float | None
     faults: int
     fault_reasons: tuple[str, ...] = ()  # of the faults held, in order
+    notes: tuple[str, ...] = ()  # what else went wrong without stopping the harvest (e.g. the recording)
 
     @classmethod
-    def of(cls, results: Sequence[TrussResult], faults: int, fault_reasons: Sequence[str] = ()) -> Summary:
+    def of(
+        cls,
+        results: Sequence[TrussResult],
+        faults: int,
+        fault_reasons: Sequence[str] = (),
+        notes: Sequence[str] = (),
+    ) -> Summary:
         cycles = [r.cycle_time_s for r in results if r.ok and r.cycle_time_s is not None]
         return cls(
             picked=sum(r.ok for r in results),
@@ -176,13 +183,15 @@ class Summary:
             median_cycle_time_s=statistics.median(cycles) if cycles else None,
             faults=faults,
             fault_reasons=tuple(fault_reasons),
+            notes=tuple(notes),
         )
 
     def line(self) -> str:
-        """`summary: picked 2 / 3 attempted, median cycle time 5.8 s, faults 1 (no_reply: ...)`."""
+        """`summary: picked 2 / 3 attempted, median cycle time 5.8 s, faults 1 (no_reply: ...); recording ...`."""
         median = "-" if self.median_cycle_time_s is None else f"{self.median_cycle_time_s:.1f} s"
         reasons = f" ({'; '.join(self.fault_reasons)})" if self.fault_reasons else ""
+        notes = "".join(f"; {note}" for note in self.notes)
         return (
             f"summary: picked {self.picked} / {self.attempted} attempted, median cycle time {median}, "
-            f"faults {self.faults}{reasons}"
+            f"faults {self.faults}{reasons}{notes}"
         )

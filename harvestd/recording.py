@@ -15,9 +15,13 @@ Producers only append to bounded deques: joint states (the bulk) to a ring that 
 samples when the writer falls behind, colour frames to a short one of their own, everything else to
 a queue that drops its oldest entry when full; drops are counted and written as a warning on
 `/events`. JPEG encoding and JSON happen on the writer thread. Chunks are closed at
-`record.chunk_size` bytes or `record.max_chunk_age_s`, whichever comes first, and every closed chunk
-is flushed to the OS at once, so a killed daemon leaves a file readable up to its last complete
-chunk; a clean close writes the summary (index, statistics).
+`record.chunk_size` bytes or `record.max_chunk_age_s`, whichever comes first, and every write goes to
+the OS at once (the file is unbuffered), so a killed daemon leaves a file readable up to its last
+complete chunk; a clean close writes the summary (index, statistics).
+
+A disk that fails (full, gone) stops the recording, never the run: a warning is logged, and on close
+the file is cut back to its last complete chunk and ended there (no summary: readers read it from the
+start), where the disk allows; `incomplete` says what the file holds.
 """
 
 from __future__ import annotations
@@ -26,17 +30,20 @@ import contextlib
 import errno
 import json
 import logging
+import os
 import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from numpy.typing import ArrayLike, NDArray
 
 from harvestd import foxglove
@@ -66,6 +73,39 @@ JPEG_QUALITY = 85
 
 class RecordingError(HarvestdError):
     """The recording file cannot be created."""
+
+
+class _RecordFile:
+    """The recording's file without a buffer: each write reaches the OS whole or raises, so what is on disk is
+    known, and a write that failed half-way can be cut off (`seal`)."""
+
+    def __init__(self, fd: int) -> None:
+        self._fd = fd
+        self._position = 0  # bytes written by whole writes
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view) :]
+        self._position += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._position
+
+    def flush(self) -> None:
+        """Nothing to do: every write has reached the OS."""
+
+    def seal(self, offset: int) -> None:
+        """Cut the file back to `offset` (the end of a chunk) and end the data there, with no summary."""
+        os.ftruncate(self._fd, offset)
+        os.lseek(self._fd, offset, os.SEEK_SET)
+        self._position = offset
+        self.write(_data_end())
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):  # the data went out with each write; nothing is left to lose here
+            os.close(self._fd)
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,23 +147,33 @@ class Recorder:
         self._images_seen = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._file: IO[bytes] | None = None
+        self._file: _RecordFile | None = None
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
         self._epoch_ns = time.time_ns() - time.monotonic_ns()  # monotonic -> wall clock, fixed for the file
+        self._offered = 0  # messages handed to the recorder
+        self._added = 0  # messages handed to the MCAP writer
+        self._chunked: tuple[int, int] | None = None  # (file offset, messages) after the last complete chunk
+        self._sealed = False
         self.written: Counter[str] = Counter()
         self.error: str | None = None  # set when writing failed; recording has then stopped
 
     # --- lifecycle -----------------------------------------------------------------------------------------
 
     def open(self) -> Recorder:
+        """Create the file (RecordingError if it cannot be) and start writing; a disk that fails from here on is
+        `self.error`."""
         try:
             _keep_previous(self.path)
-            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o644)
         except OSError as exc:
             raise RecordingError(f"{self.path}: cannot write the recording: {_why_not(self.path, exc)}") from None
-        writer = Writer(self._file, chunk_size=self._settings.chunk_size, compression=_compression())
-        writer.start(profile="", library="harvestd")
+        self._file = _RecordFile(fd)
+        stream: Any = self._file  # what mcap's writer calls of a file: write, tell, flush
+        writer = Writer(stream, chunk_size=self._settings.chunk_size, compression=_compression())
+        if not self._guard(lambda: writer.start(profile="", library="harvestd")):
+            return self
+        self._chunked = (self._file.tell(), 0)
         schema_ids = {
             name: writer.register_schema(name, "jsonschema", json.dumps(schema).encode())
             for name, schema in foxglove.SCHEMAS.items()
@@ -137,19 +187,20 @@ class Recorder:
         return self
 
     def close(self) -> None:
-        """Write what is queued, then the summary, and close the file."""
-        if self._thread is None:
+        """Write what is queued, then the summary, and close the file; where writing failed, end the file at its
+        last complete chunk instead."""
+        if self._file is None:
             return
-        self._stop.set()
-        self._thread.join()
-        self._thread = None
-        if self._writer is not None and self.error is None:
-            try:
-                self._writer.finish()
-            except OSError as exc:
-                self.error = f"{self.path}: {exc.strerror or exc}"
-        if self._file is not None:
-            self._file.close()
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+        if self.error is None:
+            self._guard(self._finish)
+        if self.error is not None:
+            self._seal()
+        self._file.close()
+        self._file = None
 
     def __enter__(self) -> Recorder:
         return self.open()
@@ -161,10 +212,49 @@ class Recorder:
     def dropped(self) -> dict[str, int]:
         return dict(self._dropped)
 
+    @property
+    def incomplete(self) -> str | None:
+        """`recording incomplete: ...` with what the file holds, once writing failed (final after `close`)."""
+        if self.error is None:
+            return None
+        if self._chunked is None:
+            holds = f"none of {self._offered} messages could be written"
+        elif self._sealed:
+            holds = f"the file holds the first {self._chunked[1]} of {self._offered} messages"
+        else:
+            holds = (
+                f"the file could not be ended: its first {self._chunked[1]} of {self._offered} messages are in "
+                "complete chunks, which `mcap recover` reads"
+            )
+        return f"recording incomplete: {self.error}; {holds}"
+
+    def _finish(self) -> None:
+        assert self._writer is not None
+        self._writer.flush()  # the last chunk: from here on only the summary is written
+        self._mark_chunked()
+        self._writer.finish()
+
+    def _seal(self) -> None:
+        """After a failed write: the file cut back to its last complete chunk and ended, if the disk allows."""
+        assert self._file is not None
+        if self._chunked is not None:
+            try:
+                self._file.seal(self._chunked[0])
+                self._sealed = True
+            except OSError as exc:
+                log.debug("recording: %s cannot be ended: %s", self.path, _strerror(exc))
+        log.info("%s", self.incomplete)
+
+    def _mark_chunked(self) -> None:
+        """Everything added so far is in complete chunks on disk."""
+        assert self._file is not None
+        self._chunked = (self._file.tell(), self._added)
+
     # --- producers (any thread; never block) ---------------------------------------------------------------
 
     def offer(self, sample: ServoSample) -> None:
         """A servo tick for `/joint_states` (the servo loop's sink interface)."""
+        self._offered += 1
         if len(self._samples) == self._samples.maxlen:
             self._dropped["/joint_states"] += 1
         self._samples.append(sample)
@@ -226,6 +316,7 @@ class Recorder:
         self._put("/events", ns, lambda: foxglove.log(ns, level, message))
 
     def _put(self, topic: str, ns: int, build: Callable[[], dict[str, Any]]) -> None:
+        self._offered += 1
         pending = self._images if topic == "/camera/color" else self._messages
         if len(pending) == pending.maxlen:
             self._dropped[pending[0].topic] += 1
@@ -247,6 +338,7 @@ class Recorder:
                 last_flush = time.monotonic()
                 if not self._guard(writer.flush):
                     return
+                self._mark_chunked()
         self._write_pending()
 
     def _write_pending(self) -> bool:
@@ -269,8 +361,8 @@ class Recorder:
         return notice is None or self._guard(lambda: self._write([notice]))
 
     def _write(self, entries: list[tuple[str, int, Callable[[], dict[str, Any]]]]) -> None:
-        writer = self._writer
-        assert writer is not None
+        writer, file = self._writer, self._file
+        assert writer is not None and file is not None
         for topic, ns, build in entries:
             try:
                 data = json.dumps(build(), separators=(",", ":"), allow_nan=False).encode()
@@ -278,10 +370,12 @@ class Recorder:
                 self._dropped[topic] += 1
                 log.error("recording: %s message dropped: %s", topic, exc)
                 continue
+            offset = file.tell()
             writer.add_message(self._channels[topic], log_time=ns, data=data, publish_time=ns)
+            self._added += 1
             self.written[topic] += 1
-        assert self._file is not None
-        self._file.flush()  # only complete chunks are outside the writer's memory: they reach the OS now
+            if file.tell() != offset:  # a chunk was closed, with this message in it
+                self._mark_chunked()
 
     def _drop_notice(self) -> tuple[str, int, Callable[[], dict[str, Any]]] | None:
         fresh = self._dropped - self._reported
@@ -299,10 +393,18 @@ class Recorder:
         try:
             action()
         except OSError as exc:
-            self.error = f"{self.path}: {exc.strerror or exc}"
-            log.error("recording stopped: %s", self.error)
+            self.error = f"{self.path}: {_strerror(exc)}"
+            log.warning("recording stopped: %s (the run goes on)", self.error)
             return False
         return True
+
+
+def _data_end() -> bytes:
+    """The end of a file that has no summary: data end, a footer pointing at no summary, the closing magic."""
+    builder = RecordBuilder()
+    DataEnd(0).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    return builder.end() + MCAP0_MAGIC
 
 
 def _why_not(path: Path, exc: OSError) -> str:
@@ -313,6 +415,10 @@ def _why_not(path: Path, exc: OSError) -> str:
         return f"no folder {path.parent}"
     if exc.errno == errno.ENOTDIR:
         return f"{path.parent} is not a folder"
+    return _strerror(exc)
+
+
+def _strerror(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
 

@@ -237,3 +237,8 @@ def test_the_lines_say_where_a_cycle_went_and_what_each_fault_was():
         "summary: picked 1 / 1 attempted, median cycle time 5.4 s, faults 2 "
         "(no_reply: 3 replies in a row later than 24 ms; camera: timeout)"
     )
+    noted = Summary.of([picked], 0, notes=["recording incomplete: /dev/full: No space left on device; none of 9"])
+    assert noted.line() == (
+        "summary: picked 1 / 1 attempted, median cycle time 5.4 s, faults 0; "
+        "recording incomplete: /dev/full: No space left on device; none of 9"
+    )

@@ -9,6 +9,7 @@ import base64
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -292,3 +293,92 @@ def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp_path)
     assert len(states) == 1000  # every chunk closed before the kill, by size or by age, is there
     assert [s["position"][0] for s in states] == pytest.approx([0.001 * i for i in range(1000)])
     assert [e["message"] for e in recovered["/events"]] == ["last words"]
+
+
+def test_a_device_that_takes_nothing_is_a_warning_never_an_exception(caplog):
+    recorder = Recorder("/dev/full", SETTINGS).open()  # writable, but every write is ENOSPC
+    for i in range(10):
+        recorder.offer(sample(i))
+    recorder.event(51.0, "after the samples")
+    recorder.close()  # no OSError out of it, whatever was buffered
+    assert recorder.error == "/dev/full: No space left on device"
+    assert recorder.incomplete == (
+        "recording incomplete: /dev/full: No space left on device; none of 11 messages could be written"
+    )
+    assert "recording stopped: /dev/full: No space left on device" in caplog.text
+
+
+SIZE_LIMITED_WRITER = textwrap.dedent(
+    """
+    import json, resource, sys, time
+    import numpy as np
+    from harvestd.config import RecordConfig
+    from harvestd.recording import Recorder
+    from harvestd.servo_loop import ServoSample
+
+    path, limit, chunk_size, count = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    # Python ignores SIGXFSZ: a write past the limit fails with EFBIG, as one fails with ENOSPC on a full disk.
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    recorder = Recorder(path, RecordConfig(chunk_size=chunk_size, max_chunk_age_s=3600.0)).open()
+    rng = np.random.default_rng(3)  # noise: it does not compress, so the file grows as the samples come
+    for i in range(count):
+        q = rng.normal(size=6)
+        q[0] = 0.001 * i
+        recorder.offer(ServoSample(10.0 + 0.008 * i, q, rng.normal(size=6), q))
+        if i % 100 == 99:
+            time.sleep(0.03)  # a servo loop's pace, roughly: the writer keeps up
+    recorder.close()
+    print(json.dumps({"incomplete": recorder.incomplete, "written": recorder.written["/joint_states"]}))
+    """
+)
+
+
+def write_size_limited(path: Path, limit: int, chunk_size: int, count: int) -> dict[str, Any]:
+    """A recorder in a process whose files cannot grow past `limit` bytes; what it said when it closed."""
+    done = subprocess.run(
+        [sys.executable, "-c", SIZE_LIMITED_WRITER, str(path), str(limit), str(chunk_size), str(count)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    return json.loads(done.stdout)
+
+
+def stock_read(path: Path) -> list[dict[str, Any]]:
+    """The joint states as `mcap`'s own reader gives them, as a user would read the file."""
+    with path.open("rb") as f:
+        return [json.loads(m.data) for _, c, m in make_reader(f).iter_messages() if c.topic == "/joint_states"]
+
+
+def test_a_disk_that_fills_mid_run_leaves_a_file_the_stock_reader_reads_to_its_last_chunk(tmp_path):
+    path = tmp_path / "full.mcap"
+    said = write_size_limited(path, limit=96 * 1024, chunk_size=16384, count=3000)
+
+    kept = int(said["incomplete"].split("the file holds the first ", 1)[1].split(" of ", 1)[0])
+    assert (
+        said["incomplete"]
+        == f"recording incomplete: {path}: File too large; the file holds the first {kept} of 3000 messages"
+    )
+    states = stock_read(path)
+    assert 0 < len(states) == kept < said["written"] <= 3000
+    assert [s["position"][0] for s in states] == pytest.approx([0.001 * i for i in range(kept)])  # the first ones
+    assert path.stat().st_size <= 96 * 1024
+
+
+def test_a_disk_that_fills_while_the_summary_is_written_loses_no_message(tmp_path):
+    whole = tmp_path / "whole.mcap"
+    write_size_limited(whole, limit=1 << 30, chunk_size=1 << 20, count=500)  # one chunk, then the summary
+    data = whole.read_bytes()
+    summary_start = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]  # the footer: start, offsets, crc
+    assert len(data) - summary_start > 4096  # the summary (schemas, indexes) is far longer than the file's end
+
+    path = tmp_path / "cut.mcap"
+    said = write_size_limited(path, limit=summary_start + 2048, chunk_size=1 << 20, count=500)
+
+    assert (
+        said["incomplete"]
+        == f"recording incomplete: {path}: File too large; the file holds the first 500 of 500 messages"
+    )
+    assert [s["position"][0] for s in stock_read(path)] == pytest.approx([0.001 * i for i in range(500)])

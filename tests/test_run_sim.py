@@ -1,5 +1,8 @@
 """The whole product, from outside: `harvestd run --sim --bunches 3 --record X.mcap` in a subprocess.
 
+Also one-truss runs whose recording the disk refuses (`/dev/full`, files that cannot grow past a size):
+the harvest's own exit status, a warning, the summary saying what the file holds, and the file read back.
+
 A second zenoh session in this test connects to the daemon's listen endpoint (a known free port, set
 in a configuration file) and collects everything under `harvestd/<robot_id>/`; then the MCAP file is
 read back. Rates are checked with wide bounds on the daemon's own timestamps (joint states) and on
@@ -12,10 +15,13 @@ from __future__ import annotations
 import base64
 import itertools
 import json
+import os
 import queue
+import re
 import socket
 import subprocess
 import sys
+import textwrap
 import time
 from collections import Counter
 from pathlib import Path
@@ -226,3 +232,53 @@ def test_the_recording_logs_every_pick(recording, run):
     for line in (line for line in run["lines"] if line.startswith("truss ")):
         assert line in events
     assert any(e.startswith("state perceiving -> planning") for e in events)
+
+
+# --- a recording the disk refuses --------------------------------------------------------------------------
+
+SIZE_LIMITED = textwrap.dedent(
+    """
+    import os, resource, sys
+    limit = int(sys.argv[1])
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))  # Python ignores SIGXFSZ: such writes fail, EFBIG
+    os.execv(sys.executable, [sys.executable, "-m", "harvestd", *sys.argv[2:]])
+    """
+)
+
+
+def harvest_one(recording: str, file_size_limit: int | None = None) -> subprocess.CompletedProcess[str]:
+    """One truss with `--record recording`, the daemon's files unable to grow past `file_size_limit` if given."""
+    command = ["run", "--sim", "--seed", str(SEED), "--bunches", "1", "--record", recording]
+    if file_size_limit is not None:
+        command = ["-c", SIZE_LIMITED, str(file_size_limit), *command]
+    else:
+        command = ["-m", "harvestd", *command]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, *command], capture_output=True, text=True, timeout=RUN_TIMEOUT_S, env=env)
+
+
+def test_a_recording_on_a_device_that_takes_nothing_is_a_warning_and_the_harvest_exits_0():
+    done = harvest_one("/dev/full")
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
+    assert "WARNING harvestd.recording: recording stopped: /dev/full: No space left on device" in done.stderr
+    summary = done.stdout.splitlines()[-1]
+    assert summary.startswith("summary: picked 1 / 1 attempted"), done.stdout
+    assert re.search(r"; recording incomplete: /dev/full: No space left on device; none of \d+ messages", summary)
+
+
+def test_a_disk_that_fills_mid_run_is_a_warning_and_leaves_what_it_took_readable(tmp_path):
+    path = tmp_path / "harvest.mcap"
+    done = harvest_one(str(path), file_size_limit=256 * 1024)
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr, done.stderr
+    assert f"recording stopped: {path}: File too large" in done.stderr
+    summary = done.stdout.splitlines()[-1]
+    assert summary.startswith("summary: picked 1 / 1 attempted"), done.stdout
+    incomplete = f"; recording incomplete: {path}: File too large; the file holds the first "
+    found = re.fullmatch(r"(\d+) of (\d+) messages", summary.partition(incomplete)[2])
+    assert found, summary
+    kept, offered = int(found[1]), int(found[2])
+    with path.open("rb") as f:
+        read = list(make_reader(f).iter_messages())
+    assert 0 < len(read) == kept < offered
