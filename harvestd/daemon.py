@@ -556,6 +556,7 @@ class Daemon:
         assert self._servo is not None
         phases: asyncio.Queue[str] = asyncio.Queue()
         self._phase_sink = phases.put_nowait
+        arrival: asyncio.Future[str] | None = None
         try:
             motion = asyncio.wrap_future(self._servo.execute(trajectory))
             while not (motion.done() and phases.empty()):
@@ -578,6 +579,8 @@ class Daemon:
             raise
         finally:
             self._phase_sink = None
+            if arrival is not None:
+                arrival.cancel()  # a stop, a shutdown or a fault ended the motion while it waited for a phase
 
     async def settle(
         self, q_target: FloatArray | None, timeout: float, tolerance: float = SETTLE_TOLERANCE_RAD

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import os
 import signal
 import socket
@@ -194,6 +195,27 @@ async def test_a_controller_fault_is_held_without_motion_until_resume_or_home(ri
     daemon.request_shutdown()
     assert await asyncio.wait_for(run, WAIT_S) == 0
     assert rig.world.held is None  # the gripper was opened on the way out of the faults
+
+
+async def test_a_stop_or_a_shutdown_mid_motion_leaves_no_task_pending(rig, caplog):
+    def phase_waits() -> list[asyncio.Task]:
+        return [t for t in asyncio.all_tasks() if not t.done() and "Queue.get" in repr(t.get_coro())]
+
+    daemon = rig.daemon()
+    run = await started(daemon)
+    for ending in ("stop", "shutdown"):
+        assert (await daemon.command("start", {})).accepted
+        await wait_for(lambda: daemon.states.state is State.APPROACHING, "the approach")
+        await wait_for(lambda: not rig.sim.state().steady, "the arm moving")
+        if ending == "stop":
+            assert (await daemon.command("stop", {})).accepted
+        else:
+            daemon.request_shutdown()
+            assert await asyncio.wait_for(run, WAIT_S) == 0
+        await asyncio.sleep(0.1)
+        assert phase_waits() == [], ending
+        gc.collect()  # a task left pending is destroyed here, and asyncio says so
+        assert "Task was destroyed but it is pending" not in caplog.text, ending
 
 
 # --- the cycle's pure parts: homing moves and plans made ahead ---------------------------------------------
