@@ -5,7 +5,8 @@ Scene: `{"version": 1, "robot": "aubo_i3", "q_init": [6], "pick_point": [3], "pl
 keys are ignored. Anything else wrong (not JSON, nested too deeply, a file over 64 MiB, a missing key,
 a wrong shape, a non-finite number or one out of range: a position beyond 100 m, a joint beyond 2 pi,
 an unknown robot model, an unsupported version) is a `SceneError` whose one-line message names the
-problem.
+problem; so is a `q_init` outside the configuration's joint limits (`check_start_pose`), a pose the arm
+cannot be in.
 
 Plan: `{"ok", "reason", "planner", "plan_time_s", "stems", "subspace", "q_pick", "nodes",
 "trajectory", "cycle_time_s"}` plus `rollout_time_s` (the controller's closed-loop rollout, reported
@@ -35,6 +36,7 @@ SCENE_VERSION = 1
 MAX_SCENE_BYTES = 64 << 20  # far above any camera crop (20k points are about 0.6 MB); bounds what is read
 MAX_POSITION_M = 100.0  # a coordinate farther from the base than this is a unit mistake, not a greenhouse
 MAX_JOINT_RAD = 2 * math.pi  # the widest joint range the configuration allows is +-360 deg
+ROUNDING_RAD = 1e-6  # a joint written at its limit to the micro-radian may round past it: not a margin
 ROBOT_MODELS: tuple[str, ...] = typing.get_args(typing.get_type_hints(ArmConfig)["model"])
 
 
@@ -92,6 +94,17 @@ def parse_scene(text: str, source: str = "scene") -> Scene:
         place_point=None if place is None else _array(place, 3, MAX_POSITION_M, "place_point", source),
         cloud=_cloud(data["cloud"], source),
     )
+
+
+def check_start_pose(scene: Scene, arm: ArmConfig, source: str) -> None:
+    """`q_init` within the joint limits of `arm`, or a SceneError naming the joint: no plan starts off limits."""
+    limits = zip(scene.q_init, arm.joint_lower_limit_deg, arm.joint_upper_limit_deg, strict=True)
+    for joint, (q, lo, hi) in enumerate(limits, start=1):
+        if not math.radians(lo) - ROUNDING_RAD <= q <= math.radians(hi) + ROUNDING_RAD:
+            raise SceneError(
+                f"{source}: q_init: joint {joint} at {math.degrees(q):.1f} deg is outside its limits "
+                f"[{lo:g}, {hi:g}] deg (arm.joint_lower_limit_deg, arm.joint_upper_limit_deg)"
+            )
 
 
 def _reject_constant(name: str) -> float:

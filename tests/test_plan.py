@@ -169,6 +169,30 @@ def test_bad_scene_files_are_one_line_errors_with_exit_2(tmp_path, capsys, mutat
     assert message in err and err.count("\n") == 1 and str(path) in err
 
 
+@pytest.mark.parametrize(("joint", "degrees"), [(2, 190.0), (5, -176.5)])
+def test_a_start_pose_outside_the_joint_limits_is_refused_as_such(tmp_path, capsys, joint, degrees):
+    q_init = np.radians(CONFIG.arm.home_deg)
+    q_init[joint - 1] = math.radians(degrees)
+    path = write(tmp_path, scene_json(q_init=q_init.tolist()))
+    assert main(["plan", str(path), "-o", str(tmp_path / "plan.json")]) == 2
+    assert capsys.readouterr().err == (
+        f"{path}: q_init: joint {joint} at {degrees:.1f} deg is outside its limits [-175, 175] deg "
+        "(arm.joint_lower_limit_deg, arm.joint_upper_limit_deg)\n"
+    )
+    assert not (tmp_path / "plan.json").exists()
+
+
+def test_a_start_pose_at_a_joint_limit_is_a_start_pose(tmp_path, capsys):
+    config = tmp_path / "config.toml"
+    config.write_text("[arm]\njoint_upper_limit_deg = [175, 175, 175, 175, 175, 60]\n")
+    q_init = np.radians(CONFIG.arm.home_deg)
+    q_init[5] = round(math.radians(60.0), 6)  # as written in a scene file: a little past the limit, by rounding
+    path = write(tmp_path, scene_json(q_init=q_init.tolist()))
+    assert main(["plan", "--config", str(config), str(path), "-o", str(tmp_path / "plan.json")]) == 0, (
+        capsys.readouterr().err
+    )
+
+
 def test_a_missing_scene_file_is_exit_2(tmp_path, capsys):
     assert main(["plan", str(tmp_path / "nowhere.json")]) == 2
     assert "cannot read" in capsys.readouterr().err

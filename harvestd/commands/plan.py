@@ -5,7 +5,8 @@ with OPS and rolls the task-priority controller out through its waypoints; the o
 OMPL's, over the same stem model, to pick configurations of their own (`harvestd.control.baselines`);
 their plans have no sub-space. A pick OPS
 refuses (no feasible sub-space, a pick point out of reach) is still a plan: `ok` false with the
-reason, exit status 0. The plan goes to `-o` or standard output.
+reason, exit status 0; a `q_init` outside the joint limits is no start the arm can have: one line, exit 2.
+The plan goes to `-o` or standard output.
 """
 
 from __future__ import annotations
@@ -17,13 +18,14 @@ import importlib.util
 from harvestd.config import Config
 from harvestd.control.pick_plan import PickPlan, plan_pick_ops
 from harvestd.errors import HarvestdError
-from harvestd.plan_file import Scene, read_scene, write_plan
+from harvestd.plan_file import Scene, check_start_pose, read_scene, write_plan
 
 
 def main(args: argparse.Namespace, config: Config) -> int:
     scene = read_scene(args.scene)
     if scene.robot is not None:
         config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, model=scene.robot))
+    check_start_pose(scene, config.arm, args.scene)
     plan = plan_ops(scene, config) if args.planner == "ops" else plan_baseline(args.planner, scene, config)
     text = write_plan(plan, args.output)
     if args.output is None:
