@@ -1,13 +1,13 @@
 """The harvesting daemon: asyncio owns the drivers, the planner's worker and telemetry, and wires the parts.
 
 Start-up: the settings the arm does not need are put to use first, before the arm moves (the detector's
-weights found, the recording created, the zenoh session opened: a bad one is one line and exit 2), then
+weights found, the zenoh session opened, the recording created: a bad one is one line and exit 2), then
 connect to the controller (bounded retries; unreachable is a `ControllerError`, one line and exit 2),
 power up, read the calibrated kinematics when `arm.use_controller_kinematics`, start the perception
 worker loading, home with moveJoint, arm the servo loop, and tell systemd READY once homed and the
 worker is loaded. Shutdown (SIGTERM, SIGINT, or the end of a `--sim` harvest): the activity is
-cancelled (a motion brakes), the servo loop brakes and leaves servo mode, zenoh is closed, the
-recording is closed with its summary; exit 0. A recording the disk cannot take is a warning, and the
+cancelled (a motion brakes), the servo loop brakes and leaves servo mode, the recording is closed
+with its summary, zenoh is closed; exit 0. A recording the disk cannot take is a warning, and the
 summary line says what the file holds.
 
 The state machine (`harvestd.states`) says what the robot does; every change is published on `state`
@@ -262,18 +262,19 @@ class Daemon:
 
     def _open_outputs(self, stack: contextlib.AsyncExitStack) -> None:
         """Before the arm moves, the settings it does not need, each put to use: the detector's weights are there,
-        the recording is created, the zenoh session opens (telemetry refuses commands until start-up is done)."""
+        the zenoh session opens (refusing commands until start-up is done), the recording is created (last: a
+        failure before it leaves the previous recording where it is)."""
         config = self.config
         weights = config.detector.weights
         if weights and not Path(weights).is_file():
             raise ConfigError(f"detector.weights: no such file: {weights}")
-        if config.record.path:
-            self._recorder = Recorder(config.record.path, config.record, config.tool).open()
-            stack.callback(self._recorder.close)
         self._telemetry = Telemetry(config, handler=from_asyncio(asyncio.get_running_loop(), self.command))
         self._telemetry.open()
         stack.callback(self._telemetry.close)
         self._publish(self.states.snapshot)
+        if config.record.path:
+            self._recorder = Recorder(config.record.path, config.record, config.tool).open()
+            stack.callback(self._recorder.close)
 
     def _raise_daemon_threads(self, stack: contextlib.AsyncExitStack) -> None:
         """Every thread of this process to SCHED_FIFO below the servo loop (see the module docstring),

@@ -154,3 +154,15 @@ def test_a_start_up_error_after_homing_is_still_one_line(tmp_path, capsys, contr
     assert err.count("\n") == 1 and str(weights) in err, err
     assert "fault" not in out and "servo process" not in out + err, out  # its end on the way out is no fault
     assert controller.state().servo_mode == 0  # and the arm left servo mode
+
+
+def test_a_start_that_fails_before_the_recording_leaves_the_last_one_where_it_is(tmp_path, capsys, controller):
+    last = tmp_path / "harvest.mcap"
+    last.write_bytes(b"the last run's recording")
+    busy, taken = busy_endpoint()
+    config = settings_file(tmp_path, controller, taken)
+    with busy:
+        assert main(["run", "--config", str(config), "--record", str(last)]) == 2
+    assert capsys.readouterr().err.startswith(f"zenoh: cannot open a session (listening on {taken}): ")
+    assert last.read_bytes() == b"the last run's recording"  # neither moved aside nor replaced
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config.toml", "harvest.mcap"]
