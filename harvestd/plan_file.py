@@ -20,12 +20,11 @@ import math
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeGuard
 
 import numpy as np
 from numpy.typing import NDArray
 
-from harvestd.config import ArmConfig
 from harvestd.control.pick_plan import PickPlan
 from harvestd.errors import HarvestdError, SceneError
 
@@ -35,12 +34,14 @@ SCENE_VERSION = 1
 MAX_SCENE_BYTES = 64 << 20  # far above any camera crop (20k points are about 0.6 MB); bounds what is read
 MAX_POSITION_M = 100.0  # a coordinate farther from the base than this is a unit mistake, not a greenhouse
 MAX_JOINT_RAD = 2 * math.pi  # the widest joint range the configuration allows is +-360 deg
-ROBOT_MODELS: tuple[str, ...] = typing.get_args(typing.get_type_hints(ArmConfig)["model"])
+# `ArmConfig.model`'s choices under a name, so that a scene's model can replace the configuration's.
+ArmModel = Literal["aubo_i3", "aubo_i5", "aubo_i10", "aubo_i12", "aubo_i16"]
+ROBOT_MODELS: tuple[ArmModel, ...] = typing.get_args(ArmModel)
 
 
 @dataclass(frozen=True)
 class Scene:
-    robot: str | None  # None: the configuration's arm.model
+    robot: ArmModel | None  # None: the configuration's arm.model
     q_init: FloatArray  # (6,)
     pick_point: FloatArray  # (3,)
     place_point: FloatArray | None  # (3,), None: the configuration's planner.place_point
@@ -80,7 +81,7 @@ def parse_scene(text: str, source: str = "scene") -> Scene:
         if key not in data:
             raise SceneError(f"{source}: missing key {key!r}")
     robot = data.get("robot")
-    if robot is not None and robot not in ROBOT_MODELS:
+    if robot is not None and not _is_model(robot):
         raise SceneError(
             f"{source}: robot: unknown model {json.dumps(robot)}; expected one of {', '.join(ROBOT_MODELS)}"
         )
@@ -92,6 +93,10 @@ def parse_scene(text: str, source: str = "scene") -> Scene:
         place_point=None if place is None else _array(place, 3, MAX_POSITION_M, "place_point", source),
         cloud=_cloud(data["cloud"], source),
     )
+
+
+def _is_model(name: object) -> TypeGuard[ArmModel]:
+    return name in ROBOT_MODELS
 
 
 def _reject_constant(name: str) -> float:

@@ -23,7 +23,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Awaitable, Callable, Mapping, Sequence
+from collections.abc import Callable, Coroutine, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -95,13 +95,13 @@ CommandHandler = Callable[[str, Mapping[str, Any]], CommandReply]
 
 def from_asyncio(
     loop: asyncio.AbstractEventLoop,
-    handler: Callable[[str, Mapping[str, Any]], Awaitable[CommandReply]],
+    handler: Callable[[str, Mapping[str, Any]], Coroutine[Any, Any, CommandReply]],
     timeout_s: float = 5.0,
 ) -> CommandHandler:
     """A command handler that runs the daemon's coroutine on its event loop (queries arrive on zenoh threads)."""
 
     def call(verb: str, args: Mapping[str, Any]) -> CommandReply:
-        future = asyncio.run_coroutine_threadsafe(handler(verb, args), loop)  # type: ignore[arg-type]
+        future = asyncio.run_coroutine_threadsafe(handler(verb, args), loop)
         try:
             return future.result(timeout_s)
         except TimeoutError:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -238,11 +238,11 @@ class Scene:
         row_of[trusses] = np.arange(len(trusses))
         for prims, hit in hits:
             win = hit.t == depth[hit.pix]
-            p, i = hit.pix[win], hit.index[win]
+            p, i = hit.pix[win], hit.primitive[win]
             label[p] = prims.label[i]
             covered[p] = True
             lit[p] = self._shade(prims, i, hit.normals(win), rays[p], depth[p])
-            owner = truss_of(prims.label[hit.index])
+            owner = truss_of(prims.label[hit.primitive])
             mine = owner >= 0
             seen[row_of[owner[mine]], hit.pix[mine]] = True
         lighting = self.greenhouse.lighting
@@ -390,7 +390,7 @@ class _Hits(NamedTuple):
 
     pix: IntArray
     t: FloatArray
-    index: IntArray
+    primitive: IntArray
     normals: Callable[[BoolArray], FloatArray]
 
 
@@ -421,7 +421,7 @@ _SRGB = np.clip(
 ).astype(np.uint8)
 
 
-def _to_srgb(linear: FloatArray) -> NDArray[np.uint8]:
+def _to_srgb(linear: NDArray[np.floating[Any]]) -> NDArray[np.uint8]:
     """Linear RGB in [0, 1] to 8-bit sRGB through a lookup table."""
     return _SRGB[(np.clip(linear, 0.0, 1.0) * (len(_SRGB) - 1)).astype(np.int32)]
 

@@ -37,7 +37,7 @@ from harvestd.benchmarking.truth.arm import LENGTHS, TruthArm, horizontal_rotati
 from harvestd.benchmarking.truth.world import ToolShape, TruthWorld
 from harvestd.config import Config
 from harvestd.vision.environment import CropBox
-from harvestd.vision.stems import StemCurve
+from harvestd.vision.stems import StemCurve, quartic
 from sim_drivers.greenhouse import GROUND_Z, WIRE_Z, Greenhouse, pick_scene
 from sim_drivers.stem_cloud import OUTLIER_FRACTION, RANGE_NOISE, sample_stem_cloud
 
@@ -139,8 +139,8 @@ def _stem(
     coef_x[0] += at[0] - np.polynomial.polynomial.polyval(at[2], coef_x)
     coef_y[0] += at[1] - np.polynomial.polynomial.polyval(at[2], coef_y)
     return StemCurve(
-        coef_x=tuple(float(c) for c in coef_x),  # type: ignore[arg-type]
-        coef_y=tuple(float(c) for c in coef_y),  # type: ignore[arg-type]
+        coef_x=quartic(coef_x),
+        coef_y=quartic(coef_y),
         z_range=(GROUND_Z, float(wire)),
         radius=float(radius),
     )

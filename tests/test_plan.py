@@ -5,20 +5,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import typing
 
 import numpy as np
 import pytest
 from stem_scenes import sample_cloud, stem
 
 from harvestd.cli import main
-from harvestd.config import Config
+from harvestd.config import ArmConfig, Config
 from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.pick_plan import plan_pick_ops
 from harvestd.control.rollout import trajectory_clearance
 from harvestd.errors import SceneError
-from harvestd.plan_file import parse_scene
+from harvestd.plan_file import ROBOT_MODELS, parse_scene
 from harvestd.streamable import make_streamable
 from sim_drivers.greenhouse import pick_scene
 
@@ -172,6 +173,10 @@ def test_bad_scene_files_are_one_line_errors_with_exit_2(tmp_path, capsys, mutat
 def test_a_missing_scene_file_is_exit_2(tmp_path, capsys):
     assert main(["plan", str(tmp_path / "nowhere.json")]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+def test_a_scene_accepts_every_model_the_configuration_does():
+    assert typing.get_args(typing.get_type_hints(ArmConfig)["model"]) == ROBOT_MODELS
 
 
 def test_parse_scene_keeps_the_values():

@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import SupportsFloat
 
 import numpy as np
 
@@ -265,8 +266,8 @@ def _finite(values: Sequence[float]) -> np.ndarray:
     return array[np.isfinite(array)]
 
 
-def _stat(function: object, values: np.ndarray) -> float:
-    return float(function(values)) if values.size else math.nan  # type: ignore[operator]
+def _stat(function: Callable[[np.ndarray], SupportsFloat], values: np.ndarray) -> float:
+    return float(function(values)) if values.size else math.nan
 
 
 def _f(value: float, width: int, digits: int) -> str:

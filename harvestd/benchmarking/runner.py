@@ -26,6 +26,7 @@ a busy shared machine inflates far less than the wall clock.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -43,6 +44,7 @@ from harvestd.config import Config
 from harvestd.control.baselines import BaselinePlan, BaselinePool, BaselineQuery, PickTask, pick_deadline_s
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
+from harvestd.control.ompl_legs import is_baseline
 from harvestd.control.ops import OpsPlan, OpsPlanner
 from harvestd.control.pick_plan import plan_pick_ops
 from sim_drivers.scene_families import BenchScene, bench_scene
@@ -105,7 +107,7 @@ def run_bench(
     picks: dict[tuple[str, int], PlannedPick] = {}
     queries: list[BaselineQuery] = []
     environment: dict[int, float] = {}
-    baselines = [p for p in planners if p != "ops"]
+    baselines = [p for p in planners if is_baseline(p)]
     for i, scene in enumerate(cases):
         ops_plan, ops_pick = _plan_ops(config, ops, scene)
         environment[scene.seed] = ops_plan.environment_time_s
@@ -116,8 +118,8 @@ def run_bench(
             (float(scene.pick_point[0]), float(scene.pick_point[1]), float(scene.pick_point[2])),
             (float(scene.place_point[0]), float(scene.place_point[1]), float(scene.place_point[2])),
         )
-        for name in baselines:
-            queries.append(BaselineQuery(name, ops_plan.stems, task, config, scene.seed))  # type: ignore[arg-type]
+        for baseline in baselines:
+            queries.append(BaselineQuery(baseline, ops_plan.stems, task, config, scene.seed))
         progress(f"scene {i + 1}/{scenes} (seed {scene.seed}, {scene.family.value}): OPS {_outcome(ops_pick)}")
     if queries:
         progress(f"{len(queries)} baseline picks on {workers} worker processes")
@@ -148,41 +150,38 @@ def _judge(
     pick: PlannedPick,
 ) -> RunRecord:
     """The pick against the scene's truth, with its cycle floor at the limits every planner is timed to."""
-    common = {
-        "planner": pick.planner,
-        "scene_seed": scene.seed,
-        "family": scene.family.value,
-        "truth": verdict.feasibility.value,
-        "truth_reason": verdict.reason,
-        "plan_time_s": pick.plan_time_s,
-        "environment_time_s": pick.environment_time_s,
-        "rollout_time_s": pick.rollout_time_s,
-        "plan_cpu_s": pick.plan_cpu_s,
-        "search": pick.search,
-    }
+    unplanned = RunRecord(
+        planner=pick.planner,
+        scene_seed=scene.seed,
+        family=scene.family.value,
+        truth=verdict.feasibility.value,
+        truth_reason=verdict.reason,
+        plan_time_s=pick.plan_time_s,
+        environment_time_s=pick.environment_time_s,
+        rollout_time_s=pick.rollout_time_s,
+        plan_cpu_s=pick.plan_cpu_s,
+        search=pick.search,
+        planned=False,
+        success=False,
+        reason=pick.reason or "no plan",
+        cycle_time_s=math.nan,
+        trajectory_s=math.nan,
+        nodes=pick.nodes,
+        min_clearance_m=math.nan,
+        pick_error_m=math.nan,
+        approach_tilt_deg=math.nan,
+        collided=False,
+    )
     if not pick.ok or pick.q is None or pick.phase is None:
-        return RunRecord(
-            **common,  # type: ignore[arg-type]
-            planned=False,
-            success=False,
-            reason=pick.reason or "no plan",
-            cycle_time_s=math.nan,
-            trajectory_s=math.nan,
-            nodes=pick.nodes,
-            min_clearance_m=math.nan,
-            pick_error_m=math.nan,
-            approach_tilt_deg=math.nan,
-            collided=False,
-        )
+        return unplanned
     check = judge.check(pick.q, pick.phase, scene.stems, scene.ground_z, scene.pick_point, scene.place_point)
-    return RunRecord(
-        **common,  # type: ignore[arg-type]
+    return dataclasses.replace(
+        unplanned,
         planned=True,
         success=check.success,
         reason=check.reason,
         cycle_time_s=pick.cycle_time_s,
         trajectory_s=pick.trajectory_s,
-        nodes=pick.nodes,
         min_clearance_m=check.min_clearance_m,
         pick_error_m=check.pick_error_m,
         approach_tilt_deg=check.approach_tilt_deg,

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import SupportsFloat
 
 import numpy as np
 from numpy.typing import NDArray
@@ -147,10 +148,10 @@ def format_report(report: SceneReport) -> str:
     return "\n".join(lines)
 
 
-def _xyz(p: object) -> str:
-    x, y, z = (float(v) for v in p)  # type: ignore[attr-defined]
+def _xyz(p: Iterable[SupportsFloat]) -> str:
+    x, y, z = (float(v) for v in p)
     return f"({x:+.3f}, {y:+.3f}, {z:+.3f})"
 
 
-def _rounded(p: object) -> list[float]:
-    return [round(float(v), 5) for v in p]  # type: ignore[attr-defined]
+def _rounded(p: Iterable[SupportsFloat]) -> list[float]:
+    return [round(float(v), 5) for v in p]

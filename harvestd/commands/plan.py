@@ -41,9 +41,12 @@ def plan_baseline(planner: str, scene: Scene, config: Config) -> PickPlan:
     if importlib.util.find_spec("harvestd.control.baselines") is None:
         raise HarvestdError(f"planner {planner!r} is not available: harvestd.control.baselines is not installed")
     from harvestd.control.baselines import plan_with_ompl
+    from harvestd.control.ompl_legs import is_baseline
 
+    if not is_baseline(planner):
+        raise HarvestdError(f"unknown planner {planner!r}")
     environment, baseline = plan_with_ompl(
-        planner,  # type: ignore[arg-type]
+        planner,
         scene.cloud,
         scene.pick_point,
         scene.q_init,

@@ -240,14 +240,15 @@ class BaselinePool:
                 while waiting and len(running) < self._workers:
                     index, query = waiting.pop()
                     receiver, sender = self._context.Pipe(duplex=False)
-                    process = self._context.Process(target=_pick_worker, args=(query, sender), daemon=True)
+                    process: BaseProcess = self._context.Process(target=_pick_worker, args=(query, sender), daemon=True)
                     process.start()
                     sender.close()
                     running[receiver] = (index, query, process, time.monotonic())
                 now = time.monotonic()
                 next_deadline = min(started for *_, started in running.values()) + self._deadline_s
-                for receiver in wait(list(running), timeout=max(0.0, next_deadline - now)):
-                    index, query, process, _ = running.pop(receiver)  # type: ignore[call-overload]
+                ready = wait(list(running), timeout=max(0.0, next_deadline - now))
+                for receiver in [r for r in running if r in ready]:
+                    index, query, process, _ = running.pop(receiver)
                     try:
                         plan = receiver.recv()
                     except EOFError:

@@ -192,7 +192,8 @@ class StemObstacles:
             return np.full(np.broadcast_shapes(a.shape, b.shape)[:-3], np.inf)
         distance, _, _ = closest_points_segments(a, b, self._hull_start, self._hull_end)  # (..., K, P + 2)
         surface = distance.min(axis=-1) - self._hull_slack - self.radii  # (..., K)
-        return surface.min(axis=-1) - np.asarray(radius, dtype=float)
+        bound: FloatArray = surface.min(axis=-1) - np.asarray(radius, dtype=float)
+        return bound
 
     def __len__(self) -> int:
         return len(self.stems)
@@ -250,7 +251,8 @@ class StemObstacles:
             return np.full(np.broadcast_shapes(np.shape(a), np.shape(b))[:-1], np.inf)
         if np.isinf(exact_below):
             d = self.segment_distances(a, b).distance  # (..., K)
-            return np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
+            exact: FloatArray = np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
+            return exact
         shape = np.broadcast_shapes(np.shape(a), np.shape(b))
         a = np.broadcast_to(np.asarray(a, dtype=float), shape).reshape(-1, 3)
         b = np.broadcast_to(np.asarray(b, dtype=float), shape).reshape(-1, 3)

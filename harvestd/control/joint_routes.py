@@ -65,7 +65,8 @@ def lattice_route(q_a: FloatArray, q_b: FloatArray, free: MoveCheck) -> list[Flo
 
 def _shortest(cost: FloatArray, goal: int) -> list[int] | None:
     """The cheapest route of moves (`cost[i, j]` > 0) from node 0 to `goal`, by Dijkstra; None if there is none."""
-    distance, previous = dijkstra(cost, indices=0, return_predecessors=True)
+    distances, predecessors = dijkstra(cost, indices=[0], return_predecessors=True)
+    distance, previous = distances[0], predecessors[0]
     if not np.isfinite(distance[goal]):
         return None
     route = [goal]

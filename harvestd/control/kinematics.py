@@ -193,7 +193,7 @@ def _distinct_modulo_tau(q: FloatArray) -> FloatArray:
     if len(q) < 2:
         return q
     diff = np.abs(_wrap(q[:, None, :] - q[None, :, :])).max(axis=-1)
-    repeat = np.triu(diff < _DISTINCT, k=1).any(axis=0)  # row j repeats an earlier row i < j
+    repeat: BoolArray = np.triu(diff < _DISTINCT, k=1).any(axis=0)  # row j repeats an earlier row i < j
     return q[~repeat]
 
 
@@ -323,7 +323,8 @@ class ArmKinematics:
         J = pin.getJointJacobian(self.model, self._data, int(frame), pin.LOCAL_WORLD_ALIGNED)
         rx, ry, rz = self._data.oMi[int(frame)].rotation @ r_local
         skew = np.array([[0.0, -rz, ry], [rz, 0.0, -rx], [-ry, rx, 0.0]])
-        return J[:3] - skew @ J[3:]  # v_point = v_origin + omega x r = J_v qd - [r]x J_w qd
+        J_point: FloatArray = J[:3] - skew @ J[3:]  # v_point = v_origin + omega x r = J_v qd - [r]x J_w qd
+        return J_point
 
     def manipulability(self, q: ArrayLike) -> float:
         """sqrt(det(J J^T)) of the TCP Jacobian (eq. 5); for the square 6x6 Jacobian that is |det J|."""
@@ -393,7 +394,8 @@ class ArmKinematics:
         shifted = q[..., None] + self._shift_table  # (N, 8, 6, 3), NaN where no shift applies
         lower, upper = self.lower[:, None], self.upper[:, None]
         joint_ok = ((shifted >= lower) & (shifted <= upper)).any(axis=-1).all(axis=-1)
-        return (valid & joint_ok).any(axis=-1).reshape(T.shape[:-2])
+        reachable: BoolArray = (valid & joint_ok).any(axis=-1).reshape(T.shape[:-2])
+        return reachable
 
     def refine(
         self, q_seed: ArrayLike, T_tcp: ArrayLike, iterations: int = 20, tolerance: float = 1e-12
@@ -407,7 +409,8 @@ class ArmKinematics:
 
     def _frame_pose(self, q: FloatArray, frame: int) -> FloatArray:
         pin.forwardKinematics(self.model, self._data, q)
-        return pin.updateFramePlacement(self.model, self._data, frame).homogeneous
+        pose: FloatArray = pin.updateFramePlacement(self.model, self._data, frame).homogeneous
+        return pose
 
     def _refine(
         self, q: FloatArray, T: FloatArray, frame: int, iterations: int = 20, tolerance: float = 1e-12
@@ -551,4 +554,5 @@ class ArmKinematics:
         offset = _wrap(gamma_ref - theta5)
         gamma = theta5 + np.where(offset < 0.0, -1.0, 1.0) * np.clip(np.abs(offset), least, np.maximum(least, most))
         cos_g, sin_g = np.cos(gamma), np.sin(gamma)
-        return np.arctan2(cos_g * X[0] + sin_g * X[1], cos_g * Y[0] + sin_g * Y[1])
+        q6: FloatArray = np.arctan2(cos_g * X[0] + sin_g * X[1], cos_g * Y[0] + sin_g * Y[1])
+        return q6

@@ -17,7 +17,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeGuard
 
 import numpy as np
 import ompl.base as ob
@@ -34,13 +34,18 @@ BASELINES: tuple[BaselineName, ...] = ("rrtconnect", "aorrtc", "prmstar")
 _PRM_GOALS = 3  # goals PRM* is tried on, one at a time
 
 
+def is_baseline(name: str) -> TypeGuard[BaselineName]:
+    """`name` is one of the OMPL baselines."""
+    return name in BASELINES
+
+
 def seed_process(seed: int) -> None:
     """Seed OMPL's sampling once per process, before any planner exists; silence its logging."""
     ou.setLogLevel(ou.LOG_NONE)  # failures come back as reasons; AORRTC logs a false error on straight paths
     ou.RNG.setSeed(int(seed))
 
 
-class _SweptMotionValidator(ob.MotionValidator):
+class _SweptMotionValidator(ob.MotionValidator):  # type: ignore[misc]  # OMPL's bindings carry no types
     """OMPL's motion check through `SweptCheck`: certified, vectorised, once per motion."""
 
     def __init__(self, si: ob.SpaceInformation, check: SweptCheck) -> None:

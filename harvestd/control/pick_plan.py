@@ -31,9 +31,16 @@ FloatArray = NDArray[np.float64]
 
 
 class JointStream(Protocol):
-    dt: float
-    q: FloatArray
-    phase: tuple[str, ...]
+    """Any planner's joint stream: a sample every `dt` (s), `q` (N, 6) in rad, a phase per sample."""
+
+    @property
+    def dt(self) -> float: ...
+
+    @property
+    def q(self) -> FloatArray: ...
+
+    @property
+    def phase(self) -> tuple[str, ...]: ...
 
 
 @dataclass(frozen=True)

@@ -358,8 +358,9 @@ def _distances(q: FloatArray) -> FloatArray:
     length2 = float(chord @ chord)
     if length2 > 0.0:
         t = np.clip(inner @ chord / length2, 0.0, 1.0)
-        return np.linalg.norm(inner - t[:, None] * chord, axis=1)
-    return np.linalg.norm(inner, axis=1)
+        inner = inner - t[:, None] * chord
+    distances: FloatArray = np.linalg.norm(inner, axis=1)
+    return distances
 
 
 def _simplify(q: FloatArray, tolerance: float) -> list[int]:

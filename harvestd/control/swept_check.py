@@ -56,7 +56,8 @@ class SweptCheck:
     coarse: float = 0.2  # m of sweep between the configurations evaluated first on a long motion
 
     def sweep(self, q_a: FloatArray, q_b: FloatArray) -> FloatArray:
-        return np.abs(np.asarray(q_b) - np.asarray(q_a)) @ np.asarray(self.lever_arm)
+        sweep: FloatArray = np.abs(np.asarray(q_b) - np.asarray(q_a)) @ np.asarray(self.lever_arm)
+        return sweep
 
     def is_free(self, q: FloatArray) -> BoolArray:
         """(n,) True where configurations (n, 6) keep more than the margin."""

@@ -49,6 +49,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -242,7 +243,7 @@ def control_tick(
     yaw_rate = params.yaw_gain * e_o[2]
 
     # Eq. 7-9, 14: obstacle avoidance at the execution point.
-    qd_avoid = np.zeros(6)
+    qd_avoid: NDArray[np.floating[Any]] = np.zeros(6)
     if nearest is not None:
         clearance = nearest.clearance - params.gripper_radius
         gain = avoidance_gain(clearance, params)
@@ -311,7 +312,8 @@ def joint_rates(q: ArrayLike, direction: ArrayLike, kinematics: ArmKinematics) -
     primary = J_d_pinv @ np.concatenate((np.asarray(direction, dtype=float), np.zeros(2)))
     J_yaw = J[5] @ (np.eye(6) - J_d_pinv @ J_d)
     rates = primary - J_yaw * (float(J[5] @ primary) / (float(J_yaw @ J_yaw) + _YAW_DAMPING**2))
-    return np.abs(rates)
+    speeds: FloatArray = np.abs(rates)
+    return speeds
 
 
 def _collision_query(
@@ -376,7 +378,8 @@ def _approach_speed(distance: float, arrival_speed: float, params: ControllerPar
 def orientation_error(R_current: FloatArray, R_target: FloatArray) -> FloatArray:
     """Eq. 12: (n_c × n_d + o_c × o_d + a_c × a_d) / 2, the rotation (base frame, to first order) from the
     current tool axes (columns of R_current) to the target's."""
-    return 0.5 * sum(_cross(R_current[:, i], R_target[:, i]) for i in range(3))
+    n, o, a = (_cross(R_current[:, i], R_target[:, i]) for i in range(3))
+    return 0.5 * (n + o + a)
 
 
 def avoidance_gain(clearance: float, params: ControllerParams) -> float:

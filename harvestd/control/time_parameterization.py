@@ -247,7 +247,8 @@ class _FinalLine:
 
 
 def _concatenate(*parts: tuple[FloatArray, FloatArray, FloatArray]) -> tuple[FloatArray, FloatArray, FloatArray]:
-    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[return-value]
+    q, qd, qdd = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    return q, qd, qdd
 
 
 class _Tracker:

@@ -60,7 +60,7 @@ class JsonStreamDecoder:
     def buffered(self) -> int:
         return len(self._buffer)
 
-    def feed(self, data: bytes) -> list[Any | JsonParseError]:
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Any | JsonParseError]:
         self._buffer += data
         out: list[Any | JsonParseError] = []
         while self._buffer:

@@ -52,7 +52,7 @@ class Letterbox:
     def apply(self, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """The letterboxed image, `size` x `size` x channels."""
         new_w, new_h = self.resized_size
-        resized = image
+        resized: cv2.typing.MatLike = image
         if (new_w, new_h) != (image.shape[1], image.shape[0]):
             shrinking = new_w < image.shape[1]
             resized = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)

@@ -35,7 +35,7 @@ from harvestd.config import DetectorConfig
 from harvestd.errors import HarvestdError
 from harvestd.vision.boxes import Letterbox, batched_nms, cxcywh_to_xyxy
 from harvestd.vision.model_io import error_summary, is_torchscript_archive, load_onnx, load_torchscript, load_weights
-from harvestd.vision.yolo import YoloExport, fuse_batchnorm
+from harvestd.vision.yolo import YoloExport, fuse_batchnorm, with_memory_format
 
 SHIPPED_WEIGHTS = "truss_yolo.pt"
 TORCHSCRIPT_SUFFIXES = (".torchscript", ".ts", ".jit")
@@ -99,7 +99,7 @@ class Detector:
                 f"detector.input_size: {config.input_size} is not a multiple of 32 (the network's stride)"
             )
         module = YoloExport(fuse_batchnorm(weights.net), config.input_size).eval()
-        return cls(_torch_model(module.to(memory_format=torch.channels_last)), config, str(path))
+        return cls(_torch_model(with_memory_format(module, torch.channels_last)), config, str(path))
 
     def detect(self, color: NDArray[np.uint8]) -> tuple[Detection, ...]:
         """All detections above `score_threshold` in an RGB image, best first within each class."""
@@ -118,8 +118,8 @@ class Detector:
         image_boxes[:, 0::2] = np.clip(image_boxes[:, 0::2], -0.5, width - 0.5)
         image_boxes[:, 1::2] = np.clip(image_boxes[:, 1::2], -0.5, height - 0.5)
         detections = tuple(
-            Detection(self.config.class_names[int(c)], float(s), tuple(float(v) for v in box))  # type: ignore[arg-type]
-            for box, s, c in zip(image_boxes, scores[kept], classes[kept], strict=True)
+            Detection(self.config.class_names[int(c)], float(s), (float(x0), float(y0), float(x1), float(y1)))
+            for (x0, y0, x1, y1), s, c in zip(image_boxes, scores[kept], classes[kept], strict=True)
         )
         return self._without_nested_pick_points(detections)
 
@@ -222,6 +222,6 @@ def _torch_model(module: torch.nn.Module) -> RawModel:
 def _onnx_model(net: cv2.dnn.Net) -> RawModel:
     def run(image: NDArray[np.uint8]) -> NDArray[np.float32]:
         net.setInput(cv2.dnn.blobFromImage(image, scalefactor=1.0 / 255.0))
-        return net.forward()
+        return np.asarray(net.forward(), dtype=np.float32)
 
     return run

@@ -44,6 +44,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -341,13 +342,15 @@ def _fit_clusters(clusters: Sequence[_PointSet], eye_xy: FloatArray, limits: Ste
             fits.append(ClusterFit((), reason, None))
             continue
         single = next(singles)
-        if single.is_thin(limits):
-            fits.append(ClusterFit((single.stem,), None, single.residual, (cluster.points,)))  # type: ignore[arg-type]
+        stem = single.thin_stem(limits)
+        if stem is not None:
+            fits.append(ClusterFit((stem,), None, single.residual, (cluster.points,)))
             continue
         split = _split_into_tubes(cluster.points, eye_xy, limits)
         if split:
             residual = max(fit.residual for fit in split)
-            fits.append(ClusterFit(tuple(f.stem for f in split), None, residual, tuple(f.points for f in split)))  # type: ignore[misc]
+            stems = tuple(f.stem for f in split if f.stem is not None)  # all of them: split tubes are thin
+            fits.append(ClusterFit(stems, None, residual, tuple(f.points for f in split)))
         else:
             fits.append(_enclosing_tube(cluster.points, limits, single.residual))
     return fits
@@ -361,9 +364,13 @@ class _TubeFit:
     axis: _ScaledAxis | None = None
     at_radius_limit: bool = False  # the fit wanted the thickest tube allowed
 
+    def thin_stem(self, limits: StemLimits) -> StemCurve | None:
+        """The stem when the tube is one: it fits its points within `max_residual` without wanting to be thicker."""
+        thin = self.residual <= limits.max_residual and not self.at_radius_limit
+        return self.stem if thin else None
+
     def is_thin(self, limits: StemLimits) -> bool:
-        """One stem: a tube that fits its points within `max_residual` without wanting to be thicker."""
-        return self.stem is not None and self.residual <= limits.max_residual and not self.at_radius_limit
+        return self.thin_stem(limits) is not None
 
     def surface_distance(self, points: FloatArray) -> FloatArray:
         """Horizontal distance of each point from the tube's axis at its height, minus the radius."""
@@ -638,8 +645,9 @@ def join_fragments(
                 pairs.append((gap, i, j))
         for _, i, j in sorted(pairs):
             fit = _fit_tube(np.concatenate((members[i], members[j])), eye, limits)
-            if fit.is_thin(limits):
-                stems[i], members[i] = fit.stem, fit.points  # type: ignore[assignment]
+            stem = fit.thin_stem(limits)
+            if stem is not None:
+                stems[i], members[i] = stem, fit.points
                 del stems[j], members[j]
                 joined = True
                 break
@@ -669,13 +677,16 @@ def _enclosing_tube(points: FloatArray, limits: StemLimits, thin_residual: float
     return ClusterFit((), f"{2000 * radius:.0f} mm thick, more than {2000 * limits.max_radius:.0f} mm", None)
 
 
-def _absolute_z(coef_scaled: FloatArray, mid: float, half: float) -> tuple[float, float, float, float, float]:
+def _absolute_z(
+    coef_scaled: NDArray[np.floating[Any]], mid: float, half: float
+) -> tuple[float, float, float, float, float]:
     """Coefficients of sum c_k ((z - mid) / half)^k as a quartic in absolute z (binomial expansion)."""
     coef = [0.0] * 5
     for k, c in enumerate(coef_scaled.tolist()):
         for j in range(k + 1):
             coef[j] += c * math.comb(k, j) * (-mid) ** (k - j) / half**k
-    return tuple(coef)  # type: ignore[return-value]
+    c0, c1, c2, c3, c4 = coef
+    return c0, c1, c2, c3, c4
 
 
 def _cluster_point_sets(

@@ -9,8 +9,9 @@ stem's whole length), so planner, checks and truth share one geometry.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, SupportsFloat
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -59,11 +60,17 @@ class StemCurve:
     @classmethod
     def from_json(cls, data: dict[str, Any], default_radius: float = 0.008) -> StemCurve:
         return cls(
-            coef_x=tuple(float(c) for c in data["coef_x"]),  # type: ignore[arg-type]
-            coef_y=tuple(float(c) for c in data["coef_y"]),  # type: ignore[arg-type]
+            coef_x=quartic(data["coef_x"]),
+            coef_y=quartic(data["coef_y"]),
             z_range=(float(data["z_range"][0]), float(data["z_range"][1])),
             radius=float(data.get("radius", default_radius)),
         )
+
+
+def quartic(coef: Iterable[SupportsFloat]) -> tuple[float, float, float, float, float]:
+    """Five coefficients a0..a4 as the plain floats a `StemCurve` holds."""
+    a0, a1, a2, a3, a4 = (float(c) for c in coef)
+    return a0, a1, a2, a3, a4
 
 
 def _polyval(coef: tuple[float, ...], z: Any) -> Any:

@@ -33,7 +33,7 @@ from harvestd.config import Config
 from harvestd.drivers.camera import RgbdFrame
 from harvestd.errors import HarvestdError
 from harvestd.vision.boxes import PAD_VALUE, Letterbox
-from harvestd.vision.yolo import STRIDE, YoloNet, decode_boxes
+from harvestd.vision.yolo import STRIDE, YoloNet, decode_boxes, with_memory_format
 from sim_drivers.d415 import SimulatedD415, TrussLabel
 from sim_drivers.greenhouse import generate_greenhouse
 
@@ -250,7 +250,7 @@ def _transform_boxes(
     return clipped[keep], classes[keep]
 
 
-def _jitter_colour(image: NDArray[np.uint8], rng: np.random.Generator, aug: Augmentation) -> NDArray[np.uint8]:
+def _jitter_colour(image: cv2.typing.MatLike, rng: np.random.Generator, aug: Augmentation) -> NDArray[np.uint8]:
     hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.float32)
     hsv[..., 0] = (hsv[..., 0] + rng.uniform(-aug.hue_deg, aug.hue_deg) / 2.0) % 180.0
     hsv[..., 1] *= rng.uniform(1 - aug.saturation, 1 + aug.saturation)
@@ -259,9 +259,9 @@ def _jitter_colour(image: NDArray[np.uint8], rng: np.random.Generator, aug: Augm
         1 - aug.channel_gain, 1 + aug.channel_gain, size=3
     )
     contrast = rng.uniform(1 - aug.contrast, 1 + aug.contrast)
-    rgb = (rgb * gain - 128.0) * contrast + 128.0
-    rgb += rng.normal(0.0, rng.uniform(0.0, aug.noise_sigma), size=rgb.shape)
-    return np.clip(rgb, 0, 255).astype(np.uint8)
+    shaded = (rgb * gain - 128.0) * contrast + 128.0
+    shaded += rng.normal(0.0, rng.uniform(0.0, aug.noise_sigma), size=shaded.shape)
+    return np.clip(shaded, 0, 255).astype(np.uint8)
 
 
 def assign_targets(samples: Sequence[LabelledImage], grid: tuple[int, int]) -> GridTargets:
@@ -280,16 +280,16 @@ def assign_targets(samples: Sequence[LabelledImage], grid: tuple[int, int]) -> G
             for r, c in ((row, col), (row, side_col), (side_row, col)):
                 if 0 <= r < rows and 0 <= c < cols and area < owner_area[r, c]:
                     owner[r, c], owner_area[r, c] = k, area
-        r, c = np.nonzero(owner >= 0)
-        k = owner[r, c]
-        b = sample.boxes[k]
-        image_ids.append(np.full(len(k), index))
-        cell_rows.append(r)
-        cell_cols.append(c)
+        owned_rows, owned_cols = np.nonzero(owner >= 0)
+        owned = owner[owned_rows, owned_cols]
+        b = sample.boxes[owned]
+        image_ids.append(np.full(len(owned), index))
+        cell_rows.append(owned_rows)
+        cell_cols.append(owned_cols)
         targets.append(
             np.stack([(b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2, b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]], 1)
         )
-        labels.append(sample.classes[k])
+        labels.append(sample.classes[owned])
     return GridTargets(
         image=torch.from_numpy(np.concatenate(image_ids)).long(),
         row=torch.from_numpy(np.concatenate(cell_rows)).long(),
@@ -361,7 +361,7 @@ def train_network(
     rng = np.random.default_rng(settings.seed)
     canvas = settings.canvas
     grid = (canvas[1] // STRIDE, canvas[0] // STRIDE)
-    net = YoloNet(num_classes).to(memory_format=torch.channels_last).train()
+    net = with_memory_format(YoloNet(num_classes), torch.channels_last).train()
     ema = AveragedModel(net, avg_fn=_ramped_ema(settings.ema_decay, settings.ema_warmup_steps), use_buffers=True)
     optimiser = torch.optim.AdamW(net.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
     steps_per_epoch = math.ceil(len(samples) / settings.batch_size)
@@ -392,14 +392,16 @@ def train_network(
             on_epoch_end(epoch + 1, ema.module)
     trained = ema.module
     assert isinstance(trained, YoloNet)
-    return trained.to(memory_format=torch.contiguous_format).eval()
+    return with_memory_format(trained, torch.contiguous_format).eval()
 
 
-def _ramped_ema(decay: float, warmup_steps: int) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]:
+def _ramped_ema(
+    decay: float, warmup_steps: int
+) -> Callable[[torch.Tensor, torch.Tensor, torch.Tensor | int], torch.Tensor]:
     """EMA whose decay ramps up from 0 (as YOLOv5's): a fixed decay would keep the random initial weights
     in the average for most of a short training."""
 
-    def average(averaged: torch.Tensor, current: torch.Tensor, updates: torch.Tensor) -> torch.Tensor:
+    def average(averaged: torch.Tensor, current: torch.Tensor, updates: torch.Tensor | int) -> torch.Tensor:
         d = decay * (1.0 - math.exp(-float(updates) / warmup_steps))
         return averaged * d + current * (1.0 - d)
 

@@ -15,7 +15,9 @@ y, width, height in input pixels; objectness; class probabilities), which is als
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import torch
 from torch import nn
@@ -36,11 +38,12 @@ class YoloArch:
         return {"widths": list(self.widths), "neck": self.neck}
 
     @classmethod
-    def from_json(cls, data: dict[str, object]) -> YoloArch:
-        widths = tuple(int(w) for w in data["widths"])  # type: ignore[attr-defined]
+    def from_json(cls, data: Mapping[str, Any]) -> YoloArch:
+        widths = tuple(int(w) for w in data["widths"])
         if len(widths) != 5 or not all(w > 0 for w in widths):
             raise ValueError(f"expected 5 positive stage widths, got {widths}")
-        return cls(widths=widths, neck=int(data["neck"]))  # type: ignore[arg-type]
+        w1, w2, w3, w4, w5 = widths
+        return cls(widths=(w1, w2, w3, w4, w5), neck=int(data["neck"]))
 
 
 def conv_bn_silu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
@@ -131,6 +134,9 @@ class YoloExport(nn.Module):
     arange/meshgrid that OpenCV's DNN importer might not follow.
     """
 
+    gx: torch.Tensor  # buffers: cell columns and rows, [1, cells * cells]
+    gy: torch.Tensor
+
     def __init__(self, net: YoloNet, input_size: int) -> None:
         super().__init__()
         self.net = net
@@ -151,7 +157,18 @@ def fuse_batchnorm(net: YoloNet) -> YoloNet:
     """A copy with every BatchNorm folded into its convolution: the same function, faster on a CPU."""
     fused = copy.deepcopy(net).eval()
     for module in fused.modules():
-        if isinstance(module, nn.Sequential) and len(module) == 3 and isinstance(module[1], nn.BatchNorm2d):
-            module[0] = fuse_conv_bn_eval(module[0], module[1])
+        if not (isinstance(module, nn.Sequential) and len(module) == 3):
+            continue
+        conv, norm = module[0], module[1]
+        if isinstance(conv, nn.Conv2d) and isinstance(norm, nn.BatchNorm2d):
+            module[0] = fuse_conv_bn_eval(conv, norm)
             module[1] = nn.Identity()
     return fused
+
+
+ModuleT = TypeVar("ModuleT", bound=nn.Module)
+
+
+def with_memory_format(module: ModuleT, memory_format: torch.memory_format) -> ModuleT:
+    """`module.to(memory_format=...)`, which torch accepts but its type hints leave out."""
+    return module.to(memory_format=memory_format)  # type: ignore[call-overload]

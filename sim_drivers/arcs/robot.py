@@ -329,10 +329,11 @@ class SimRobot:
         if code != OK:
             self.counters["servo_refused"] += 1
             return code
-        fresh = (
-            self._servo_target is not None and self._time <= self._servo_stale_at + period
-        )  # a stream, not a restart
-        self._servo_velocity = (q - self._servo_target) / period if fresh else np.zeros(6)
+        previous = self._servo_target
+        if previous is not None and self._time <= self._servo_stale_at + period:  # a stream, not a restart
+            self._servo_velocity = (q - previous) / period
+        else:
+            self._servo_velocity = np.zeros(6)
         self._servo_target = q.copy()
         self._servo_period = period
         self._servo_stale_at = self._time + SERVO_FEED_FORWARD_PERIODS * period

@@ -12,10 +12,11 @@ import hashlib
 import json
 import multiprocessing
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -85,14 +86,14 @@ class TruthVerdict:
         }
 
     @classmethod
-    def from_json(cls, data: dict[str, object]) -> TruthVerdict:
+    def from_json(cls, data: Mapping[str, Any]) -> TruthVerdict:
         theta = data.get("witness_theta")
         up = data.get("witness_y_up")
         return cls(
             Feasibility(str(data["feasibility"])),
             str(data["reason"]),
-            float(data["search_time_s"]),  # type: ignore[arg-type]
-            None if theta is None else float(theta),  # type: ignore[arg-type]
+            float(data["search_time_s"]),
+            None if theta is None else float(theta),
             None if up is None else bool(up),
         )
 
