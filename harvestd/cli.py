@@ -1,6 +1,6 @@
-"""The `harvestd` command line (SPEC section 3).
+"""The `harvestd` command line (`docs/interfaces.md`).
 
-Arguments are declared here, in one place, because they are the external contract. Each command's
+Arguments are declared here, in one place, because they are the external interface. Each command's
 work lives in `harvestd/commands/<name>.py` as `main(args, config) -> int`, imported only when that
 command runs, so that `harvestd --help` does not load torch. Errors a user can cause (`HarvestdError`) print one line to
 stderr and exit 2.

@@ -1,4 +1,4 @@
-"""The scene file (input of `harvestd plan`) and the plan file (its output), exactly as SPEC section 3.
+"""The scene file (input of `harvestd plan`) and the plan file (its output), as `docs/formats.md` has them.
 
 Scene: `{"version": 1, "robot": "aubo_i3", "q_init": [6], "pick_point": [3], "place_point": [3],
 "cloud": [[x, y, z], ...]}`; `robot` and `place_point` may be left out (the configuration's), other

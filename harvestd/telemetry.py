@@ -1,4 +1,4 @@
-"""Telemetry and commands on zenoh (SPEC section 3), JSON payloads under `harvestd/<robot_id>/`.
+"""Telemetry and commands on zenoh (`docs/interfaces.md`), JSON payloads under `harvestd/<robot_id>/`.
 
 - `joint_state`: every servo tick, `{"t", "q", "qd", "q_cmd"}`, drained from the servo loop's sample ring
   by a publisher thread of this module, so the servo thread only appends to a deque;

@@ -167,7 +167,7 @@ class PickScene:
         return len(stems_near(self.greenhouse.stems, self.pick_point))
 
     def to_scene_json(self) -> dict[str, Any]:
-        """The SPEC's scene file (input of `harvestd plan`)."""
+        """The scene file (input of `harvestd plan`, `docs/formats.md`)."""
         return {
             "version": 1,
             "robot": self.robot,

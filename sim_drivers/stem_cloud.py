@@ -1,4 +1,4 @@
-"""The raw obstacle cloud of the stems as the D415 sees it: the `cloud` of the SPEC's scene file.
+"""The raw obstacle cloud of the stems as the D415 sees it: the `cloud` of a scene file (`docs/formats.md`).
 
 Points fall on the half of each stem's surface that faces the camera, uniformly in image space (as
 depth pixels do: denser where the stem is nearer), inside the crop box around the pick point. Depth

@@ -128,7 +128,7 @@ async def test_typed_getters_return_checked_values(client):
     assert await client.safety_mode() is SafetyMode.NORMAL
     pose = await client.tcp_pose()
     assert pose.shape == (6,)
-    # At q = 0 the flange is at (0, -(d2 + d6), d1 + a2 + a3 + d5) (SPEC section 2, aubo_i3).
+    # At q = 0 the flange is at (0, -(d2 + d6), d1 + a2 + a3 + d5) (docs/formats.md, aubo_i3).
     np.testing.assert_allclose(pose[:3], [0.0, -(0.119 + 0.094), 0.157 + 0.266 + 0.2565 + 0.1025], atol=1e-9)
     np.testing.assert_allclose(await client.joint_max_speeds(), ArmConfig().joint_max_speed)
     np.testing.assert_allclose(await client.joint_max_accelerations(), ArmConfig().joint_max_acceleration)

@@ -18,15 +18,15 @@ from harvestd.control.transforms import (
     pose_to_matrix,
 )
 
-# SPEC section 2, typed again here so the test does not read the module's own table: d1, d2, a2, a3, d5, d6.
-SPEC_LENGTHS = {
+# docs/formats.md, typed again here so the test does not read the module's own table: d1, d2, a2, a3, d5, d6.
+DOC_LENGTHS = {
     "aubo_i3": (0.157, 0.119, 0.266, 0.2565, 0.1025, 0.094),
     "aubo_i5": (0.122, 0.1215, 0.408, 0.376, 0.1025, 0.094),
     "aubo_i10": (0.1632, 0.2013, 0.647, 0.6005, 0.1025, 0.094),
     "aubo_i12": (0.163, 0.191, 0.580, 0.5525, 0.1175, 0.1035),
     "aubo_i16": (0.163, 0.191, 0.480, 0.370, 0.1175, 0.1035),
 }
-MODELS = list(SPEC_LENGTHS)
+MODELS = list(DOC_LENGTHS)
 LIMIT = math.radians(175.0)
 POSE_TOLERANCE = 1e-9
 
@@ -62,8 +62,8 @@ def plain_dh_frames(alpha, a, d, offset, q, beta=(0.0,) * 6):
     return np.stack(frames)
 
 
-def spec_table(model):
-    d1, d2, a2, a3, d5, d6 = SPEC_LENGTHS[model]
+def doc_table(model):
+    d1, d2, a2, a3, d5, d6 = DOC_LENGTHS[model]
     alpha = (0, -math.pi / 2, math.pi, math.pi, -math.pi / 2, math.pi / 2)
     offset = (math.pi, -math.pi / 2, 0, -math.pi / 2, 0, 0)
     return alpha, (0, 0, a2, a3, 0, 0), (d1, d2, 0, 0, d5, d6), offset
@@ -89,10 +89,10 @@ def is_near_singular(kin: ArmKinematics, q: np.ndarray, margin: float = 1e-3) ->
 
 
 @pytest.mark.parametrize("model", MODELS)
-def test_flange_at_zero_is_where_spec_says(model):
-    d1, d2, a2, a3, d5, d6 = SPEC_LENGTHS[model]
+def test_flange_at_zero_is_where_the_docs_say(model):
+    d1, d2, a2, a3, d5, d6 = DOC_LENGTHS[model]
     expected = np.array([0.0, -(d2 + d6), d1 + a2 + a3 + d5])
-    plain = plain_dh_frames(*spec_table(model), np.zeros(6))[6]
+    plain = plain_dh_frames(*doc_table(model), np.zeros(6))[6]
     np.testing.assert_allclose(plain[:3, 3], expected, atol=1e-12)
     np.testing.assert_allclose(arm(model).fk_flange(np.zeros(6)), plain, atol=1e-12)
 
@@ -102,7 +102,7 @@ def test_frames_match_plain_dh_product(model):
     kin = arm(model)
     rng = np.random.default_rng(1)
     for q in rng.uniform(-LIMIT, LIMIT, (50, 6)):
-        plain = plain_dh_frames(*spec_table(model), q)
+        plain = plain_dh_frames(*doc_table(model), q)
         np.testing.assert_allclose(kin.frame_poses(q), plain, atol=1e-12)
         np.testing.assert_allclose(kin.fk_flange(q), plain[6], atol=1e-12)
         tool = np.eye(4)
@@ -317,7 +317,7 @@ def test_wrist_flipped_singularity_with_wide_limits():
 @pytest.mark.parametrize("height", [0.1, 0.35, 0.6])
 def test_shoulder_singularity_with_the_wrist_point_in_the_plane_of_axes_1_and_2(height):
     kin = arm()
-    d2, d6 = SPEC_LENGTHS["aubo_i3"][1], SPEC_LENGTHS["aubo_i3"][5]
+    d2, d6 = DOC_LENGTHS["aubo_i3"][1], DOC_LENGTHS["aubo_i3"][5]
     R = Rotation.from_euler("ZYX", [0.3, 1.0, 0.4]).as_matrix()
     wrist = np.array([0.0, -d2, height])  # at distance d2 from the J1 axis: the two q1 branches merge
     T = np.eye(4)
@@ -332,7 +332,7 @@ def test_unreachable_poses_give_no_solution():
     kin = arm()
     far = approach_pose([0.0, -1.5, 0.3], 0.0)
     assert kin.ik(far).shape == (0, 6)
-    d6 = SPEC_LENGTHS["aubo_i3"][5]
+    d6 = DOC_LENGTHS["aubo_i3"][5]
     on_axis = np.eye(4)
     on_axis[:3, 3] = [0.0, 0.0, 0.4 - d6]  # wrist point on the J1 axis: out of reach with the d2 offset
     assert kin.ik_flange(on_axis).shape == (0, 6)
@@ -359,7 +359,7 @@ def test_reachable_agrees_with_ik():
 
 # Calibrated tables (getKinematicsParam)
 
-SPEC_I5_REPLY = {
+DOC_I5_REPLY = {
     "a": [0, -0.000126, 0.40863, 0.37576, -0.00019, 0.000037],
     "alpha": [0, -math.pi / 2, math.pi, math.pi, -math.pi / 2, math.pi / 2],
     "d": [0.122, 0.12155, -0.0000477, 0.0000477, 0.10288, 0.116],
@@ -369,9 +369,9 @@ SPEC_I5_REPLY = {
 
 
 def calibrated_reply():
-    """The SPEC's i5 example with real=true-like offsets on every angle, beta included."""
+    """The i5 example of docs/interfaces.md with real=true-like offsets on every angle, beta included."""
     rng = np.random.default_rng(7)
-    reply = dict(SPEC_I5_REPLY)
+    reply = dict(DOC_I5_REPLY)
     for key in ("alpha", "theta", "beta"):
         reply[key] = list(np.array(reply[key]) + rng.normal(0.0, 1e-3, 6))
     return reply
@@ -394,7 +394,7 @@ def test_from_controller_reads_the_columns_and_models_beta():
 def test_closed_form_seed_and_refine_reach_calibrated_poses():
     calibrated = arm(dh=DHParams.from_controller(calibrated_reply()))
     # seeds may fall just outside the limits that the calibrated solution respects
-    nominal = arm(dh=DHParams.from_controller(SPEC_I5_REPLY | {"a": [0, 0, 0.40863, 0.37576, 0, 0]}), limit=2 * np.pi)
+    nominal = arm(dh=DHParams.from_controller(DOC_I5_REPLY | {"a": [0, 0, 0.40863, 0.37576, 0, 0]}), limit=2 * np.pi)
     assert nominal.closed_form_exact
     rng = np.random.default_rng(9)
     tried = 0
@@ -432,10 +432,10 @@ def test_refine_reports_an_unreachable_target():
 @pytest.mark.parametrize(
     ("reply", "message"),
     [
-        ({k: v for k, v in SPEC_I5_REPLY.items() if k != "d"}, "missing 'd'"),
-        (SPEC_I5_REPLY | {"a": [0, 0, 0.4]}, "a: expected 6 finite numbers"),
-        (SPEC_I5_REPLY | {"alpha": [0, "x", 0, 0, 0, 0]}, "alpha: expected 6 finite numbers"),
-        (SPEC_I5_REPLY | {"theta": [math.nan, 0, 0, 0, 0, 0]}, "theta: expected 6 finite numbers"),
+        ({k: v for k, v in DOC_I5_REPLY.items() if k != "d"}, "missing 'd'"),
+        (DOC_I5_REPLY | {"a": [0, 0, 0.4]}, "a: expected 6 finite numbers"),
+        (DOC_I5_REPLY | {"alpha": [0, "x", 0, 0, 0, 0]}, "alpha: expected 6 finite numbers"),
+        (DOC_I5_REPLY | {"theta": [math.nan, 0, 0, 0, 0, 0]}, "theta: expected 6 finite numbers"),
         ([1, 2, 3], "expected an object"),
     ],
 )
@@ -445,7 +445,7 @@ def test_from_controller_names_what_is_wrong(reply, message):
 
 
 def test_missing_beta_means_zero():
-    reply = {k: v for k, v in SPEC_I5_REPLY.items() if k != "beta"}
+    reply = {k: v for k, v in DOC_I5_REPLY.items() if k != "beta"}
     assert DHParams.from_controller(reply).beta == (0.0,) * 6
 
 

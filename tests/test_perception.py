@@ -130,7 +130,7 @@ def test_train_detector_command_writes_loadable_weights(tmp_path: Path) -> None:
     Detector.from_config(DetectorConfig(weights=str(output)))  # loads and passes the output check
 
 
-def test_perceive_json_is_the_spec_object_with_small_errors() -> None:
+def test_perceive_json_is_the_documented_object_with_small_errors() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "harvestd", "perceive", "--seed", str(SEED), "--json"],
         capture_output=True,

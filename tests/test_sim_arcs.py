@@ -13,9 +13,9 @@ from sim_arcs_client import RawClient, running, start_server, wait_for
 
 from sim_drivers.arcs import SimArmParams
 
-# SPEC section 2: modified DH, columns alpha(i-1), a(i-1), d(i), theta offset, for the aubo_i3.
+# docs/formats.md: modified DH, columns alpha(i-1), a(i-1), d(i), theta offset, for the aubo_i3.
 D1, D2, A2, A3, D5, D6 = 0.157, 0.119, 0.266, 0.2565, 0.1025, 0.094
-SPEC_DH_I3 = [
+DOC_DH_I3 = [
     (0.0, 0.0, D1, math.pi),
     (-math.pi / 2, 0.0, D2, -math.pi / 2),
     (math.pi, A2, 0.0, 0.0),
@@ -251,10 +251,10 @@ async def test_motion_needs_running(client):
 # ---- geometry and configuration ----
 
 
-def spec_flange(q: np.ndarray) -> np.ndarray:
-    """Plain numpy product of the SPEC's DH chain: RotX(alpha) TransX(a) RotZ(q + offset) TransZ(d)."""
+def doc_flange(q: np.ndarray) -> np.ndarray:
+    """Plain numpy product of the documented DH chain: RotX(alpha) TransX(a) RotZ(q + offset) TransZ(d)."""
     T = np.eye(4)
-    for (alpha, a, d, offset), qi in zip(SPEC_DH_I3, q, strict=True):
+    for (alpha, a, d, offset), qi in zip(DOC_DH_I3, q, strict=True):
         ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(qi + offset), math.sin(qi + offset)
         rot_x = np.array([[1, 0, 0, 0], [0, ca, -sa, 0], [0, sa, ca, 0], [0, 0, 0, 1]])
         trans_x = np.array([[1, 0, 0, a], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
@@ -272,15 +272,15 @@ def zyx_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
     return Rz @ Ry @ Rx
 
 
-async def test_tcp_pose_is_the_flange_of_the_spec_dh_chain(client):
+async def test_tcp_pose_is_the_flange_of_the_documented_dh_chain(client):
     pose = await client.call("rob1.RobotState.getTcpPose")
-    assert np.allclose(pose[:3], [0.0, -(D2 + D6), D1 + A2 + A3 + D5], atol=1e-4)  # SPEC: the flange at q = 0
+    assert np.allclose(pose[:3], [0.0, -(D2 + D6), D1 + A2 + A3 + D5], atol=1e-4)  # the flange at q = 0
     rng = np.random.default_rng(3)
     for _ in range(10):
         q = rng.uniform(-3.0, 3.0, 6)
         assert await client.call("Sim.setJointPositions", q.tolist()) == 0
         pose = await client.call("rob1.RobotState.getTcpPose")
-        expected = spec_flange(q)
+        expected = doc_flange(q)
         assert np.linalg.norm(np.asarray(pose[:3]) - expected[:3, 3]) < 1e-4
         assert np.allclose(zyx_matrix(*pose[3:]), expected[:3, :3], atol=1e-6)
 
@@ -288,10 +288,10 @@ async def test_tcp_pose_is_the_flange_of_the_spec_dh_chain(client):
 async def test_kinematics_param_nominal_and_calibrated(server, client):
     nominal = await client.call("rob1.RobotConfig.getKinematicsParam", False)
     assert set(nominal) == {"a", "alpha", "d", "theta", "beta"}
-    assert np.allclose(nominal["alpha"], [row[0] for row in SPEC_DH_I3])
-    assert np.allclose(nominal["a"], [row[1] for row in SPEC_DH_I3])
-    assert np.allclose(nominal["d"], [row[2] for row in SPEC_DH_I3])
-    assert np.allclose(nominal["theta"], [row[3] for row in SPEC_DH_I3])
+    assert np.allclose(nominal["alpha"], [row[0] for row in DOC_DH_I3])
+    assert np.allclose(nominal["a"], [row[1] for row in DOC_DH_I3])
+    assert np.allclose(nominal["d"], [row[2] for row in DOC_DH_I3])
+    assert np.allclose(nominal["theta"], [row[3] for row in DOC_DH_I3])
     assert nominal["beta"] == [0.0] * 6
     real = await client.call("rob1.RobotConfig.getKinematicsParam", True)
     for key in ("a", "d"):
@@ -310,7 +310,7 @@ async def test_kinematics_param_nominal_and_calibrated(server, client):
         await other.stop()
 
 
-async def test_joint_limits_of_the_spec(client):
+async def test_joint_limits_are_the_i3_defaults(client):
     assert await client.call("rob1.RobotConfig.getJointMaxSpeeds") == [2.596, 2.596, 2.596, 3.110, 3.110, 3.110]
     assert await client.call("rob1.RobotConfig.getJointMaxAccelerations") == [8.0] * 6
 

@@ -38,7 +38,7 @@ def ring(centre: np.ndarray, radius: float, count: int) -> list[StemCurve]:
     return [vertical(centre[0] + radius * math.cos(a), centre[1] + radius * math.sin(a)) for a in angles]
 
 
-def test_the_two_transcriptions_of_the_contract_agree():
+def test_the_two_transcriptions_of_the_arm_model_agree():
     assert LENGTHS == MODEL_LENGTHS
     q = np.random.default_rng(0).uniform(-3.0, 3.0, (40, 6))
     frames = ARM.frames(q)

@@ -16,7 +16,7 @@ distance to within ~3 um for stems bending with radii >= 1 m (tested against den
 Signed distance of a capsule (segment a-b, radius rc) to a stem (radius rs):
 `distance(segment, stem axis) - rc - rs`, negative when they overlap.
 
-Robot. `RobotCapsules` places the capsules of SPEC section 2 from the DH frames of
+Robot. `RobotCapsules` places the capsules of `docs/formats.md` from the DH frames of
 `ArmKinematics.frame_poses(q)`: the gripper (`tool.radius`, flange to TCP), the wrist and forearm
 (`tool.link_radius`, between the origins of DH frames 3-4, 4-5, 5-6) and, while held, the truss: a
 vertical capsule (`tool.truss_radius`) from `truss_top` to `truss_bottom` below the TCP.
@@ -386,7 +386,7 @@ class StemSamples:
 
 @dataclass(frozen=True)
 class RobotCapsules:
-    """The robot's collision capsules (SPEC section 2), placed from DH frame poses."""
+    """The robot's collision capsules (`[tool]` in config.toml), placed from DH frame poses."""
 
     tool_length: float
     gripper_radius: float

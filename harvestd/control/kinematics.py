@@ -1,6 +1,6 @@
 """AUBO i-series kinematics: a Pinocchio model of the modified-DH chain and its closed-form inverse.
 
-The chain (SPEC section 2) is Craig's modified DH, link `i` being
+The chain (`docs/formats.md`) is Craig's modified DH, link `i` being
 `RotX(alpha[i]) TransX(a[i]) RotY(beta[i]) RotZ(q[i] + theta_offset[i]) TransZ(d[i])`, where
 `alpha[i]`, `a[i]` are the table's `alpha(i-1)`, `a(i-1)`. `beta` is the parallel-axis calibration
 angle (Hayati) of the controller's `getKinematicsParam`; it is zero on the published tables. Each
@@ -104,7 +104,7 @@ def _angle_deviation(angle: float, nominal: float) -> float:
 
 @dataclass(frozen=True)
 class DHParams:
-    """Modified (Craig) DH table, one entry per joint in the SPEC table's row order (index 0 = joint 1).
+    """Modified (Craig) DH table, one entry per joint in the documented table's row order (index 0 = joint 1).
 
     `alpha[k]` and `a[k]` are that row's `alpha(i-1)` and `a(i-1)`; `beta[k]` tilts the joint's axis about
     the intermediate y axis (the calibration of parallel axes), applied after `a[k]`.

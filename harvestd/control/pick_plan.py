@@ -54,7 +54,7 @@ class SubspaceChoice:
 
 @dataclass(frozen=True)
 class PickPlan:
-    """What the plan file says about one pick (SPEC section 3)."""
+    """What the plan file says about one pick (`docs/formats.md`)."""
 
     ok: bool
     reason: str | None

@@ -1,4 +1,4 @@
-"""Asyncio client of the AUBO ARCS JSON-RPC controller (SPEC section 2), for everything but the servo stream.
+"""Asyncio client of the AUBO ARCS JSON-RPC controller (`docs/interfaces.md`), for all but the servo stream.
 
 One TCP connection carries many calls at once: each request gets an id and a future, and one reader task
 routes replies to them. Every call has a deadline, so a controller that stops answering costs a timeout,
@@ -341,7 +341,7 @@ class AuboRpcClient:
     def _method(self, service: str, name: str) -> str:
         return f"{self.robot}.{service}.{name}"
 
-    # --- typed calls (SPEC section 2) ----------------------------------------------------------------------
+    # --- typed calls -----------------------------------------------------------------------------------------
 
     async def robot_names(self) -> tuple[str, ...]:
         return await self._checked("getRobotNames", (), as_names)
@@ -403,7 +403,7 @@ class AuboRpcClient:
         return await self._command(self._method("MotionControl", "setServoModeSelect"), [int(mode)])
 
     async def servo_mode(self) -> int:
-        """The current servo mode (compare with `ServoMode`); the controller may know more modes than SPEC's."""
+        """The current servo mode (compare with `ServoMode`); the controller may know modes it does not name."""
         return await self._checked(self._method("MotionControl", "getServoModeSelect"), (), as_int)
 
     async def servo_joint(

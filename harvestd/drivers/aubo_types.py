@@ -60,7 +60,7 @@ class SafetyMode(enum.StrEnum):
 
     @property
     def allows_motion(self) -> bool:
-        """SPEC: servo commands only while safety is Normal or ReducedMode."""
+        """Servo commands go only while safety is Normal or ReducedMode."""
         return self in (SafetyMode.NORMAL, SafetyMode.REDUCED_MODE)
 
 
@@ -194,7 +194,7 @@ class DriverHealth:
 
 @dataclass(frozen=True)
 class KinematicsParam:
-    """`RobotConfig.getKinematicsParam`: the modified-DH columns in joint order (SPEC section 2)."""
+    """`RobotConfig.getKinematicsParam`: the modified-DH columns in joint order (`docs/formats.md`)."""
 
     a: tuple[float, ...]  # a(i-1)
     alpha: tuple[float, ...]  # alpha(i-1)

@@ -49,7 +49,7 @@ class StemCurve:
         return d[0] if zs.ndim == 0 else d
 
     def to_json(self) -> dict[str, Any]:
-        """The plan file's form (SPEC section 3); the radius travels too."""
+        """The plan file's form (`docs/formats.md`), radius included."""
         return {
             "coef_x": list(self.coef_x),
             "coef_y": list(self.coef_y),

@@ -1,4 +1,4 @@
-"""A simulated AUBO ARCS controller: a real TCP server speaking the JSON-RPC of SPEC section 2.
+"""A simulated AUBO ARCS controller: a real TCP server speaking the JSON-RPC of `docs/interfaces.md`.
 
 It models the controller rather than recording calls: power and safety state machines with timed
 transitions, a 5 ms motion cycle that integrates planned moves (synchronized trapezoids) and planned

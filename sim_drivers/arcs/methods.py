@@ -1,6 +1,6 @@
 """The method table: ARCS method names and their positional parameters, bound to the controller model.
 
-`rob1.*` are the controller methods of SPEC section 2. `Sim.*` are the simulator's own fault
+`rob1.*` are the controller methods of `docs/interfaces.md`. `Sim.*` are the simulator's own fault
 injection and inspection calls; their effects on replies and connections start after their own
 reply has been queued (so `Sim.setReplyCorruption` never corrupts its own answer, `Sim.stall` answers
 at once and then freezes, `Sim.closeConnections` answers and then closes). Their own reply still

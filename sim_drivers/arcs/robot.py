@@ -20,7 +20,7 @@ modelled; queued moves run one after another). Servo mode 1 is planned servo: ea
 replaces the target, which the joints track within their speed and acceleration limits. Servo mode
 and planned moves exclude each other (-1). A joint jump over `servo_max_jump_deg` from the last
 accepted target (from the current position for the first target) is refused with -5. There is no
-servo watchdog (SPEC): when a stream stops, the arm settles on its last target within its
+servo watchdog (as on the real controller): when a stream stops, the arm settles on its last target within its
 acceleration limit (a stream that ends at speed overshoots by about v^2 / 2a). `stop_joint(acc)`
 brakes every joint at `acc` and drops queued moves; `stop_move(quick, all_tasks)` brakes at the
 hard-stop rate (quick) or the acceleration limit, and keeps queued moves unless `all_tasks`.

@@ -2,6 +2,6 @@
 
 Nothing here imports the planners' code (`harvestd.control`, `harvestd.vision`'s models): the arm's
 kinematics, the capsules, the distances to the stems, the proofs of infeasibility and the search for
-a pick are written again from the contract (SPEC section 2), so that a planner's mistake cannot also
-be the judge's. Tests hold the two sides against each other.
+a pick are written again from the documented arm and tool (`docs/formats.md`), so that a planner's
+mistake cannot also be the judge's. Tests hold the two sides against each other.
 """

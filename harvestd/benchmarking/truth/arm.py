@@ -1,4 +1,4 @@
-"""The arm as the truth sees it: the contract's modified-DH chain, its frames and a numeric inverse.
+"""The arm as the truth sees it: the documented modified-DH chain, its frames and a numeric inverse.
 
 Link i is `RotX(alpha(i-1)) TransX(a(i-1)) RotZ(q_i + offset_i) TransZ(d_i)`; the TCP lies
 `tool_length` along the flange's z axis. The inverse is Levenberg-Marquardt from many seeds at once:
@@ -18,7 +18,7 @@ from harvestd.config import Config
 
 FloatArray = NDArray[np.float64]
 
-# The contract's table (SPEC section 2): d1, d2, a2, a3, d5, d6 per model, metres.
+# The published table (`docs/formats.md`, the arm model): d1, d2, a2, a3, d5, d6 per model, metres.
 LENGTHS = {
     "aubo_i3": (0.157, 0.119, 0.266, 0.2565, 0.1025, 0.094),
     "aubo_i5": (0.122, 0.1215, 0.408, 0.376, 0.1025, 0.094),

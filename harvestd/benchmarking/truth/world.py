@@ -3,10 +3,10 @@
 A stem is its curve `x(z), y(z)` (the quartics of its `StemCurve`) over its z range, cut into chords
 every `_CHORD` of height; each chord carries how far the curve strays from it (sampled finely), so
 that a distance to the chord less that slack never overstates the distance to the curve. The robot
-is the contract's capsules (SPEC section 2): the gripper from the flange to the TCP, the wrist and
-forearm between the origins of frames 5-6, 4-5 and 3-4, and, while held, the truss hanging under the
-TCP. A capsule's clearance is its axis's distance to a stem's axis less both radii; to the ground,
-its lowest axis point's height above it less its radius.
+is the capsules of `docs/formats.md` (collision geometry): the gripper from the flange to the TCP,
+the wrist and forearm between the origins of frames 5-6, 4-5 and 3-4, and, while held, the truss
+hanging under the TCP. A capsule's clearance is its axis's distance to a stem's axis less both radii;
+to the ground, its lowest axis point's height above it less its radius.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ _RELEVANT = 1.6  # m: stems farther than this from the base's axis at every heig
 
 @dataclass(frozen=True)
 class ToolShape:
-    """The contract's capsules of the tool and the held truss."""
+    """The documented capsules of the tool and the held truss."""
 
     length: float
     radius: float
