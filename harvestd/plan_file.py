@@ -1,4 +1,4 @@
-"""The scene file (input of `harvestd plan`) and the plan file (its output), exactly as SPEC section 3.
+"""The scene file (input of `harvestd plan`) and the plan file (its output), as `docs/formats.md` has them.
 
 Scene: `{"version": 1, "robot": "aubo_i3", "q_init": [6], "pick_point": [3], "place_point": [3],
 "cloud": [[x, y, z], ...]}`; `robot` and `place_point` may be left out (the configuration's), other
@@ -21,7 +21,7 @@ import math
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, TypeGuard
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,12 +37,14 @@ MAX_SCENE_BYTES = 64 << 20  # far above any camera crop (20k points are about 0.
 MAX_POSITION_M = 100.0  # a coordinate farther from the base than this is a unit mistake, not a greenhouse
 MAX_JOINT_RAD = 2 * math.pi  # the widest joint range the configuration allows is +-360 deg
 ROUNDING_RAD = 1e-6  # a joint written at its limit to the micro-radian may round past it: not a margin
-ROBOT_MODELS: tuple[str, ...] = typing.get_args(typing.get_type_hints(ArmConfig)["model"])
+# `ArmConfig.model`'s choices under a name, so that a scene's model can replace the configuration's.
+ArmModel = Literal["aubo_i3", "aubo_i5", "aubo_i10", "aubo_i12", "aubo_i16"]
+ROBOT_MODELS: tuple[ArmModel, ...] = typing.get_args(ArmModel)
 
 
 @dataclass(frozen=True)
 class Scene:
-    robot: str | None  # None: the configuration's arm.model
+    robot: ArmModel | None  # None: the configuration's arm.model
     q_init: FloatArray  # (6,)
     pick_point: FloatArray  # (3,)
     place_point: FloatArray | None  # (3,), None: the configuration's planner.place_point
@@ -82,7 +84,7 @@ def parse_scene(text: str, source: str = "scene") -> Scene:
         if key not in data:
             raise SceneError(f"{source}: missing key {key!r}")
     robot = data.get("robot")
-    if robot is not None and robot not in ROBOT_MODELS:
+    if robot is not None and not _is_model(robot):
         raise SceneError(
             f"{source}: robot: unknown model {json.dumps(robot)}; expected one of {', '.join(ROBOT_MODELS)}"
         )
@@ -105,6 +107,10 @@ def check_start_pose(scene: Scene, arm: ArmConfig, source: str) -> None:
                 f"{source}: q_init: joint {joint} at {math.degrees(q):.1f} deg is outside its limits "
                 f"[{lo:g}, {hi:g}] deg (arm.joint_lower_limit_deg, arm.joint_upper_limit_deg)"
             )
+
+
+def _is_model(name: object) -> TypeGuard[ArmModel]:
+    return name in ROBOT_MODELS
 
 
 def _reject_constant(name: str) -> float:

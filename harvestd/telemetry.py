@@ -1,4 +1,4 @@
-"""Telemetry and commands on zenoh (SPEC section 3), JSON payloads under `harvestd/<robot_id>/`.
+"""Telemetry and commands on zenoh (`docs/interfaces.md`), JSON payloads under `harvestd/<robot_id>/`.
 
 - `joint_state`: every servo tick, `{"t", "q", "qd", "q_cmd"}`, drained from the servo loop's sample ring
   by a publisher thread of this module, so the servo thread only appends to a deque;
@@ -24,7 +24,7 @@ import logging
 import re
 import threading
 import time
-from collections.abc import Awaitable, Callable, Mapping, Sequence
+from collections.abc import Callable, Coroutine, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -98,13 +98,13 @@ CommandHandler = Callable[[str, Mapping[str, Any]], CommandReply]
 
 def from_asyncio(
     loop: asyncio.AbstractEventLoop,
-    handler: Callable[[str, Mapping[str, Any]], Awaitable[CommandReply]],
+    handler: Callable[[str, Mapping[str, Any]], Coroutine[Any, Any, CommandReply]],
     timeout_s: float = 5.0,
 ) -> CommandHandler:
     """A command handler that runs the daemon's coroutine on its event loop (queries arrive on zenoh threads)."""
 
     def call(verb: str, args: Mapping[str, Any]) -> CommandReply:
-        future = asyncio.run_coroutine_threadsafe(handler(verb, args), loop)  # type: ignore[arg-type]
+        future = asyncio.run_coroutine_threadsafe(handler(verb, args), loop)
         try:
             return future.result(timeout_s)
         except TimeoutError:

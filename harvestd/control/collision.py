@@ -16,7 +16,7 @@ distance to within ~3 um for stems bending with radii >= 1 m (tested against den
 Signed distance of a capsule (segment a-b, radius rc) to a stem (radius rs):
 `distance(segment, stem axis) - rc - rs`, negative when they overlap.
 
-Robot. `RobotCapsules` places the capsules of SPEC section 2 from the DH frames of
+Robot. `RobotCapsules` places the capsules of `docs/formats.md` from the DH frames of
 `ArmKinematics.frame_poses(q)`: the gripper (`tool.radius`, flange to TCP), the wrist and forearm
 (`tool.link_radius`, between the origins of DH frames 3-4, 4-5, 5-6) and, while held, the truss: a
 vertical capsule (`tool.truss_radius`) from `truss_top` to `truss_bottom` below the TCP.
@@ -192,7 +192,8 @@ class StemObstacles:
             return np.full(np.broadcast_shapes(a.shape, b.shape)[:-3], np.inf)
         distance, _, _ = closest_points_segments(a, b, self._hull_start, self._hull_end)  # (..., K, P + 2)
         surface = distance.min(axis=-1) - self._hull_slack - self.radii  # (..., K)
-        return surface.min(axis=-1) - np.asarray(radius, dtype=float)
+        bound: FloatArray = surface.min(axis=-1) - np.asarray(radius, dtype=float)
+        return bound
 
     def __len__(self) -> int:
         return len(self.stems)
@@ -250,7 +251,8 @@ class StemObstacles:
             return np.full(np.broadcast_shapes(np.shape(a), np.shape(b))[:-1], np.inf)
         if np.isinf(exact_below):
             d = self.segment_distances(a, b).distance  # (..., K)
-            return np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
+            exact: FloatArray = np.min(d - self.radii - np.asarray(radius, dtype=float)[..., None], axis=-1)
+            return exact
         shape = np.broadcast_shapes(np.shape(a), np.shape(b))
         a = np.broadcast_to(np.asarray(a, dtype=float), shape).reshape(-1, 3)
         b = np.broadcast_to(np.asarray(b, dtype=float), shape).reshape(-1, 3)
@@ -384,7 +386,7 @@ class StemSamples:
 
 @dataclass(frozen=True)
 class RobotCapsules:
-    """The robot's collision capsules (SPEC section 2), placed from DH frame poses."""
+    """The robot's collision capsules (`[tool]` in config.toml), placed from DH frame poses."""
 
     tool_length: float
     gripper_radius: float

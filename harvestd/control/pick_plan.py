@@ -32,9 +32,16 @@ FloatArray = NDArray[np.float64]
 
 
 class JointStream(Protocol):
-    dt: float
-    q: FloatArray
-    phase: tuple[str, ...]
+    """Any planner's joint stream: a sample every `dt` (s), `q` (N, 6) in rad, a phase per sample."""
+
+    @property
+    def dt(self) -> float: ...
+
+    @property
+    def q(self) -> FloatArray: ...
+
+    @property
+    def phase(self) -> tuple[str, ...]: ...
 
 
 @dataclass(frozen=True)
@@ -48,7 +55,7 @@ class SubspaceChoice:
 
 @dataclass(frozen=True)
 class PickPlan:
-    """What the plan file says about one pick (SPEC section 3)."""
+    """What the plan file says about one pick (`docs/formats.md`)."""
 
     ok: bool
     reason: str | None

@@ -20,7 +20,7 @@ modelled; queued moves run one after another). Servo mode 1 is planned servo: ea
 replaces the target, which the joints track within their speed and acceleration limits. Servo mode
 and planned moves exclude each other (-1). A joint jump over `servo_max_jump_deg` from the last
 accepted target (from the current position for the first target) is refused with -5. There is no
-servo watchdog (SPEC): when a stream stops, the arm settles on its last target within its
+servo watchdog (as on the real controller): when a stream stops, the arm settles on its last target within its
 acceleration limit (a stream that ends at speed overshoots by about v^2 / 2a). `stop_joint(acc)`
 brakes every joint at `acc` and drops queued moves; `stop_move(quick, all_tasks)` brakes at the
 hard-stop rate (quick) or the acceleration limit, and keeps queued moves unless `all_tasks`.
@@ -329,10 +329,11 @@ class SimRobot:
         if code != OK:
             self.counters["servo_refused"] += 1
             return code
-        fresh = (
-            self._servo_target is not None and self._time <= self._servo_stale_at + period
-        )  # a stream, not a restart
-        self._servo_velocity = (q - self._servo_target) / period if fresh else np.zeros(6)
+        previous = self._servo_target
+        if previous is not None and self._time <= self._servo_stale_at + period:  # a stream, not a restart
+            self._servo_velocity = (q - previous) / period
+        else:
+            self._servo_velocity = np.zeros(6)
         self._servo_target = q.copy()
         self._servo_period = period
         self._servo_stale_at = self._time + SERVO_FEED_FORWARD_PERIODS * period
