@@ -14,7 +14,6 @@ import json
 import math
 import re
 import tomllib
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -306,7 +305,7 @@ def _build(cls: type, raw: dict[str, Any], source: str, prefix: str) -> Any:
     for name, value in raw.items():
         key = f"{prefix}{name}"
         hint = hints[name]
-        if dataclasses.is_dataclass(hint):
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             if not isinstance(value, dict):
                 raise ConfigError(f"{source}: {key}: expected a table, got {_show(value)}")
             values[name] = _build(hint, value, source, prefix=f"{key}.")
@@ -336,7 +335,7 @@ def _convert(value: Any, hint: Any, meta: typing.Mapping[str, Any], source: str,
             return tuple(_scalar(v, element, lo, hi) for v in value)
         except ValueError:
             raise ConfigError(f"{source}: {key}: expected {what}, got {_show(value)}") from None
-    if isinstance(hint, type | types.UnionType):
+    if isinstance(hint, type):
         try:
             return _scalar(value, hint, lo, hi)
         except ValueError:

@@ -35,7 +35,7 @@ from ruckig import (
 )
 
 if TYPE_CHECKING:
-    from harvestd.config import Config
+    from harvestd.config import ArmConfig, Config
 
 FloatArray = NDArray[np.float64]
 
@@ -54,14 +54,14 @@ class JointLimits:
     max_jerk: tuple[float, ...]
 
     @classmethod
-    def from_arm_config(cls, arm: object) -> JointLimits:
+    def from_arm_config(cls, arm: ArmConfig) -> JointLimits:
         """From `harvestd.config.ArmConfig` (degrees there, radians here)."""
         return cls(
-            lower=tuple(np.radians(arm.joint_lower_limit_deg)),  # type: ignore[attr-defined]
-            upper=tuple(np.radians(arm.joint_upper_limit_deg)),  # type: ignore[attr-defined]
-            max_velocity=tuple(arm.joint_max_speed),  # type: ignore[attr-defined]
-            max_acceleration=tuple(arm.joint_max_acceleration),  # type: ignore[attr-defined]
-            max_jerk=tuple(arm.joint_max_jerk),  # type: ignore[attr-defined]
+            lower=tuple(np.radians(arm.joint_lower_limit_deg)),
+            upper=tuple(np.radians(arm.joint_upper_limit_deg)),
+            max_velocity=tuple(arm.joint_max_speed),
+            max_acceleration=tuple(arm.joint_max_acceleration),
+            max_jerk=tuple(arm.joint_max_jerk),
         )
 
     @classmethod

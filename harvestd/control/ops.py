@@ -46,7 +46,7 @@ import weakref
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -390,7 +390,7 @@ class OpsPlanner:
         # only those (the others fall to W_U whatever their way out).
         ups = (False, True) if p.either_way_up else (False,)
         at_pick = np.stack([self.kinematics.reachable(approach_poses(pick, yaws, up)) for up in ups], axis=1)
-        live = at_pick.any(axis=1)
+        live: BoolArray = np.any(at_pick, axis=1)
         sweeps = Sweeps(stems, pick, p.sweep, p.lifts)
         entry_back = self._back_distance(pick, body_direction(yaws)[:, :2], p.entry_distance)
         entry, entry_tip = np.full(len(yaws), -np.inf), np.full(len(yaws), -np.inf)
@@ -406,7 +406,7 @@ class OpsPlanner:
             reachable_up[rows, k] = self._reachable_waypoints(
                 pick, yaws[rows], up, exits.lift[rows], exits.direction[rows]
             )
-        reachable = reachable_up.any(axis=1)
+        reachable: BoolArray = np.any(reachable_up, axis=1)
 
         survivors = [
             (j, up) for j in np.flatnonzero(has_exit & enters) for k, up in enumerate(ups) if reachable_up[j, k]
@@ -489,8 +489,11 @@ class OpsPlanner:
 
         failures: dict[tuple[int, float], Rejection] = {}
         clear = {id(c) for c in best}
-        ranked = [c for c in sorted(candidates, key=lambda c: -c.score) if verdict.get(c.sub_space) is not None]
-        ranked = [c for c in ranked if c.score <= verdict[c.sub_space].score]  # checked, or not yet, by the arm test
+        ranked = [  # checked, or not yet, by the arm test
+            c
+            for c in sorted(candidates, key=lambda c: -c.score)
+            if (best_in := verdict.get(c.sub_space)) is not None and c.score <= best_in.score
+        ]
         tried = self._clear_ones(ranked, clear, obstacles, _MAX_PATH_TRIES)
         # The cheapest search that frees any candidate's moves, over the best few candidates in score order,
         # then over the rest: a lower candidate whose moves are straight is taken before a better one that
@@ -899,6 +902,7 @@ class OpsPlanner:
                 checked[key] = self._free(x, y, holding_truss, scene)
             return checked[key]
 
+        route: list[FloatArray] | None
         for level in Search if search is None else (search,):
             if level is Search.STRAIGHT:
                 route = [] if free(q_a, q_b) else None
@@ -1042,7 +1046,7 @@ class OpsPlanner:
         solutions = self._within_margin(self.kinematics.ik(approach_poses(point, theta, y_up), q_ref))
         if not len(solutions):
             return None
-        q = solutions[0]
+        q: FloatArray = solutions[0]
         if float(np.max(np.abs(q - q_ref))) > _BRANCH_STEP or np.any(
             np.sign(q[_SINGULAR_AT_ZERO]) != np.sign(q_ref[_SINGULAR_AT_ZERO])
         ):
@@ -1053,7 +1057,10 @@ class OpsPlanner:
         """Eq. 5 for configurations (n, 6): short joint motion and good manipulability."""
         distance = np.maximum(np.linalg.norm(q - q_init, axis=-1), 1e-6)
         frames = self.kinematics.frame_poses_batch(q.reshape(-1, 6))
-        return self.params.mu1 / distance + self.params.mu2 * manipulability(frames, self.kinematics.tool_length)
+        scores: FloatArray = self.params.mu1 / distance + self.params.mu2 * manipulability(
+            frames, self.kinematics.tool_length
+        )
+        return scores
 
     def _back_distance(self, pick: FloatArray, directions: FloatArray, minimum: float) -> FloatArray:
         """How far out along horizontal `directions` (n, 2) (b(theta) for the entry) the entry or exit
@@ -1086,7 +1093,8 @@ class OpsPlanner:
             1,
         )
         poses = approach_poses(points, yaws[:, None], y_up)
-        return self.kinematics.reachable(poses).all(axis=1)
+        reachable: BoolArray = np.all(self.kinematics.reachable(poses), axis=1)
+        return reachable
 
     def _ways_out(
         self,
@@ -1271,7 +1279,8 @@ class OpsPlanner:
     def _place_configuration(self, place: FloatArray, q_pick: FloatArray) -> FloatArray:
         """The best-scoring (eq. 5, from q_pick) horizontal-approach pose at the place point (which has some)."""
         solutions = self._place_solutions(_vec3(place))
-        return solutions[int(np.argmax(self._scores(q_pick, solutions)))]
+        best: FloatArray = solutions[int(np.argmax(self._scores(q_pick, solutions)))]
+        return best
 
     def _place_solutions(self, place: tuple[float, float, float]) -> FloatArray:
         """IK solutions (n, 6) of the horizontal poses at the place point, at the reachable yaws nearest the
@@ -1295,7 +1304,8 @@ class OpsPlanner:
 
 def manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:
     """sqrt(det(J J^T)) = |det J| of the TCP's geometric Jacobian, from DH frame poses (..., 7, 4, 4)."""
-    return np.abs(np.linalg.det(_jacobian_columns(frames, tool_length)))
+    volume: FloatArray = np.abs(np.linalg.det(_jacobian_columns(frames, tool_length)))
+    return volume
 
 
 def task_manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:
@@ -1303,7 +1313,8 @@ def task_manipulability(frames: ArrayLike, tool_length: float) -> FloatArray:
     five rows), from DH frame poses (..., 7, 4, 4)."""
     columns = _jacobian_columns(frames, tool_length)[..., :5]  # J_d^T: (..., 6, 5)
     gram = np.swapaxes(columns, -1, -2) @ columns
-    return np.sqrt(np.maximum(np.linalg.det(gram), 0.0))
+    volume: FloatArray = np.sqrt(np.maximum(np.linalg.det(gram), 0.0))
+    return volume
 
 
 def _jacobian_columns(frames: ArrayLike, tool_length: float) -> FloatArray:
@@ -1355,7 +1366,7 @@ def _behind_the_row_known(a: FloatArray, b: FloatArray, radius: FloatArray, scen
     hi = np.maximum(p0, p1) + radius[:, None]
     hi[..., 1] = np.minimum(hi[..., 1], scene.wall)
     box_lo, box_hi = scene.box.lo[:2], scene.box.hi[:2]
-    known = ~behind | np.all((lo[..., :2] >= box_lo) & (hi[..., :2] <= box_hi), axis=-1)
+    known: BoolArray = ~behind | np.all((lo[..., :2] >= box_lo) & (hi[..., :2] <= box_hi), axis=-1)
     if scene.start is not None and not known.all():
         starts, ends, start_radii = scene.start
         d0, _, _ = closest_points_segments(p0[..., None, :], p0[..., None, :], starts, ends)  # (..., M, M0)
@@ -1437,5 +1448,5 @@ def _vec3(v: ArrayLike) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
-def _replace(plan: OpsPlan, **changes: object) -> OpsPlan:
-    return dataclasses.replace(plan, **changes)  # type: ignore[arg-type]
+def _replace(plan: OpsPlan, **changes: Any) -> OpsPlan:
+    return dataclasses.replace(plan, **changes)

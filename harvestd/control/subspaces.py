@@ -120,7 +120,7 @@ def yaw_samples(sector: Sector, step: float) -> FloatArray:
     """Yaws every `step` (on the grid of multiples of `step`) strictly inside the sector; its middle if none."""
     first = math.floor(sector.lo / step) + 1
     last = math.ceil(sector.hi / step) - 1
-    grid = step * np.arange(first, last + 1)
+    grid: FloatArray = step * np.arange(first, last + 1, dtype=np.float64)
     return grid if len(grid) else np.array([0.5 * (sector.lo + sector.hi)])
 
 
