@@ -48,7 +48,7 @@ from harvestd.realtime import make_current_process_ordinary
 from harvestd.vision.stems import StemCurve
 
 if TYPE_CHECKING:
-    from harvestd.control.ops import OpsPlan
+    from harvestd.control.ops_types import OpsPlan
     from harvestd.drivers.camera import RgbdFrame
 
 log = logging.getLogger(__name__)

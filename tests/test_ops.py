@@ -12,20 +12,14 @@ from stem_scenes import stem
 
 from harvestd.config import Config
 from harvestd.control.collision import StemObstacles, clearance
+from harvestd.control.free_space import Search, Surroundings, behind_the_row_known
 from harvestd.control.joint_routes import lattice_route, sampled_route
-from harvestd.control.ops import (
-    OpsPlanner,
-    PlanSearch,
-    Search,
-    _behind_the_row_known,
-    _Surroundings,
-    approach_poses,
-    manipulability,
-    task_manipulability,
-)
+from harvestd.control.ops import OpsPlanner
+from harvestd.control.ops_types import PlanSearch
+from harvestd.control.pick_poses import manipulability, task_manipulability
 from harvestd.control.rejections import Filter, Reason, Rejection
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
-from harvestd.control.transforms import approach_pose
+from harvestd.control.transforms import approach_pose, approach_poses
 from harvestd.vision.environment import CropBox
 from sim_drivers.greenhouse import pick_scene
 
@@ -293,8 +287,8 @@ def test_the_free_space_moves_of_hard_bench_scenes_are_found_and_clear_of_the_tr
     names = [w.name for w in plan.waypoints]
     theta, q_pick, up = plan.chosen.theta, np.array(plan.chosen.q), plan.chosen.y_up
     lift = np.array(scene.pick_point) + np.array([0.0, 0.0, plan.chosen.lift])
-    q_lift = planner._on_branch(lift, theta, up, q_pick)
-    q_exit = planner._on_branch(np.array(plan.waypoints[names.index("exit")].position), theta, up, q_lift)
+    q_lift = planner.poses.on_branch(lift, theta, up, q_pick)
+    q_exit = planner.poses.on_branch(np.array(plan.waypoints[names.index("exit")].position), theta, up, q_lift)
     approach = [scene.q_init] + [np.array(w.joints) for w in plan.waypoints[: names.index("entry") + 1]]
     carry = [q_exit] + [np.array(w.joints) for w in plan.waypoints[names.index("exit") + 1 :]]
     true_stems = StemObstacles(scene.greenhouse.stems)
@@ -328,8 +322,8 @@ def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
     def free(centre_x: float, box_top: float) -> bool:
         centre = np.array([centre_x, box_top - half[1], tcp[2]])
         box = CropBox(centre - half, centre + half)
-        scene = _Surroundings(StemObstacles([]), wall, box, CONFIG.planner.arm_clearance, CONFIG.planner.floor_z)
-        return planner._free(q, q, True, scene)
+        scene = Surroundings(StemObstacles([]), wall, box, CONFIG.planner.arm_clearance, CONFIG.planner.floor_z)
+        return planner.free_space.is_free(q, q, True, scene)
 
     assert free(tcp[0], tcp[1] + 0.3)  # over the box
     # The box ends 10 mm short of the TCP, less than the truss's radius behind it: the part of the truss
@@ -342,12 +336,12 @@ def test_free_space_moves_keep_to_where_the_stems_are_known(planner):
 
 def test_a_capsule_cutting_the_corner_between_the_box_and_the_row_front_is_not_over_known_ground():
     centre, half = np.array([0.0, -0.6, 0.2]), np.array([0.25, 0.25, 0.3])
-    box = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, -0.8)
+    box = Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, -0.8)
     r = np.array([0.03])
 
     def over_known_ground(a: tuple[float, float], b: tuple[float, float]) -> bool:
         ends = np.array([[[*a, 0.2]]]), np.array([[[*b, 0.2]]])
-        return bool(_behind_the_row_known(*ends, r, box)[0, 0])
+        return bool(behind_the_row_known(*ends, r, box)[0, 0])
 
     assert over_known_ground((0.0, -0.6), (0.1, -0.5))  # over the box
     assert over_known_ground((0.5, -0.3), (-0.5, -0.3))  # in front of the row, past both sides of the box
@@ -360,13 +354,13 @@ def test_a_capsule_cutting_the_corner_between_the_box_and_the_row_front_is_not_o
 def test_the_volume_the_arm_fills_at_the_start_is_known_behind_the_row():
     centre, half = np.array([0.5, -0.6, 0.2]), np.array([0.1, 0.1, 0.3])
     start = (np.array([[0.0, -0.5, 0.2]]), np.array([[0.0, -0.3, 0.2]]), np.array([0.045]))
-    scene = _Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, -0.8, start)
+    scene = Surroundings(StemObstacles([]), -0.4, CropBox(centre - half, centre + half), 0.005, -0.8, start)
     r = np.array([0.03])
 
     def known(a: tuple[float, float], b: tuple[float, float], around_start: bool = True) -> bool:
         ends = np.array([[[*a, 0.2]]]), np.array([[[*b, 0.2]]])
         here = scene if around_start else dataclasses.replace(scene, start=None)
-        return bool(_behind_the_row_known(*ends, r, here)[0, 0])
+        return bool(behind_the_row_known(*ends, r, here)[0, 0])
 
     assert known((0.0, -0.49), (0.0, -0.35))  # inside the start's wider capsule, 90 mm behind the row
     assert not known((0.0, -0.49), (0.0, -0.35), around_start=False)
@@ -389,8 +383,8 @@ def test_free_space_moves_keep_above_the_floor(planner):
     clear = CONFIG.planner.arm_clearance
 
     def free(floor_z: float) -> bool:
-        scene = _Surroundings(StemObstacles([]), -10.0, CropBox(centre - half, centre + half), clear, floor_z)
-        return planner._free(q, q, True, scene)
+        scene = Surroundings(StemObstacles([]), -10.0, CropBox(centre - half, centre + half), clear, floor_z)
+        return planner.free_space.is_free(q, q, True, scene)
 
     assert free(lowest - clear - 0.001)
     assert not free(lowest - clear + 0.001)

@@ -46,7 +46,8 @@ from harvestd.control.baselines import BaselinePlan, BaselinePool, BaselineQuery
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.ompl_legs import is_baseline
-from harvestd.control.ops import OpsPlan, OpsPlanner
+from harvestd.control.ops import OpsPlanner
+from harvestd.control.ops_types import OpsPlan
 from harvestd.control.pick_plan import plan_pick_ops
 from sim_drivers.scene_families import BenchScene, bench_scene
 

@@ -23,7 +23,8 @@ from numpy.typing import ArrayLike, NDArray
 from harvestd.config import Config
 from harvestd.control.collision import StemObstacles
 from harvestd.control.kinematics import ArmKinematics
-from harvestd.control.ops import OpsPlan, OpsPlanner
+from harvestd.control.ops import OpsPlanner
+from harvestd.control.ops_types import OpsPlan
 from harvestd.control.rejections import Rejection
 from harvestd.control.rollout import RolloutResult, rollout
 from harvestd.vision.stems import StemCurve

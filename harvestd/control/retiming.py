@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from harvestd.control.collision import RobotCapsules, StemObstacles
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
-from harvestd.control.ops import Phase
+from harvestd.control.ops_types import Phase
 from harvestd.control.time_parameterization import (
     Dwell,
     Move,

@@ -52,7 +52,7 @@ from harvestd.config import Config, ControllerConfig
 from harvestd.control.collision import RobotCapsules, StemObstacles, clearance
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimiter, JointLimits
-from harvestd.control.ops import Phase, Waypoint
+from harvestd.control.ops_types import Phase, Waypoint
 from harvestd.control.retiming import RowFront, retime
 from harvestd.control.task_priority import (
     ControllerParams,

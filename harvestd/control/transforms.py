@@ -122,3 +122,9 @@ def _three(values: ArrayLike, what: str) -> FloatArray:
     if array.shape != (3,) or not np.all(np.isfinite(array)):
         raise ValueError(f"{what} must be 3 finite numbers, got {np.asarray(values).tolist()}")
     return array
+
+
+def as_point(v: ArrayLike) -> tuple[float, float, float]:
+    """A point (3,) as a tuple of floats (for frozen dataclasses and cache keys)."""
+    a = np.asarray(v, dtype=float)
+    return (float(a[0]), float(a[1]), float(a[2]))
