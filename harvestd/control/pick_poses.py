@@ -74,16 +74,20 @@ class PickPoses:
             return (point, q) if q is not None and self.conditioned(q[None])[0] else None
 
         count = max(1, math.ceil((longest - shortest) / _LINE_STEP))
+        distances = np.linspace(shortest, max(shortest, longest), count + 1)
+        points = start + distances[:, None] * direction
+        on_grid = self.on_branch_batch(points, theta, y_up, q_ref)  # one IK pass for the whole grid
+        conditioned = iter(self.conditioned(np.array([q for q in on_grid if q is not None]).reshape(-1, 6)).tolist())
+        grid = [(p, q) if q is not None and next(conditioned) else None for p, q in zip(points, on_grid, strict=True)]
         last = None  # the distance of the last point found on the branch
-        for distance in np.linspace(shortest, max(shortest, longest), count + 1):
-            found = on_line(float(distance))
+        for distance, found in zip(distances.tolist(), grid, strict=True):
             if found is not None:
                 last = float(distance)
                 yield found
                 continue
             if last is None:
                 continue
-            inside, outside, end = last, float(distance), None
+            inside, outside, end = last, distance, None
             while outside - inside > _BRANCH_END_TOLERANCE:
                 middle = 0.5 * (inside + outside)
                 probe = on_line(middle)
@@ -110,11 +114,22 @@ class PickPoses:
         if not len(solutions):
             return None
         q: FloatArray = solutions[0]
-        if float(np.max(np.abs(q - q_ref))) > _BRANCH_STEP or np.any(
-            np.sign(q[_SINGULAR_AT_ZERO]) != np.sign(q_ref[_SINGULAR_AT_ZERO])
-        ):
-            return None
-        return q
+        return q if self._same_branch(q, q_ref) else None
+
+    def on_branch_batch(
+        self, points: FloatArray, theta: float, y_up: bool, q_ref: FloatArray
+    ) -> list[FloatArray | None]:
+        """`on_branch` of every point (n, 3), by one IK pass."""
+        found: list[FloatArray | None] = []
+        for solutions in self.kinematics.ik_batch(approach_poses(points, theta, y_up), q_ref):
+            within = self.within_margin(solutions)
+            found.append(within[0] if len(within) and self._same_branch(within[0], q_ref) else None)
+        return found
+
+    def _same_branch(self, q: FloatArray, q_ref: FloatArray) -> bool:
+        return float(np.max(np.abs(q - q_ref))) <= _BRANCH_STEP and bool(
+            np.all(np.sign(q[_SINGULAR_AT_ZERO]) == np.sign(q_ref[_SINGULAR_AT_ZERO]))
+        )
 
     def scores(self, q_init: FloatArray, q: FloatArray) -> FloatArray:
         """Eq. 5 for configurations (n, 6): short joint motion and good manipulability."""
