@@ -27,7 +27,6 @@ import concurrent.futures
 import ctypes
 import dataclasses
 import logging
-import math
 import multiprocessing
 import os
 import signal
@@ -58,7 +57,6 @@ FloatArray = NDArray[np.float64]
 Point = tuple[float, float, float]
 # A controller stops the arm (protective stop) once a joint passes its limit, and it tracks the stream with a
 # little overshoot: a stream that runs a joint to the limit itself stops the arm mid-pick.
-STREAM_LIMIT_MARGIN_RAD = math.radians(0.5)
 
 
 class WorkerError(HarvestdError):
@@ -166,19 +164,6 @@ def refusal_reason(plan: OpsPlan) -> str:
     return plan.reason or "the planner refused"
 
 
-def near_joint_limit(q: FloatArray, limits: JointLimits, margin: float = STREAM_LIMIT_MARGIN_RAD) -> str | None:
-    """Why a joint stream may not go to the controller (a joint within `margin` of a limit), None when it may."""
-    lower, upper = np.asarray(limits.lower) + margin, np.asarray(limits.upper) - margin
-    beyond = np.maximum(lower - q, q - upper)  # (n, 6), > 0 where a sample is too near a limit
-    if not np.any(beyond > 0):
-        return None
-    sample, joint = np.unravel_index(int(np.argmax(beyond)), beyond.shape)
-    return (
-        f"the trajectory runs joint {joint + 1} to {math.degrees(float(q[sample, joint])):.1f} deg, within "
-        f"{math.degrees(margin):.1f} deg of its limit, where the controller stops the arm"
-    )
-
-
 # --- the worker process --------------------------------------------------------------------------------------
 
 
@@ -279,8 +264,8 @@ class _WorkerState:
 
     def plan(self, request: PlanRequest) -> PlanResult:
         """OPS and the controller's rollout (`plan_pick_ops`, as `harvestd plan` runs them) for one target."""
+        from harvestd.control.acceptance import stream_for
         from harvestd.control.pick_plan import plan_pick_ops
-        from harvestd.streamable import TIME_SCALES, make_streamable
 
         if request.perception != self.perceptions or not 0 <= request.target < len(self.targets):
             raise WorkerError(f"plan request for target {request.target} of perception {request.perception}: stale")
@@ -300,20 +285,10 @@ class _WorkerState:
                 outcome, reason = Outcome.UNREACHABLE, pick.reason or "the rollout failed"
             return Refusal(context, outcome, reason, elapsed)
         trajectory = pick.trajectory
-        too_near = near_joint_limit(np.asarray(trajectory.q), self.limits)  # first: the limiter would brake there
-        if too_near is not None:
-            return Refusal(context, Outcome.UNREACHABLE, too_near, time.perf_counter() - started)
-        stream = make_streamable(np.asarray(trajectory.q), tuple(trajectory.phase), trajectory.dt, self.limits)
+        stream = stream_for(np.asarray(trajectory.q), tuple(trajectory.phase), trajectory.dt, self.limits)
         elapsed = time.perf_counter() - started  # with the check of the stream, which the daemon waits for too
-        if stream is None:
-            slowest = min(TIME_SCALES)
-            reason = (
-                f"the servo stream cannot follow the trajectory within the joint limits, even at {slowest:.0%} speed"
-            )
-            return Refusal(context, Outcome.UNREACHABLE, reason, elapsed)
-        too_near = near_joint_limit(stream.q, self.limits)
-        if too_near is not None:
-            return Refusal(context, Outcome.UNREACHABLE, too_near, elapsed)
+        if isinstance(stream, str):
+            return Refusal(context, Outcome.UNREACHABLE, stream, elapsed)
         return PlannedPick(
             context=context,
             q=stream.q,

@@ -25,6 +25,7 @@ import pytest
 
 from harvestd.commands.run import SIMULATOR_PRIORITY, WorldScene, start_realtime
 from harvestd.config import Config, ServoConfig, ZenohConfig
+from harvestd.control.acceptance import STREAM_LIMIT_MARGIN_RAD, near_joint_limit
 from harvestd.control.limiter import JointLimits
 from harvestd.control.time_parameterization import limit_violation
 from harvestd.daemon import Daemon
@@ -32,7 +33,6 @@ from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.harvest_cycle import Lookahead, joint_move
 from harvestd.outcomes import MATCH_RADIUS_M, Outcome, Summary, TrussResult
 from harvestd.states import State
-from harvestd.worker import STREAM_LIMIT_MARGIN_RAD, near_joint_limit
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.world import SimWorld, WorldEventKind
 
@@ -264,3 +264,28 @@ def test_the_lines_say_where_a_cycle_went_and_what_each_fault_was():
         "summary: picked 1 / 1 attempted, median cycle time 5.4 s, faults 0; "
         "recording incomplete: /dev/full: No space left on device; none of 9"
     )
+
+
+def test_harvestd_plan_and_bench_accept_a_plan_as_the_daemon_streams_it():
+    from harvestd.control.acceptance import StreamSamples, accepted
+    from harvestd.control.pick_plan import PickPlan
+
+    limits = JointLimits.from_arm_config(Config().arm)
+    dt, t = 0.008, np.linspace(0.0, 1.0, 126)
+    smooth = 10 * t**3 - 15 * t**4 + 6 * t**5  # from rest to rest in 1 s, peak speed 1.875 a second
+
+    def plan(q: np.ndarray) -> PickPlan:
+        stream = StreamSamples(q, ("approach",) * len(q), dt)
+        return PickPlan(True, None, "ops", 0.01, (), None, tuple(q[-1]), 3, stream)
+
+    # A gentle move goes out as planned; one that runs joint 4 to its limit is refused with the daemon's words.
+    gentle = np.array(HOME) + 0.05 * smooth[:, None] * np.eye(6)[0]
+    assert accepted(plan(gentle), limits).trajectory.q is gentle
+    at_limit = gentle.copy()
+    at_limit[:, 3] = limits.upper[3] - STREAM_LIMIT_MARGIN_RAD / 2
+    refused = accepted(plan(at_limit), limits)
+    assert not refused.ok and refused.trajectory is None and refused.reason.startswith("the trajectory runs joint 4")
+    # A move a little too quick for the servo loop's limiter is streamed slowed, as the daemon would send it.
+    quick = np.array(HOME) + (1.1 * limits.max_velocity[0] / 1.875 * smooth)[:, None] * np.eye(6)[0]
+    slowed = accepted(plan(quick), limits)
+    assert slowed.ok and len(slowed.trajectory.q) > len(quick)

@@ -42,13 +42,14 @@ from harvestd.benchmarking.report import RunRecord
 from harvestd.benchmarking.truth.judge import TruthJudge
 from harvestd.benchmarking.truth.verdict import TruthCache, TruthProblem, TruthVerdict, settle_all
 from harvestd.config import Config
+from harvestd.control.acceptance import accepted, accepted_stream
 from harvestd.control.baselines import BaselinePlan, BaselinePool, BaselineQuery, PickTask, pick_deadline_s
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.ompl_legs import is_baseline
 from harvestd.control.ops import OpsPlanner
 from harvestd.control.ops_types import OpsPlan
-from harvestd.control.pick_plan import plan_pick_ops
+from harvestd.control.pick_plan import JointStream, plan_pick_ops
 from sim_drivers.scene_families import BenchScene, bench_scene
 
 FloatArray = NDArray[np.float64]
@@ -106,12 +107,13 @@ def run_bench(
 
     kinematics = ArmKinematics.from_config(config)
     ops = OpsPlanner(config, kinematics)
+    streams = JointLimits.from_arm_config(config.arm)  # every plan as the daemon would accept it
     picks: dict[tuple[str, int], PlannedPick] = {}
     queries: list[BaselineQuery] = []
     environment: dict[int, float] = {}
     baselines = [p for p in planners if is_baseline(p)]
     for i, scene in enumerate(cases):
-        ops_plan, ops_pick = _plan_ops(config, ops, scene)
+        ops_plan, ops_pick = _plan_ops(config, ops, scene, streams)
         environment[scene.seed] = ops_plan.environment_time_s
         if "ops" in planners:
             picks["ops", scene.seed] = ops_pick
@@ -128,7 +130,7 @@ def run_bench(
         pool = BaselinePool(workers, pick_deadline_s(config))
         for done, (index, plan) in enumerate(pool.run(queries), 1):
             query = queries[index]
-            pick = _from_baseline(plan, environment[query.seed])
+            pick = _from_baseline(plan, environment[query.seed], streams)
             picks[query.planner, query.seed] = pick
             progress(f"{done}/{len(queries)} seed {query.seed} {query.planner}: {_outcome(pick)}")
     records = []
@@ -192,21 +194,26 @@ def _judge(
     )
 
 
-def _from_baseline(plan: BaselinePlan, environment_time_s: float) -> PlannedPick:
-    trajectory = plan.trajectory
+def _from_baseline(plan: BaselinePlan, environment_time_s: float, limits: JointLimits) -> PlannedPick:
+    stream = None if plan.trajectory is None or not plan.ok else accepted_stream(plan.trajectory, limits)
+    trajectory = None if isinstance(stream, str) else stream
     return PlannedPick(
         planner=plan.planner,
-        ok=plan.ok,
-        reason=plan.reason,
+        ok=plan.ok and trajectory is not None,
+        reason=stream if isinstance(stream, str) else plan.reason,
         plan_time_s=plan.plan_time_s,
         nodes=plan.nodes,
         q=None if trajectory is None else trajectory.q,
         phase=None if trajectory is None else trajectory.phase,
-        cycle_time_s=environment_time_s + plan.cycle_time_s,
-        trajectory_s=math.nan if trajectory is None else trajectory.duration_s,
+        cycle_time_s=environment_time_s + plan.plan_time_s + _duration(trajectory),
+        trajectory_s=_duration(trajectory),
         environment_time_s=environment_time_s,
         plan_cpu_s=plan.plan_cpu_s,
     )
+
+
+def _duration(stream: JointStream | None) -> float:
+    return math.nan if stream is None else (len(stream.q) - 1) * stream.dt
 
 
 def _outcome(pick: PlannedPick) -> str:
@@ -215,10 +222,11 @@ def _outcome(pick: PlannedPick) -> str:
     return f"planned in {pick.plan_time_s * 1000:.0f} ms, cycle {pick.cycle_time_s:.2f} s"
 
 
-def _plan_ops(config: Config, ops: OpsPlanner, scene: BenchScene) -> tuple[OpsPlan, PlannedPick]:
-    """OPS as `harvestd plan` runs it (`plan_pick_ops`): the pose, then the controller's rollout through the
-    waypoints, falling back on the other sub-spaces' best picks when it does not complete."""
+def _plan_ops(config: Config, ops: OpsPlanner, scene: BenchScene, limits: JointLimits) -> tuple[OpsPlan, PlannedPick]:
+    """OPS as `harvestd plan` runs it (`plan_pick_ops`, `acceptance.accepted`): the pose, then the controller's
+    rollout through the waypoints, falling back on the other sub-spaces' best picks when it does not complete."""
     pick, plan, _ = plan_pick_ops(scene.cloud, scene.pick_point, scene.q_init, scene.place_point, config, ops)
+    pick = accepted(pick, limits)
     environment = plan.environment_time_s
     plan_time = pick.plan_time_s - environment
     cpu = math.nan if pick.plan_cpu_s is None else pick.plan_cpu_s - plan.environment_cpu_s
