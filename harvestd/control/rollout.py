@@ -67,6 +67,7 @@ from harvestd.vision.environment import CropBox
 
 FloatArray = NDArray[np.float64]
 _ARRIVED = 1e-6  # rad: a joint-space move has ended (from speed, ruckig may stop a few nanoradians short)
+_TOUCH_EXACT = 0.001  # m: the collision halt's test needs clearances exact only this near zero
 
 
 @dataclass(frozen=True)
@@ -320,7 +321,8 @@ def _first_touching(
     which the controller's collision halt would stop the arm), None if none does."""
     if not len(q) or not len(stems):
         return None
-    touching = np.flatnonzero(clearance(kinematics, q, stems, capsules, holding_truss) <= 0.0)
+    # Exact only below _TOUCH_EXACT: a clearance above it is one that does not touch, whatever its value.
+    touching = np.flatnonzero(clearance(kinematics, q, stems, capsules, holding_truss, _TOUCH_EXACT) <= 0.0)
     return int(touching[0]) if len(touching) else None
 
 
