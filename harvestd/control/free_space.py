@@ -26,7 +26,7 @@ from harvestd.config import Config
 from harvestd.control.collision import RobotCapsules, StemObstacles, closest_points_segments
 from harvestd.control.joint_routes import lattice_route, sampled_route
 from harvestd.control.kinematics import ArmKinematics
-from harvestd.control.swept_check import lever_arms
+from harvestd.control.swept_check import certify, lever_arms
 from harvestd.vision.environment import CropBox
 
 FloatArray = NDArray[np.float64]
@@ -241,30 +241,18 @@ class FreeSpace:
     def _certified(
         self, q: FloatArray, clear: FloatArray, holding_truss: bool, obstacles: StemObstacles, needed: float
     ) -> bool:
-        """Between samples `q` (n, 6) whose clearances `clear` keep `needed`, the straight moves keep it too:
-        no capsule point moves more than `sweep` (the joints' lever arms, `swept_check.lever_arms`), so a
-        step whose ends keep `needed` with (c_a - needed) + (c_b - needed) >= sweep is free all along; one
-        that is not is cut in four, down to steps of `_CERTIFY_STEP` of sweep."""
+        """Between samples `q` (n, 6) whose clearances `clear` keep `needed`, the straight moves keep it too
+        (`swept_check.certify`, from the joints' lever arms), down to steps of `_CERTIFY_STEP` of sweep."""
+
+        def clearance(x: FloatArray) -> FloatArray:
+            frames = self.kinematics.frame_poses_batch(x)
+            per_capsule = self.capsules.clearances(frames, obstacles, holding_truss, needed + _CERTIFY_EXACT)
+            nearest: FloatArray = per_capsule.min(axis=1)
+            return nearest
+
         levers = self._levers_held if holding_truss else self._levers
-        a, b, c_a, c_b = q[:-1], q[1:], clear[:-1], clear[1:]
-        fractions = np.arange(1, 4) / 4.0
-        while len(a):
-            sweep = np.abs(b - a) @ levers
-            open_ = ((c_a - needed) + (c_b - needed) < sweep) & (sweep > _CERTIFY_STEP)
-            a, b, c_a, c_b = a[open_], b[open_], c_a[open_], c_b[open_]
-            if not len(a):
-                return True
-            inner = a[:, None] + fractions[None, :, None] * (b - a)[:, None]  # (m, 3, 6)
-            frames = self.kinematics.frame_poses_batch(inner.reshape(-1, 6))
-            exact = needed + _CERTIFY_EXACT
-            c_inner = self.capsules.clearances(frames, obstacles, holding_truss, exact).min(axis=1).reshape(-1, 3)
-            if c_inner.min() < needed:
-                return False
-            nodes = np.concatenate((a[:, None], inner, b[:, None]), axis=1)
-            values = np.concatenate((c_a[:, None], c_inner, c_b[:, None]), axis=1)
-            a, b = nodes[:, :-1].reshape(-1, 6), nodes[:, 1:].reshape(-1, 6)
-            c_a, c_b = values[:, :-1].reshape(-1), values[:, 1:].reshape(-1)
-        return True
+        ends = (q[:-1], q[1:], clear[:-1], clear[1:])
+        return bool(certify(*ends, clearance, levers, needed, _CERTIFY_STEP, all_or_none=True).all())
 
 
 def grouped_route(

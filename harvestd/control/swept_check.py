@@ -90,22 +90,42 @@ class SweptCheck:
 
     def _certify(self, q_a: FloatArray, q_b: FloatArray, c_a: FloatArray, c_b: FloatArray) -> BoolArray:
         """(m,) for intervals with free ends: True where the whole straight interval is free."""
-        ok = np.ones(len(q_a), dtype=bool)
-        owner = np.arange(len(q_a))
-        fractions = np.arange(1, _SPLIT) / _SPLIT
-        while len(owner):
-            sweep = self.sweep(q_a, q_b)
-            open_ = ((c_a - self.margin) + (c_b - self.margin) < sweep) & (sweep > self.step) & ok[owner]
-            if not np.any(open_):
-                break
-            q_a, q_b, c_a, c_b, owner = q_a[open_], q_b[open_], c_a[open_], c_b[open_], owner[open_]
-            inner = q_a[:, None, :] + fractions[None, :, None] * (q_b - q_a)[:, None, :]  # (m, SPLIT - 1, 6)
-            c_inner = self.clearance(inner.reshape(-1, 6)).reshape(len(owner), _SPLIT - 1)
-            ok[owner[np.any(c_inner <= self.margin, axis=1)]] = False
-            # Each interval becomes SPLIT pieces: ends (q_a, inner..., q_b).
-            points = np.concatenate([q_a[:, None], inner, q_b[:, None]], axis=1)
-            values = np.concatenate([c_a[:, None], c_inner, c_b[:, None]], axis=1)
-            q_a, q_b = points[:, :-1].reshape(-1, 6), points[:, 1:].reshape(-1, 6)
-            c_a, c_b = values[:, :-1].reshape(-1), values[:, 1:].reshape(-1)
-            owner = np.repeat(owner, _SPLIT)
-        return ok
+        return certify(q_a, q_b, c_a, c_b, self.clearance, np.asarray(self.lever_arm), self.margin, self.step)
+
+
+def certify(
+    q_a: FloatArray,
+    q_b: FloatArray,
+    c_a: FloatArray,
+    c_b: FloatArray,
+    clearance: ClearanceFunction,
+    lever_arm: FloatArray,
+    margin: float,
+    step: float,
+    all_or_none: bool = False,
+) -> BoolArray:
+    """(m,) for straight intervals q_a-q_b (m, 6) whose ends keep more than `margin` (clearances c_a, c_b):
+    True where the whole interval does (the module's bound, cut in `_SPLIT` down to `step` of sweep).
+    `all_or_none`: all False as soon as one interval fails (for a motion that is free only as a whole)."""
+    ok = np.ones(len(q_a), dtype=bool)
+    owner = np.arange(len(q_a))
+    fractions = np.arange(1, _SPLIT) / _SPLIT
+    while len(owner):
+        sweep = np.abs(q_b - q_a) @ lever_arm
+        open_ = ((c_a - margin) + (c_b - margin) < sweep) & (sweep > step) & ok[owner]
+        if not np.any(open_):
+            break
+        q_a, q_b, c_a, c_b, owner = q_a[open_], q_b[open_], c_a[open_], c_b[open_], owner[open_]
+        inner = q_a[:, None, :] + fractions[None, :, None] * (q_b - q_a)[:, None, :]  # (m, SPLIT - 1, 6)
+        c_inner = clearance(inner.reshape(-1, 6)).reshape(len(owner), _SPLIT - 1)
+        blocked = np.any(c_inner <= margin, axis=1)
+        if all_or_none and blocked.any():
+            return np.zeros_like(ok)
+        ok[owner[blocked]] = False
+        # Each interval becomes SPLIT pieces: ends (q_a, inner..., q_b).
+        points = np.concatenate([q_a[:, None], inner, q_b[:, None]], axis=1)
+        values = np.concatenate([c_a[:, None], c_inner, c_b[:, None]], axis=1)
+        q_a, q_b = points[:, :-1].reshape(-1, 6), points[:, 1:].reshape(-1, 6)
+        c_a, c_b = values[:, :-1].reshape(-1), values[:, 1:].reshape(-1)
+        owner = np.repeat(owner, _SPLIT)
+    return ok
