@@ -21,7 +21,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np
 
 from harvestd.config import Config
-from harvestd.vision.environment import CropBox, build_environment_model
+from harvestd.vision.environment import build_environment_model
+from harvestd.vision.point_cloud import CropBox
 from sim_drivers.greenhouse import pick_scene
 from sim_drivers.stem_cloud import PIXEL_PITCH, sample_stem_cloud
 

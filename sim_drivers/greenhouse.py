@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from harvestd.config import Config
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 from harvestd.vision.stems import StemCurve
 from sim_drivers.stem_cloud import sample_stem_cloud
 

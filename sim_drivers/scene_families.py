@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 from harvestd.benchmarking.truth.arm import LENGTHS, TruthArm, horizontal_rotation
 from harvestd.benchmarking.truth.world import ToolShape, TruthWorld
 from harvestd.config import Config
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 from harvestd.vision.stems import StemCurve, quartic
 from sim_drivers.greenhouse import GROUND_Z, WIRE_Z, Greenhouse, pick_scene
 from sim_drivers.stem_cloud import OUTLIER_FRACTION, RANGE_NOISE, sample_stem_cloud

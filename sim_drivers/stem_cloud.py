@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 from harvestd.vision.stems import StemCurve
 
 FloatArray = NDArray[np.float64]

@@ -9,19 +9,17 @@ import pytest
 from stem_scenes import CAMERA, sample_cloud, stem
 
 from harvestd.config import Config
-from harvestd.vision.environment import (
+from harvestd.vision.environment import build_environment_model
+from harvestd.vision.point_cloud import (
     NOISE,
     CropBox,
-    StemLimits,
     anisotropic_distance,
-    build_environment_model,
     crop_box,
     dbscan_anisotropic,
-    fit_cluster,
-    join_fragments,
     radius_outlier_filter,
     voxel_filter,
 )
+from harvestd.vision.tube_fit import StemLimits, fit_cluster, join_fragments
 
 CONFIG = Config().environment
 PICK = np.array([0.03, -0.45, 0.5])

@@ -10,7 +10,7 @@ import pytest
 from harvestd.benchmarking.truth.arm import TruthArm
 from harvestd.benchmarking.truth.proofs import out_of_reach
 from harvestd.config import Config
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 from harvestd.vision.stems import StemCurve
 from sim_drivers.greenhouse import (
     GROUND_Z,

@@ -20,7 +20,7 @@ from harvestd.control.pick_poses import manipulability, task_manipulability
 from harvestd.control.rejections import Filter, Reason, Rejection
 from harvestd.control.subspaces import Sweeps, body_direction, divide, stem_bearings, yaw_samples
 from harvestd.control.transforms import approach_pose, approach_poses
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 from sim_drivers.greenhouse import pick_scene
 
 CONFIG = Config()

@@ -12,7 +12,7 @@ from harvestd.benchmarking.truth.arm import TruthArm
 from harvestd.benchmarking.truth.world import ToolShape, TruthWorld
 from harvestd.config import Config
 from harvestd.plan_file import parse_scene
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 from sim_drivers.scene_families import FAMILIES, SceneFamily, bench_scene
 
 CONFIG = Config()

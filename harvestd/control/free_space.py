@@ -27,7 +27,7 @@ from harvestd.control.collision import RobotCapsules, StemObstacles, closest_poi
 from harvestd.control.joint_routes import lattice_route, sampled_route
 from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.swept_check import certify, lever_arms
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -47,7 +47,7 @@ from harvestd.control.time_parameterization import (
     rest_to_rest,
     time_parameterize,
 )
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]

@@ -63,7 +63,7 @@ from harvestd.control.task_priority import (
     joint_rates,
 )
 from harvestd.control.time_parameterization import TrajectoryError
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 
 FloatArray = NDArray[np.float64]
 _ARRIVED = 1e-6  # rad: a joint-space move has ended (from speed, ruckig may stop a few nanoradians short)

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from harvestd.config import CameraConfig, EnvironmentConfig, ToolConfig
 from harvestd.drivers.camera import CameraIntrinsics, RgbdFrame
-from harvestd.vision.environment import CropBox
+from harvestd.vision.point_cloud import CropBox
 
 FloatArray = NDArray[np.float64]
 
