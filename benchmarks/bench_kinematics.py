@@ -24,7 +24,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads BLAS: o
 import numpy as np
 
 from harvestd.config import Config
-from harvestd.control.kinematics import ArmKinematics, DHParams
+from harvestd.control.dh_params import DHParams
+from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.transforms import approach_pose
 
 

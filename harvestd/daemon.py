@@ -54,7 +54,8 @@ from numpy.typing import NDArray
 
 from harvestd import foxglove
 from harvestd.config import Config
-from harvestd.control.kinematics import ArmKinematics, DHParams
+from harvestd.control.dh_params import DHParams
+from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.limiter import JointLimits
 from harvestd.control.transforms import invert
 from harvestd.drivers.aubo_rpc import AuboRpcClient

@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from harvestd.config import Config
-from harvestd.control.kinematics import DHParams
+from harvestd.control.dh_params import DHParams
 from harvestd.control.limiter import JointLimits
 from harvestd.control.rejections import Filter, Reason
 from harvestd.errors import HarvestdError

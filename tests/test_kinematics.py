@@ -8,7 +8,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from harvestd.config import Config
-from harvestd.control.kinematics import ArmKinematics, DHParams
+from harvestd.control.dh_params import DHParams
+from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.transforms import (
     approach_axis,
     approach_pose,

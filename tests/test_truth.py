@@ -16,7 +16,8 @@ from harvestd.benchmarking.truth.verdict import Feasibility, TruthCache, TruthPr
 from harvestd.benchmarking.truth.world import ToolShape, TruthWorld
 from harvestd.config import Config
 from harvestd.control.collision import RobotCapsules, StemObstacles
-from harvestd.control.kinematics import MODEL_LENGTHS, ArmKinematics
+from harvestd.control.dh_params import MODEL_LENGTHS
+from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.transforms import approach_pose
 from harvestd.vision.stems import StemCurve
 

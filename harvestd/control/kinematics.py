@@ -36,15 +36,14 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
 
+from harvestd.control.dh_params import MAX_ANGLE_DEVIATION, MAX_LENGTH_DEVIATION, DHParams
 from harvestd.control.transforms import homogeneous, orientation_error, rot_x, rot_y, rot_z
 
 if TYPE_CHECKING:
@@ -53,24 +52,7 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-TAU = 2.0 * math.pi
 
-# alpha(i-1) and theta offsets of every i-series arm; only the lengths differ between models.
-NOMINAL_ALPHA = (0.0, -math.pi / 2, math.pi, math.pi, -math.pi / 2, math.pi / 2)
-NOMINAL_THETA_OFFSET = (math.pi, -math.pi / 2, 0.0, -math.pi / 2, 0.0, 0.0)
-
-# Published lengths (m): d1, d2, a2, a3, d5, d6.
-MODEL_LENGTHS: dict[str, tuple[float, float, float, float, float, float]] = {
-    "aubo_i3": (0.157, 0.119, 0.266, 0.2565, 0.1025, 0.094),
-    "aubo_i5": (0.122, 0.1215, 0.408, 0.376, 0.1025, 0.094),
-    "aubo_i10": (0.1632, 0.2013, 0.647, 0.6005, 0.1025, 0.094),
-    "aubo_i12": (0.163, 0.191, 0.580, 0.5525, 0.1175, 0.1035),
-    "aubo_i16": (0.163, 0.191, 0.480, 0.370, 0.1175, 0.1035),
-}
-
-# A calibrated table may deviate from the exact structure by this much and still seed from the closed form.
-_MAX_ANGLE_DEVIATION = 0.05  # rad
-_MAX_LENGTH_DEVIATION = 0.01  # m
 _EXACT = 1e-12  # deviations below this keep the closed form exact
 # Reach tolerance on the sine/cosine arguments: a pose outside by ~1e-10 m (rounding) is clamped onto the boundary.
 _REACH_TOLERANCE = 1e-9
@@ -87,91 +69,6 @@ _BRANCH_WRIST = np.array([1.0, 1.0, -1.0, -1.0, 1.0, 1.0, -1.0, -1.0])
 _BRANCH_ELBOW = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
 
 
-def _six_floats(values: Any, what: str) -> tuple[float, ...]:
-    if (
-        isinstance(values, str | bytes)
-        or not hasattr(values, "__len__")
-        or len(values) != 6
-        or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values)
-    ):
-        raise ValueError(f"{what}: expected 6 finite numbers, got {values!r}")
-    return tuple(float(v) for v in values)
-
-
-def _angle_deviation(angle: float, nominal: float) -> float:
-    return abs((angle - nominal + math.pi) % TAU - math.pi)
-
-
-@dataclass(frozen=True)
-class DHParams:
-    """Modified (Craig) DH table, one entry per joint in the documented table's row order (index 0 = joint 1).
-
-    `alpha[k]` and `a[k]` are that row's `alpha(i-1)` and `a(i-1)`; `beta[k]` tilts the joint's axis about
-    the intermediate y axis (the calibration of parallel axes), applied after `a[k]`.
-    """
-
-    alpha: tuple[float, ...]
-    a: tuple[float, ...]
-    d: tuple[float, ...]
-    theta_offset: tuple[float, ...]
-    beta: tuple[float, ...] = (0.0,) * 6
-
-    def __post_init__(self) -> None:
-        for name in ("alpha", "a", "d", "theta_offset", "beta"):
-            object.__setattr__(self, name, _six_floats(getattr(self, name), f"DHParams.{name}"))
-
-    @classmethod
-    def for_model(cls, name: str) -> DHParams:
-        """The published table of an i-series model (`aubo_i3`, `aubo_i5`, `aubo_i10`, `aubo_i12`, `aubo_i16`)."""
-        try:
-            d1, d2, a2, a3, d5, d6 = MODEL_LENGTHS[name]
-        except KeyError:
-            raise ValueError(f"unknown arm model {name!r}; expected one of {', '.join(MODEL_LENGTHS)}") from None
-        return cls(
-            alpha=NOMINAL_ALPHA,
-            a=(0.0, 0.0, a2, a3, 0.0, 0.0),
-            d=(d1, d2, 0.0, 0.0, d5, d6),
-            theta_offset=NOMINAL_THETA_OFFSET,
-        )
-
-    @classmethod
-    def from_controller(cls, params: Mapping[str, Any]) -> DHParams:
-        """The reply of `getKinematicsParam`: `{"a", "alpha", "d", "theta", "beta"}`, six values each.
-
-        `theta` holds the joint offsets; `beta` (parallel-axis tilt about y) may be absent, meaning zero.
-        """
-        if not isinstance(params, Mapping):
-            raise ValueError(f"getKinematicsParam: expected an object, got {params!r}")
-        columns: dict[str, tuple[float, ...]] = {}
-        for key in ("a", "alpha", "d", "theta", "beta"):
-            if key not in params:
-                if key == "beta":
-                    columns[key] = (0.0,) * 6
-                    continue
-                raise ValueError(f"getKinematicsParam: missing {key!r}")
-            columns[key] = _six_floats(params[key], f"getKinematicsParam: {key}")
-        return cls(
-            alpha=columns["alpha"], a=columns["a"], d=columns["d"], theta_offset=columns["theta"], beta=columns["beta"]
-        )
-
-    def structure_deviation(self) -> tuple[float, float]:
-        """Largest departure (rad, m) from the exact i-series structure that the closed form assumes."""
-        angles = [_angle_deviation(x, n) for x, n in zip(self.alpha, NOMINAL_ALPHA, strict=True)]
-        angles += [_angle_deviation(x, n) for x, n in zip(self.theta_offset, NOMINAL_THETA_OFFSET, strict=True)]
-        angles += [abs(b) for b in self.beta]
-        lengths = [abs(self.a[i]) for i in (0, 1, 4, 5)]
-        return max(angles), max(lengths)
-
-    def closed_form_lengths(self) -> tuple[float, float, float, float, float, float]:
-        """`d1, d2, a2, a3, d5, d6` of the nearest exact table.
-
-        `d3` and `d4` only shift the arm plane along the parallel axes (z3 = -z2, z4 = z2), so they fold
-        exactly into the plane's offset `d2 - d3 + d4`.
-        """
-        a, d = self.a, self.d
-        return d[0], d[1] - d[2] + d[3], a[2], a[3], d[4], d[5]
-
-
 def _link_placement(dh: DHParams, i: int) -> pin.SE3:
     """The fixed part of link `i`: RotX(alpha) TransX(a) RotY(beta) RotZ(offset) TransZ(d)."""
     T = (
@@ -185,7 +82,7 @@ def _link_placement(dh: DHParams, i: int) -> pin.SE3:
 
 def _wrap(q: FloatArray) -> FloatArray:
     """Angles into [-pi, pi)."""
-    return (q + math.pi) % TAU - math.pi
+    return (q + math.pi) % math.tau - math.pi
 
 
 def _distinct_modulo_tau(q: FloatArray) -> FloatArray:
@@ -224,10 +121,10 @@ class ArmKinematics:
             raise ValueError(f"tool_length must be finite, got {tool_length}")
         self.tool_length = float(tool_length)
         angle_dev, length_dev = dh.structure_deviation()
-        if angle_dev > _MAX_ANGLE_DEVIATION or length_dev > _MAX_LENGTH_DEVIATION:
+        if angle_dev > MAX_ANGLE_DEVIATION or length_dev > MAX_LENGTH_DEVIATION:
             raise ValueError(
                 f"not an AUBO i-series DH table: it departs from the i-series structure by {angle_dev:.3g} rad "
-                f"and {length_dev:.3g} m (at most {_MAX_ANGLE_DEVIATION} rad and {_MAX_LENGTH_DEVIATION} m)"
+                f"and {length_dev:.3g} m (at most {MAX_ANGLE_DEVIATION} rad and {MAX_LENGTH_DEVIATION} m)"
             )
         self.closed_form_exact = angle_dev < _EXACT and length_dev < _EXACT
         self._lengths = dh.closed_form_lengths()
@@ -249,7 +146,7 @@ class ArmKinematics:
 
         # Multiples of 2 pi that can bring an angle of [-pi, pi) within each joint's limits.
         self._shifts = [
-            [TAU * k for k in (-1, 0, 1) if lo - TAU * k <= math.pi and hi - TAU * k >= -math.pi]
+            [math.tau * k for k in (-1, 0, 1) if lo - math.tau * k <= math.pi and hi - math.tau * k >= -math.pi]
             for lo, hi in zip(self.lower, self.upper, strict=True)
         ]
         self._shift_grid = np.array(list(itertools.product(*self._shifts)), dtype=float).reshape(-1, 6)

@@ -15,7 +15,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from harvestd.control.kinematics import ArmKinematics, DHParams
+from harvestd.control.dh_params import DHParams
+from harvestd.control.kinematics import ArmKinematics
 from harvestd.control.transforms import matrix_to_pose
 
 LENGTH_SIGMA_M = 1e-4
