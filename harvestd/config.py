@@ -89,6 +89,45 @@ class CameraConfig:
     reset_after_failures: int = _opt(3, 1, 1000)
     base_from_camera_xyz: tuple[float, ...] = _opt((0.30, 0.15, 0.35), -10.0, 10.0, length=3)
     base_from_camera_quat_xyzw: tuple[float, ...] = _opt((0.1511, 0.7364, -0.646, -0.1326), -1.0, 1.0, length=4)
+    flange_from_camera_xyz: tuple[float, ...] = _opt((0.0, -0.07, 0.05), -2.0, 2.0, length=3)
+    flange_from_camera_quat_xyzw: tuple[float, ...] = _opt((0.0, 0.0, 0.0, 1.0), -1.0, 1.0, length=4)
+
+
+ArucoDictionary = Literal[
+    "DICT_4X4_50",
+    "DICT_4X4_100",
+    "DICT_4X4_250",
+    "DICT_5X5_100",
+    "DICT_5X5_250",
+    "DICT_6X6_250",
+    "DICT_7X7_250",
+    "DICT_ARUCO_ORIGINAL",
+]
+ARUCO_ORIGINAL_MARKERS = 1024
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """`harvestd calibrate`: which hand-eye set-up, the ChArUco board, and the poses the arm is driven through."""
+
+    setup: Literal["eye_to_hand", "eye_in_hand"] = "eye_to_hand"
+    board_dictionary: ArucoDictionary = "DICT_4X4_50"
+    board_squares: tuple[int, ...] = _opt((7, 5), 3, 100, length=2)
+    board_square: float = _opt(0.03, POSITIVE, 1.0)
+    board_marker: float = _opt(0.022, POSITIVE, 1.0)
+    board_in_flange_xyz: tuple[float, ...] = _opt((-0.105, -0.195, 0.26), -2.0, 2.0, length=3)
+    board_in_flange_quat_xyzw: tuple[float, ...] = _opt((0.0, 0.0, 0.0, 1.0), -1.0, 1.0, length=4)
+    board_in_base_xyz: tuple[float, ...] = _opt((0.245, 0.175, 0.0), -10.0, 10.0, length=3)
+    board_in_base_quat_xyzw: tuple[float, ...] = _opt((1.0, 0.0, 0.0, 0.0), -1.0, 1.0, length=4)
+    poses: int = _opt(15, 3, 200)
+    min_poses: int = _opt(12, 3, 200)
+    distance: tuple[float, ...] = _opt((0.3, 0.45), 0.1, 5.0, length=2)
+    tilt_deg: float = _opt(25.0, 0.0, 60.0)
+    spread: float = _opt(0.5, 0.0, 1.0)
+    clearance: float = _opt(0.05, 0.0, 1.0)
+    min_corners: int = _opt(8, 4, 10000)
+    min_rotation_deg: float = _opt(10.0, 0.0, 180.0)
+    max_residual_px: float = _opt(3.0, POSITIVE, 100.0)
 
 
 @dataclass(frozen=True)
@@ -238,10 +277,16 @@ class RecordConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The simulated controller when `arm.driver = "sim"` (it listens on loopback only)."""
+    """The simulated controller when `arm.driver = "sim"` (it listens on loopback only), and the simulated cell's
+    truth where it departs from the configuration (the camera's and the calibration board's true poses)."""
 
     port: int = _opt(0, 0, 65535)
     cycle_s: float = _opt(0.005, 1e-4, 0.1)
+    board: bool = False
+    camera_xyz: tuple[float, ...] = _opt((), -10.0, 10.0)
+    camera_quat_xyzw: tuple[float, ...] = _opt((), -1.0, 1.0)
+    board_xyz: tuple[float, ...] = _opt((), -10.0, 10.0)
+    board_quat_xyzw: tuple[float, ...] = _opt((), -1.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -259,6 +304,7 @@ class Config:
     scene: SceneConfig = field(default_factory=SceneConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     sim: SimConfig = field(default_factory=SimConfig)
 
     def with_sim(self) -> Config:
@@ -425,9 +471,16 @@ def _check_cross_field(config: Config, source: str) -> None:
             raise ConfigError(
                 f"{source}: detector.{key}: {json.dumps(getattr(config.detector, key))} is not in detector.class_names"
             )
-    quat = config.camera.base_from_camera_quat_xyzw
-    if abs(math.sqrt(sum(c * c for c in quat)) - 1.0) > 1e-3:
-        raise ConfigError(f"{source}: camera.base_from_camera_quat_xyzw: not a unit quaternion")
+    for key in (
+        "camera.base_from_camera_quat_xyzw",
+        "camera.flange_from_camera_quat_xyzw",
+        "calibration.board_in_flange_quat_xyzw",
+        "calibration.board_in_base_quat_xyzw",
+    ):
+        section, name = key.split(".")
+        if not _is_unit(getattr(getattr(config, section), name)):
+            raise ConfigError(f"{source}: {key}: not a unit quaternion")
+    _check_calibration(config, source)
     zenoh_file = config.zenoh.config_file
     if zenoh_file and not Path(zenoh_file).is_file():
         raise ConfigError(f"{source}: zenoh.config_file: no such file: {_show(zenoh_file)}")
@@ -441,6 +494,40 @@ def _check_cross_field(config: Config, source: str) -> None:
             f"{source}: robot_id: expected a non-empty name of printable characters without spaces, "
             f"'/', '*', '$', '?' or '#', got {_show(config.robot_id)}"
         )
+
+
+def _check_calibration(config: Config, source: str) -> None:
+    calibration, sim = config.calibration, config.sim
+    if calibration.min_poses > calibration.poses:
+        raise ConfigError(f"{source}: calibration.min_poses: above calibration.poses")
+    if calibration.board_marker >= calibration.board_square:
+        raise ConfigError(f"{source}: calibration.board_marker: must be smaller than calibration.board_square")
+    if calibration.distance[0] > calibration.distance[1]:
+        raise ConfigError(f"{source}: calibration.distance: the first value must not be above the second")
+    name = calibration.board_dictionary
+    available = ARUCO_ORIGINAL_MARKERS if name == "DICT_ARUCO_ORIGINAL" else int(name.rsplit("_", 1)[1])
+    squares_x, squares_y = calibration.board_squares
+    needed = squares_x * squares_y // 2
+    if needed > available:
+        raise ConfigError(
+            f"{source}: calibration.board_squares: a {squares_x}x{squares_y} board has {needed} markers, "
+            f"{name} only {available}"
+        )
+    for key, length in (("camera_xyz", 3), ("camera_quat_xyzw", 4), ("board_xyz", 3), ("board_quat_xyzw", 4)):
+        value = getattr(sim, key)
+        if len(value) not in (0, length):
+            raise ConfigError(
+                f"{source}: sim.{key}: expected [] or a list of {length} numbers, got {_show(list(value))}"
+            )
+        if length == 4 and value and not _is_unit(value):
+            raise ConfigError(f"{source}: sim.{key}: not a unit quaternion")
+    for a, b in (("camera_xyz", "camera_quat_xyzw"), ("board_xyz", "board_quat_xyzw")):
+        if bool(getattr(sim, a)) != bool(getattr(sim, b)):
+            raise ConfigError(f"{source}: sim.{a}: give it and sim.{b} together, or neither")
+
+
+def _is_unit(quat: tuple[float, ...]) -> bool:
+    return abs(math.sqrt(sum(c * c for c in quat)) - 1.0) <= 1e-3
 
 
 def is_key_chunk(name: str) -> bool:

@@ -223,13 +223,14 @@ class _WorkerState:
             or scene.seed != self.scene.seed
             or not (self.scene.removed <= scene.removed)
         ):
+            from sim_drivers.cell import true_camera_config
             from sim_drivers.d415 import SimulatedD415
             from sim_drivers.greenhouse import generate_greenhouse
 
             greenhouse = generate_greenhouse(scene.seed, self.config.scene.trusses, self.config)
             if self.camera is not None:
                 self.camera.disconnect()
-            self.camera = SimulatedD415(greenhouse, self.config.camera, scene.seed)
+            self.camera = SimulatedD415(greenhouse, true_camera_config(self.config), scene.seed)
             self.camera.connect()
             self.scene = SimScene(scene.seed)
         for index in sorted(scene.removed - self.scene.removed):

@@ -70,6 +70,26 @@ def test_values_are_frozen_and_typed():
         ('[detector]\npick_point_class = "stem"', "config.toml: detector.pick_point_class"),
         ('robot_id = "a/b"', "config.toml: robot_id: expected a non-empty name"),
         ("[arm\nport = 1", "config.toml: not valid TOML"),
+        ("[calibration]\nmin_poses = 20", "config.toml: calibration.min_poses: above calibration.poses"),
+        ("[calibration]\nboard_squares = [20, 20]", "config.toml: calibration.board_squares: a 20x20 board has 200"),
+        ("[calibration]\nboard_marker = 0.04", "config.toml: calibration.board_marker: must be smaller than"),
+        (
+            '[calibration]\nsetup = "eye"',
+            'config.toml: calibration.setup: expected one of "eye_to_hand", "eye_in_hand"',
+        ),
+        (
+            "[camera]\nflange_from_camera_quat_xyzw = [0, 0, 0.5, 0.5]",
+            "config.toml: camera.flange_from_camera_quat_xyzw: not",
+        ),
+        ("[sim]\ncamera_xyz = [0.3, 0.1]", "config.toml: sim.camera_xyz: expected [] or a list of 3 numbers, got [0.3"),
+        (
+            "[sim]\ncamera_xyz = [0.3, 0.1, 0.4]",
+            "config.toml: sim.camera_xyz: give it and sim.camera_quat_xyzw together",
+        ),
+        (
+            "[sim]\nboard_xyz = [0, 0, 0]\nboard_quat_xyzw = [1, 1, 0, 0]",
+            "config.toml: sim.board_quat_xyzw: not a unit",
+        ),
     ],
 )
 def test_bad_values_name_the_key(text, message):

@@ -42,6 +42,15 @@ CROSS_FIELD = [
     {"planner.yaw_range_deg"},
     {"detector.class_names", "detector.pick_point_class", "detector.ripe_class"},
     {"camera.base_from_camera_quat_xyzw"},
+    {"camera.flange_from_camera_quat_xyzw"},
+    {"calibration.board_in_flange_quat_xyzw"},
+    {"calibration.board_in_base_quat_xyzw"},
+    {"calibration.min_poses", "calibration.poses"},
+    {"calibration.board_marker", "calibration.board_square"},
+    {"calibration.distance"},
+    {"calibration.board_squares", "calibration.board_dictionary"},
+    {"sim.camera_xyz", "sim.camera_quat_xyzw"},  # both or neither, 3 and 4 long
+    {"sim.board_xyz", "sim.board_quat_xyzw"},
     {"robot_id"},
     {"zenoh.config_file"},
     {"zenoh.listen"},  # each endpoint must parse: a rule beyond the type, like robot_id's
@@ -169,6 +178,8 @@ def out_of_bounds(draw: st.DrawFn) -> tuple[Key, Any]:
         bad = draw(st.one_of(st.floats(max_value=lo, exclude_max=True), st.floats(min_value=hi, exclude_min=True)))
     if typing.get_origin(key.hint) is tuple:
         values = list(getattr(getattr(Config(), key.section), key.name))
+        if not values:  # a list that may be empty (sim.camera_xyz): one bad element
+            return key, [bad]
         values[draw(st.integers(0, len(values) - 1))] = bad
         return key, values
     return key, bad

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from harvestd.config import Config
 from harvestd.vision.detector import Detector
 from harvestd.vision.perception import PerceptionResult, perceive_frame
+from sim_drivers.cell import true_camera_config
 from sim_drivers.d415 import SimulatedD415, TrussLabel
 from sim_drivers.greenhouse import generate_greenhouse
 
@@ -72,7 +73,7 @@ def main(args: argparse.Namespace, config: Config) -> int:
 def perceive_scene(seed: int, detector: Detector, config: Config, *, with_stems: bool = True) -> SceneReport:
     """Render greenhouse `seed` through the simulated D415, perceive it, match to the ground truth."""
     greenhouse = generate_greenhouse(seed, config.scene.trusses, config)
-    camera = SimulatedD415(greenhouse, config.camera, seed)
+    camera = SimulatedD415(greenhouse, true_camera_config(config), seed)
     camera.connect()
     frame = camera.read(timeout=config.camera.frame_timeout_s)
     truths = visible_ripe_truths(camera.truth(), frame.intrinsics.width, frame.intrinsics.height)
