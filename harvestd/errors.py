@@ -15,3 +15,8 @@ class SceneError(HarvestdError):
 
 class ControllerError(HarvestdError):
     """The arm controller is unreachable at start-up (after bounded retries) or refuses to power up and home."""
+
+
+class CalibrationError(HarvestdError):
+    """A calibration that cannot give a trustworthy answer: the board not seen, too few poses, degenerate
+    rotations, poses that disagree, or no poses to drive the arm through."""
