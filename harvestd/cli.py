@@ -41,6 +41,19 @@ def build_parser() -> argparse.ArgumentParser:
     perceive.add_argument("--seed", type=_non_negative_int, default=None, metavar="S")
     perceive.add_argument("--json", action="store_true", help="print one JSON object")
 
+    calibrate = command("calibrate", "the camera's extrinsics by hand-eye calibration with a ChArUco board")
+    calibrate.add_argument(
+        "--sim", action="store_true", help="simulated controller and camera, the board in the simulated cell"
+    )
+    calibrate.add_argument("--json", action="store_true", help="print one JSON object")
+    calibrate.add_argument(
+        "-o",
+        "--output",
+        default="camera-calibration.toml",
+        metavar="FILE",
+        help="where the configuration fragment goes (default: camera-calibration.toml)",
+    )
+
     bench = command("bench", "the paper's Table 1 on simulated scene families, judged against their truth")
     bench.add_argument("--scenes", type=_positive_int, default=50, metavar="N")
     bench.add_argument("--seed", type=_non_negative_int, default=0, metavar="S")

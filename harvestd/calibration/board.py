@@ -81,7 +81,8 @@ class ChArUcoBoard:
         if found < self.min_corners:
             markers_found = 0 if markers is None else len(markers)
             return (
-                f"board not seen ({found} corners, {markers_found} markers; calibration.min_corners {self.min_corners})"
+                f"board not seen ({found} corners, {markers_found} markers; "
+                f"calibration.min_corners = {self.min_corners})"
             )
         if self.board.checkCharucoCornersCollinear(ids):
             return f"board not seen: its {found} corners found lie on one line"
