@@ -16,6 +16,7 @@ work a real D415 needs.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from harvestd.config import CameraConfig
 from harvestd.drivers.camera import CameraIntrinsics
 from sim_drivers.d415 import DEPTH_SCALE, DepthErrorModel, NoiseBank, d415_intrinsics
 from sim_drivers.greenhouse import Greenhouse
-from sim_drivers.render import CameraView, Scene
+from sim_drivers.render import CameraView, Render, Scene
 
 DEVICE_NAME = "Intel RealSense D415 (simulated)"
 SERIAL = "000000000415"
@@ -152,20 +153,26 @@ def record_clip(
     gap_after: int | None = None,
     gap_s: float = 0.0,
     errors: DepthErrorModel | None = None,
+    draw: Callable[[Render, CameraView], Render] | None = None,
 ) -> Clip:
     """Record `frames` simulated D415 frames of the greenhouse at the configured size and rate.
 
     Playback in real time repeats the recording's own pace, so frames are pushed at the frame rate
     (the clip takes about frames / fps seconds to record). With `gap_after`, the stream pauses for
     `gap_s` after that many frames (device timestamps jump too), as a camera whose stream stops.
+    `draw` adds to each imager's render what the greenhouse does not hold (the calibration board),
+    given that imager's view.
     """
     color_intr = d415_intrinsics(camera.width, camera.height)
     depth_intr = depth_intrinsics(camera.width, camera.height)
     color_view = CameraView.from_config(camera, color_intr)
     depth_pose = color_view.base_from_camera.copy()
     depth_pose[:3, 3] += depth_pose[:3, :3] @ np.asarray(DEPTH_FROM_COLOUR)
+    depth_view = CameraView(depth_intr, depth_pose)
     color_render = Scene(greenhouse, color_view).render()
-    depth_render = Scene(greenhouse, CameraView(depth_intr, depth_pose)).render()
+    depth_render = Scene(greenhouse, depth_view).render()
+    if draw is not None:
+        color_render, depth_render = draw(color_render, color_view), draw(depth_render, depth_view)
     rng = np.random.default_rng(seed)
     errors = errors or DepthErrorModel()
     noise = NoiseBank(depth_render.depth.shape, rng)

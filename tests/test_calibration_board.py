@@ -2,8 +2,9 @@
 
 The simulated board must be true to the millimetre for the calibration test to mean anything: its pose as
 found matches the pose it was drawn at to a fraction of a millimetre and a few hundredths of a degree, at
-every distance and tilt the calibration uses. A board seen from behind, hidden behind something nearer, or
-not in the cell at all is not found; the simulated cell camera draws it where the simulated arm holds it.
+every distance and tilt the calibration uses, and through the RealSense driver's pyrealsense2 path as well.
+A board seen from behind, hidden behind something nearer, or not in the cell at all is not found; the
+simulated cell camera draws it where the simulated arm holds it.
 """
 
 from __future__ import annotations
@@ -20,12 +21,15 @@ from harvestd.calibration.setup import configured_mounts
 from harvestd.config import Config
 from harvestd.control.transforms import homogeneous, invert, pose_to_matrix
 from harvestd.drivers.camera import RgbdFrame
+from harvestd.drivers.realsense import RealSenseCamera
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.arcs.arm_model import ArmModel
 from sim_drivers.board_render import LABEL_BOARD, PrintedBoard, draw_board
 from sim_drivers.cell_camera import SimulatedCellCamera
 from sim_drivers.d415 import d415_intrinsics
-from sim_drivers.render import Render
+from sim_drivers.greenhouse import generate_greenhouse
+from sim_drivers.render import CameraView, Render
+from sim_drivers.rs_software import record_clip
 
 CONFIG = Config()
 INTRINSICS = d415_intrinsics()
@@ -140,3 +144,27 @@ def test_no_board_in_the_cell_is_no_board_in_the_frame():
     finally:
         sim.stop()
     assert isinstance(found, str) and found.startswith("board not seen")
+
+
+def test_the_board_is_found_where_it_is_through_the_realsense_driver(tmp_path):
+    """The same frames through librealsense: a software D415's recording, played back by `RealSenseCamera`
+    (a real pipeline, its colour intrinsics and distortion as the device reports them)."""
+    base_from_camera = configured_mounts(CONFIG).camera
+    truth = board_at(0.38, (20.0, -15.0, 30.0), (0.03, -0.02))
+    base_from_board = base_from_camera @ truth
+
+    def with_board(render: Render, view: CameraView) -> Render:
+        return draw_board(render, view.intrinsics, invert(view.base_from_camera) @ base_from_board, PRINTED)
+
+    clip = record_clip(tmp_path / "board.db3", generate_greenhouse(1), CONFIG.camera, frames=3, draw=with_board)
+    camera = RealSenseCamera(CONFIG.camera, playback=clip.path)
+    camera.connect()
+    try:
+        frame = camera.read(timeout=3.0)
+    finally:
+        camera.disconnect()
+    assert frame.intrinsics.model == "brown_conrady" and frame.intrinsics.coeffs == pytest.approx(INTRINSICS.coeffs)
+    found = BOARD.find(frame)
+    assert isinstance(found, BoardView), found
+    mm, deg = errors(found, truth)
+    assert mm < 0.5 and deg < 0.1
