@@ -17,6 +17,13 @@ stopped the arm, a tool output was refused, the camera or the worker failed) is 
 with its reason, no motion, until `resume` or `home` brings the controller back (reconnected,
 protective stop unlocked, powered), homes with moveJoint and re-arms the servo loop.
 
+The truss in the gripper is part of the state (`held`), from the cut to the release, or from a start-up
+that reads the gripper closed. A `stop` with a truss in hand lets the pick finish (the way out, the place,
+the look that confirms it) and then ends in idle; a recovery with a truss held re-arms the servo loop
+where the arm stopped and finishes its way out to the bin before it homes or harvests; `start` and `home`
+with a truss found at start-up first carry it to the bin. A shutdown brakes at once and reports the truss
+held.
+
 Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, figures in its report):
 - the servo loop: a process of its own (`harvestd.servo_process`), its SCHED_FIFO thread on its own
   blocking controller connection (`harvestd.servo_loop`); nothing in this process can hold its GIL.
@@ -59,9 +66,24 @@ from harvestd.control.limiter import JointLimits
 from harvestd.control.transforms import invert
 from harvestd.drivers.aubo_rpc import AuboRpcClient
 from harvestd.drivers.aubo_sync import AuboSyncClient
-from harvestd.drivers.aubo_types import AuboConnectionError, AuboError, AuboStateError, RobotMode, SafetyMode
+from harvestd.drivers.aubo_types import (
+    AuboCallError,
+    AuboConnectionError,
+    AuboError,
+    AuboStateError,
+    RobotMode,
+    RpcError,
+    SafetyMode,
+)
 from harvestd.errors import ConfigError, ControllerError
-from harvestd.harvest_cycle import CycleFault, HarvestCycle, joint_move
+from harvestd.harvest_cycle import (
+    CycleFault,
+    HarvestCycle,
+    HarvestStopped,
+    ToolRefused,
+    homing_limits,
+    joint_move,
+)
 from harvestd.outcomes import Summary, TrussResult
 from harvestd.realtime import configure_interpreter, set_process_threads
 from harvestd.recording import Recorder
@@ -81,7 +103,7 @@ from harvestd.servo_loop import (
     StreamTrajectory,
 )
 from harvestd.servo_process import ServoProcess
-from harvestd.states import CommandContext, Snapshot, State, StateMachine, Verb, decide
+from harvestd.states import HARVESTING, CommandContext, Snapshot, State, StateMachine, Verb, decide
 from harvestd.telemetry import CommandReply, DaemonState, PickReport, Telemetry, from_asyncio
 from harvestd.vision.deproject import base_from_camera
 from harvestd.worker import Perception, PlannedPick, PlanningWorker, Refusal, SimScene, WorkerError, WorkerPlacement
@@ -127,11 +149,7 @@ class Daemon:
         self.states = StateMachine(self._on_state_change)
         self._q_home = np.radians(config.arm.home_deg)
         self._limits = JointLimits.from_arm_config(config.arm)
-        self._home_limits = dataclasses.replace(
-            self._limits,
-            max_velocity=tuple(min(v, config.arm.home_speed) for v in self._limits.max_velocity),
-            max_acceleration=tuple(min(a, config.arm.home_acceleration) for a in self._limits.max_acceleration),
-        )
+        self._home_limits = homing_limits(config)
         self._period = 1.0 / config.servo.rate_hz
         self._arm: AuboRpcClient | None = None
         self._servo: ServoProcess | ServoLoop | None = None
@@ -145,10 +163,10 @@ class Daemon:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._activity: asyncio.Task[None] | None = None
         self._pause_requested = False
+        self._stop_requested = False  # a stop waits for the truss in hand to be placed
         self._resumed = asyncio.Event()
         self._resume_to = State.PERCEIVING
         self._phase_sink: Callable[[str], None] | None = None
-        self._holding_truss = False
         self._shutdown = asyncio.Event()
         self._finished = asyncio.Event()
         self._started = asyncio.Event()
@@ -224,6 +242,7 @@ class Daemon:
             started = time.monotonic()
             modes = await arm.power_up(POWER_UP_TIMEOUT_S)
             self._say(f"powered up: {' -> '.join(modes)} in {time.monotonic() - started:.1f} s")
+            gripper_closed = await self._read_tools(arm)
             dh = await self._controller_kinematics(arm)
         except AuboError as exc:
             raise ControllerError(f"arm start-up failed: {exc}") from None
@@ -232,6 +251,9 @@ class Daemon:
         worker.start()
         stack.callback(worker.close)
         self.cycle = HarvestCycle(config, worker, self)
+        if gripper_closed:
+            self.cycle.found_in_gripper()
+            self._say("the gripper is closed: a truss may be in it; start or home takes it to the bin first")
         self.states.enter(State.HOMING, phase="home")
         try:
             seconds = await self._home_by_move_joint()
@@ -259,6 +281,13 @@ class Daemon:
         realtime = self._servo.realtime.describe()
         notifier.ready(f"homed and idle; servo loop {realtime}")
         self._say(f"ready: servo loop {realtime}, detector {Path(source).name}{record}")
+
+    async def _read_tools(self, arm: AuboRpcClient) -> bool:
+        """Whether the gripper is closed: it may hold the truss of a run that ended mid-pick, held until placed.
+        The cutter opens before the arm moves."""
+        tool = self.config.tool
+        await arm.set_tool_digital_output(tool.cutter_output, False)
+        return await arm.tool_digital_output(tool.gripper_output)
 
     def _open_outputs(self, stack: contextlib.AsyncExitStack) -> None:
         """Before the arm moves, the settings it does not need, each put to use: the detector's weights are there,
@@ -318,8 +347,11 @@ class Daemon:
             raise ControllerError(f"cannot enter servo mode: {exc}") from None
 
     async def _stop_arm(self) -> None:
-        """On the way out: end the activity (a motion brakes), brake the stream and leave servo mode."""
+        """On the way out: end the activity (a motion brakes), report the truss in hand, brake the stream and leave
+        servo mode."""
         await self._end_activity()
+        if self.cycle is not None:
+            self.cycle.conclude("the daemon stopped")
         if self._servo is not None:
             try:
                 await self._servo_call(self._servo.disarm())
@@ -354,15 +386,20 @@ class Daemon:
             pause_pending=self._pause_requested and snapshot.state is not State.PAUSED,
             resume_state=self._resume_to,
             controller_connected=self._arm is not None and self._arm.is_connected,
+            holding=snapshot.held,
+            stop_pending=self._stop_requested,
         )
 
     async def _on_start(self) -> None:
         self._start_harvest()
 
     async def _on_stop(self) -> None:
-        await self._end_activity()
         self._pause_requested = False
-        await self._open_cutter_quietly()
+        if self.states.state in HARVESTING and self.cycle is not None and self.cycle.in_hand:
+            self._stop_requested = True  # the pick in hand finishes: the way out, the release, the look
+            return
+        await self._end_activity()
+        await self._open_tools_quietly()
         if self.states.state is State.FAULT:
             return
         if self._servo is not None and not self._servo.armed:  # stopped in the middle of a recovery
@@ -413,17 +450,26 @@ class Daemon:
             await _cancel(task)
 
     def _start_harvest(self) -> None:
-        self._pause_requested = False
-        self.states.enter(State.PERCEIVING)
+        self._pause_requested = self._stop_requested = False
+        if not self.states.snapshot.held:
+            self.states.enter(State.PERCEIVING)
         self._begin(self._harvest())
 
     async def _harvest(self) -> None:
+        """Harvest (a truss found in the gripper goes to the bin first), then home; a stop that waited for the
+        truss in hand ends it in idle."""
         assert self.cycle is not None
         try:
+            if self.cycle.holding:
+                await self.cycle.place_held()
             await self.cycle.run(self.config.harvest.bunches)
+            await self.checkpoint(State.HOMING)  # a stop or pause that waited for the last truss
             await self._home_streamed()
             self.states.enter(State.IDLE)
             self._finished.set()
+        except HarvestStopped:
+            self._stop_requested = False
+            self.states.enter(State.IDLE)
         except CycleFault:
             pass  # the fault is held (state fault, reason published); resume or home recovers
         except WorkerError as exc:
@@ -431,9 +477,21 @@ class Daemon:
             self._fault(str(exc))
 
     async def _home_then_idle(self) -> None:
+        """Home, the truss in the gripper to the bin first (and seen gone); a stop meanwhile ends it in idle."""
+        assert self.cycle is not None
         try:
+            if self.cycle.holding:
+                await self.cycle.place_held()
+                await self.cycle.confirm_pending()
+                await self.checkpoint(State.HOMING)
             await self._home_streamed()
+        except HarvestStopped:
+            self._stop_requested = False
         except CycleFault:
+            return
+        except WorkerError as exc:
+            self._hold_now()
+            self._fault(str(exc))
             return
         self.states.enter(State.IDLE)
 
@@ -451,28 +509,39 @@ class Daemon:
         )
 
     async def _recover(self, then_harvest: bool) -> None:
-        """Out of a fault: the controller back and able to move, home, servo mode again, tools open."""
+        """Out of a fault: the controller back and able to move, home, servo mode again, tools open. With a truss
+        in the gripper the arm stays where it stopped: its way out to the bin comes first, then home or harvest."""
         assert self._arm is not None and self._servo is not None and self._worker is not None
+        assert self.cycle is not None
         self.states.enter(State.HOMING, phase="recovery")
+        holding = self.cycle.holding
         try:
             await self._bring_back_controller()
-            await self._servo_call(self._servo.disarm())
-            await self._home_by_move_joint()
+            if not holding:
+                await self._servo_call(self._servo.disarm())
+                await self._home_by_move_joint()
             await self._servo_call(self._servo.arm())
-            tool = self.config.tool
-            await self._arm.set_tool_digital_output(tool.cutter_output, False)
-            await self._arm.set_tool_digital_output(tool.gripper_output, False)
+            if not holding:
+                await self._open_tools(self._arm)
             self._worker.restart_if_broken()
         except (AuboError, ServoFault, ServoStateError, TimeoutError) as exc:
             self._fault(f"recovery failed: {exc}")
             return
-        self._show_truss(False)
-        self._note("recovered from the fault: controller back, homed, servo mode on")
+        where = "servo mode on where the arm stopped, the truss to the bin next" if holding else "homed, servo mode on"
+        self._note(f"recovered from the fault: controller back, {where}")
         if then_harvest:
-            self.states.enter(State.PERCEIVING)
+            if not holding:
+                self.states.enter(State.PERCEIVING)
             await self._harvest()
+        elif holding:
+            await self._home_then_idle()
         else:
             self.states.enter(State.IDLE)
+
+    async def _open_tools(self, arm: AuboRpcClient) -> None:
+        tool = self.config.tool
+        await arm.set_tool_digital_output(tool.cutter_output, False)
+        await arm.set_tool_digital_output(tool.gripper_output, False)
 
     async def _bring_back_controller(self) -> None:
         assert self._arm is not None
@@ -513,7 +582,7 @@ class Daemon:
         self.faults += 1
         self.fault_reasons.append(reason)
         paused = self.states.state is State.PAUSED
-        self._pause_requested = False
+        self._pause_requested = self._stop_requested = False
         self.states.enter(State.FAULT, fault=reason)
         log.error("fault: %s", reason)
         self._say(f"fault: {reason}")
@@ -534,10 +603,13 @@ class Daemon:
     async def _servo_call(self, future: Any) -> Any:
         return await asyncio.wait_for(asyncio.wrap_future(future), SERVO_CALL_TIMEOUT_S)
 
-    async def _open_cutter_quietly(self) -> None:
+    async def _open_tools_quietly(self) -> None:
+        """After a stop: the cutter open, and the gripper too unless a truss is in it."""
         if self._arm is not None:
             with contextlib.suppress(AuboError):
                 await self._arm.set_tool_digital_output(self.config.tool.cutter_output, False)
+                if not self.states.snapshot.held:
+                    await self._arm.set_tool_digital_output(self.config.tool.gripper_output, False)
 
     # --- the harvest cycle's host (harvestd.harvest_cycle.CycleHost) -----------------------------------------
 
@@ -622,10 +694,13 @@ class Daemon:
             reason = f"tool output {output} -> {value}: {exc}"
             self._hold_now()
             self._fault(reason)
-            raise CycleFault(reason) from None
+            answered = isinstance(exc, AuboCallError | RpcError)  # a refusal: the output did not switch
+            raise (ToolRefused if answered else CycleFault)(reason) from None
 
     async def checkpoint(self, resume_to: State) -> None:
         self._raise_if_faulted()
+        if self._stop_requested:
+            raise HarvestStopped
         if not self._pause_requested:
             return
         self._resume_to = resume_to
@@ -633,6 +708,9 @@ class Daemon:
         self.states.enter(State.PAUSED)
         await self._resumed.wait()
         self._raise_if_faulted()
+
+    def interrupted(self) -> bool:
+        return self._stop_requested or self._pause_requested
 
     def scene(self) -> SimScene | None:
         return None if self._scene_source is None else self._scene_source.scene()
@@ -644,8 +722,10 @@ class Daemon:
         line = result.line()
         self._say(line)
         if self._telemetry is not None:
-            reason = None if result.ok else ": ".join(str(part) for part in (result.outcome, result.reason) if part)
-            self._telemetry.publish_pick(PickReport(result.ok, result.cycle_time_s, result.plan_time_s, reason))
+            parts = (result.reason,) if result.ok else (result.outcome, result.reason)
+            reason = ": ".join(str(part) for part in parts if part) or None
+            report = PickReport(result.ok, str(result.outcome), result.cycle_time_s, result.plan_time_s, reason)
+            self._telemetry.publish_pick(report)
         if self._recorder is not None:
             level = foxglove.INFO if result.ok else foxglove.WARNING
             self._recorder.event(time.monotonic(), line, level)
@@ -667,11 +747,8 @@ class Daemon:
         self._recorder.point_cloud(now, context.cloud)
         self._recorder.environment(now, context.stems, context.pick_point)
 
-    def show_truss(self, held: bool) -> None:
-        self._show_truss(held)
-
-    def _show_truss(self, held: bool) -> None:
-        self._holding_truss = held
+    def set_held(self, held: bool) -> None:
+        self.states.set_held(held)
         if self._recorder is not None and not held:
             self._recorder.truss(time.monotonic(), None)
 
@@ -680,14 +757,16 @@ class Daemon:
     def _on_state_change(self, old: Snapshot, new: Snapshot) -> None:
         self._publish(new)
         detail = f" ({new.fault})" if new.fault else f" [{new.phase}]" if new.phase else ""
-        log.info("state %s -> %s%s", old.state, new.state, detail)
+        truss = "" if new.held == old.held else ", truss held" if new.held else ", truss released"
+        log.info("state %s -> %s%s%s", old.state, new.state, detail, truss)
         if self._recorder is not None:
             level = foxglove.ERROR if new.state is State.FAULT else foxglove.INFO
-            self._recorder.event(time.monotonic(), f"state {old.state} -> {new.state}{detail}", level)
+            self._recorder.event(time.monotonic(), f"state {old.state} -> {new.state}{detail}{truss}", level)
 
     def _publish(self, snapshot: Snapshot) -> None:
         if self._telemetry is not None:
-            self._telemetry.publish_state(DaemonState(str(snapshot.state), snapshot.phase, snapshot.fault))
+            state = DaemonState(str(snapshot.state), snapshot.phase, snapshot.fault, snapshot.held)
+            self._telemetry.publish_state(state)
 
     def _note(self, message: str) -> None:
         log.info("%s", message)
@@ -716,7 +795,7 @@ class Daemon:
             self._recorder.transforms(
                 sample.t, [("base", "flange", flange), ("flange", "tcp", tool), ("base", "camera_color", camera)]
             )
-            if self._holding_truss:
+            if self.states.snapshot.held:
                 self._recorder.truss(sample.t, (flange @ tool)[:3, 3])
 
 

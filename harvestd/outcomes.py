@@ -5,6 +5,8 @@ detection within `MATCH_RADIUS_M` of a remembered point is that truss. Each atte
 `Outcome`; a refusal by the planner (unreachable, no feasible sub-space) is final at once, a failed
 attempt (cut failed, fault) is tried again up to `harvest.max_retries` times. A truss whose outcome is
 final is remembered and never attempted again, so the daemon does not loop on a truss it cannot pick.
+A cut truss is off its plant whatever happens next: it ends picked (released over the bin) or held (still
+in the gripper when the daemon stopped), never as a failed attempt to try again.
 
 Pure bookkeeping, no I/O.
 """
@@ -30,6 +32,7 @@ class Outcome(enum.StrEnum):
     NO_FEASIBLE_SUBSPACE = "no feasible sub-space"
     CUT_FAILED = "cut failed"
     FAULT = "fault"
+    HELD = "held"  # cut, and still in the gripper when the daemon stopped
 
     @property
     def retryable(self) -> bool:
@@ -42,12 +45,12 @@ class TrussResult:
     """A truss's final outcome (what `pick` publishes and the daemon prints)."""
 
     number: int  # 1, 2, ... in the order trusses were finished
-    point: Point
+    point: Point | None  # None for a truss found in the gripper at start-up
     outcome: Outcome
     attempts: int
     cycle_time_s: float | None  # perceiving to release, summed over the attempts that moved
     plan_time_s: float | None  # of the last plan
-    reason: str | None = None
+    reason: str | None = None  # why it was not picked; for a pick, why no look confirmed it
     planned_ahead: bool = False  # the last plan was made while the arm carried the truss before
     phases: tuple[tuple[str, float], ...] = ()  # where the last attempt's cycle time went: (step, seconds)
 
@@ -59,13 +62,19 @@ class TrussResult:
         """`truss 3: picked in 5.4 s (plan 12 ms) [perceive 0.3, plan 0.0, approach 2.1, ...]` or
         `truss 4: unreachable (W_U: no IK solution ...)`."""
         if self.ok:
-            plan = _ms(self.plan_time_s) + (" ahead" if self.planned_ahead else "")
-            steps = ", ".join(f"{step} {seconds:.1f}" for step, seconds in self.phases)
-            where = f" [{steps}]" if steps else ""
-            return f"truss {self.number}: picked in {self.cycle_time_s or 0.0:.1f} s (plan {plan}){where}"
+            unseen = f"; {self.reason}" if self.reason else ""
+            return f"truss {self.number}: picked{self._timing()}{unseen}"
         after = f" after {self.attempts} attempts" if self.attempts > 1 else ""
         why = f" ({self.reason})" if self.reason else ""
         return f"truss {self.number}: {self.outcome}{after}{why}"
+
+    def _timing(self) -> str:
+        if self.cycle_time_s is None:
+            return ""
+        plan = _ms(self.plan_time_s) + (" ahead" if self.planned_ahead else "")
+        steps = ", ".join(f"{step} {seconds:.1f}" for step, seconds in self.phases)
+        where = f" [{steps}]" if steps else ""
+        return f" in {self.cycle_time_s:.1f} s (plan {plan}){where}"
 
 
 def _ms(seconds: float | None) -> str:
@@ -150,6 +159,13 @@ class TargetBook:
             phases=phases,
         )
         entry.final = result
+        self.results.append(result)
+        return result
+
+    def record_unlocated(self, outcome: Outcome, reason: str) -> TrussResult:
+        """The final outcome of a truss whose pick point is not known (found in the gripper at start-up): it is
+        no target, so no perception can match it."""
+        result = TrussResult(len(self.results) + 1, None, outcome, 1, None, None, reason)
         self.results.append(result)
         return result
 

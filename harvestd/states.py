@@ -11,6 +11,12 @@ A person reading the telemetry sees one of ten states:
 Any state may enter `fault` (the controller, the camera or the worker failed); only homing leaves it (a
 `resume` or `home` that recovers the controller first). `stop` brakes and ends harvesting in idle.
 
+Beside the state, the snapshot says whether a truss is held: from the cut until the release over the bin,
+and from a start-up that finds the gripper closed. With a truss in hand, `stop` and `pause` wait for it
+to be placed and seen gone from its plant; `start` and `home` with one held first carry it to the bin
+(idle -> retracting or placing: the rest of its way out, or from home to the place pose), and so does a
+recovery (homing -> retracting or placing), so no approach starts with a truss in the gripper.
+
 Pure: no I/O, no asyncio. The daemon calls `StateMachine.enter` for every change (a refused change is a
 bug, raised as `TransitionError`) and `decide` for every command, which answers with the state the command
 leads to or a refusal whose reason names the verb (e.g. "resume: not paused").
@@ -18,6 +24,7 @@ leads to or a refusal whose reason names the verb (e.g. "resume: not paused").
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,14 +54,14 @@ MOVING_WITH_TRUSS = frozenset({State.CUTTING, State.RETRACTING, State.PLACING})
 _STOPPED = frozenset({State.IDLE, State.FAULT})
 
 ALLOWED: dict[State, frozenset[State]] = {
-    State.IDLE: frozenset({State.PERCEIVING, State.HOMING}),
+    State.IDLE: frozenset({State.PERCEIVING, State.HOMING, State.RETRACTING, State.PLACING}),
     State.PERCEIVING: frozenset({State.PLANNING, State.PAUSED, State.HOMING, State.IDLE}),
     State.PLANNING: frozenset({State.APPROACHING, State.PERCEIVING, State.PAUSED, State.HOMING, State.IDLE}),
     State.APPROACHING: frozenset({State.CUTTING, State.PAUSED, State.IDLE}),
     State.CUTTING: frozenset({State.RETRACTING, State.IDLE}),
     State.RETRACTING: frozenset({State.PLACING, State.IDLE}),
     State.PLACING: frozenset({State.PERCEIVING, State.PAUSED, State.HOMING, State.IDLE}),
-    State.HOMING: frozenset({State.IDLE, State.PERCEIVING}),
+    State.HOMING: frozenset({State.IDLE, State.PERCEIVING, State.RETRACTING, State.PLACING}),
     State.PAUSED: frozenset({State.PERCEIVING, State.PLANNING, State.APPROACHING, State.HOMING, State.IDLE}),
     State.FAULT: frozenset({State.HOMING}),
 }
@@ -67,11 +74,13 @@ class TransitionError(RuntimeError):
 
 @dataclass(frozen=True)
 class Snapshot:
-    """The state as published on `state`: the mode, the streamed phase and the fault's reason."""
+    """The state as published on `state`: the mode, the streamed phase, the fault's reason, and whether a truss
+    is in the gripper."""
 
     state: State
     phase: str | None = None
     fault: str | None = None
+    held: bool = False
 
 
 def allowed(source: State, target: State) -> bool:
@@ -94,17 +103,22 @@ class StateMachine:
         return self._snapshot
 
     def enter(self, target: State, *, phase: str | None = None, fault: str | None = None) -> Snapshot:
-        """Change to `target` (a fault needs its reason); TransitionError if the table forbids it."""
+        """Change to `target` (a fault needs its reason); TransitionError if the table forbids it. A held truss
+        stays held."""
         source = self._snapshot.state
         if not allowed(source, target):
             raise TransitionError(f"{source} -> {target} is not an allowed transition")
         if (target is State.FAULT) != (fault is not None):
             raise TransitionError("the fault state, and only it, carries a reason")
-        return self._set(Snapshot(target, phase, fault))
+        return self._set(Snapshot(target, phase, fault, self._snapshot.held))
 
     def set_phase(self, phase: str | None) -> Snapshot:
         """The streamed phase changed within the same state (e.g. `home` while homing)."""
-        return self._set(Snapshot(self._snapshot.state, phase, self._snapshot.fault))
+        return self._set(dataclasses.replace(self._snapshot, phase=phase))
+
+    def set_held(self, held: bool) -> Snapshot:
+        """A truss went into the gripper (the cut, or found there at start-up) or left it (the release)."""
+        return self._set(dataclasses.replace(self._snapshot, held=held))
 
     def _set(self, snapshot: Snapshot) -> Snapshot:
         previous, self._snapshot = self._snapshot, snapshot
@@ -150,14 +164,18 @@ class CommandContext:
     pause_pending: bool = False  # a pause is asked for and waits for the segment to end
     resume_state: State = State.PERCEIVING  # where a resume from paused goes on
     controller_connected: bool = True
+    holding: bool = False  # a truss in the gripper: start and home carry it to the bin first
+    stop_pending: bool = False  # a stop is asked for and waits for the truss in hand to be placed
 
 
 def decide(verb: Verb, context: CommandContext) -> Decision:
     """Whether `verb` fits `context`, and the state it leads to."""
     state = context.state
+    if context.stop_pending:
+        return Decision.refuse(verb, "stopping once the truss in the gripper is in the bin")
     if verb is Verb.START:
         if state is State.IDLE:
-            return Decision.accept(State.PERCEIVING)
+            return Decision.accept(State.PLACING if context.holding else State.PERCEIVING)
         return Decision.refuse(verb, _busy_reason(context, "already harvesting"))
     if verb is Verb.STOP:
         if state in HARVESTING or state in (State.PAUSED, State.HOMING):
@@ -179,7 +197,7 @@ def decide(verb: Verb, context: CommandContext) -> Decision:
         return Decision.refuse(verb, "not paused")
     if verb is Verb.HOME:
         if state in (State.IDLE, State.PAUSED):
-            return Decision.accept(State.HOMING)
+            return Decision.accept(State.PLACING if context.holding else State.HOMING)
         if state is State.FAULT:
             return _recover(verb, context)
         if state is State.HOMING:

@@ -2,9 +2,9 @@
 
 - `joint_state`: every servo tick, `{"t", "q", "qd", "q_cmd"}`, drained from the servo loop's sample ring
   by a publisher thread of this module, so the servo thread only appends to a deque;
-- `state`: on every change and at 1 Hz, `{"mode", "phase", "fault"}`;
+- `state`: on every change and at 1 Hz, `{"mode", "phase", "fault", "held"}`;
 - `loop`: 1 Hz servo statistics, `{"rate_hz", "period_p50_ms", "period_p99_ms", "period_max_ms", "missed", ...}`;
-- `pick`: one per truss, `{"ok", "cycle_time_s", "plan_time_s", "reason"}`;
+- `pick`: one per truss, `{"ok", "outcome", "cycle_time_s", "plan_time_s", "reason"}`;
 - `alive`: a liveliness token while the session is open;
 - `cmd/<verb>` for start, stop, pause, resume, home: a queryable answering `{"ok": true, "verb", "state"}`, or
   an error reply `{"ok": false, "verb", "reason"}` for a refusal (commands disabled, payload too large or not a
@@ -60,6 +60,7 @@ class DaemonState:
     mode: str  # e.g. idle, harvesting, paused, homing, faulted
     phase: str | None = None  # the harvest cycle's step or the streamed phase
     fault: str | None = None
+    held: bool = False  # a truss in the gripper (added after the first three: older monitors ignore it)
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -68,6 +69,7 @@ class DaemonState:
 @dataclass(frozen=True)
 class PickReport:
     ok: bool
+    outcome: str  # `harvestd.outcomes.Outcome`'s value, e.g. picked, held
     cycle_time_s: float | None
     plan_time_s: float | None
     reason: str | None = None

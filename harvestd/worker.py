@@ -14,7 +14,9 @@ configuration, the detector and the camera once. Requests and results are plain 
   (`harvestd.hanging_trusses`), and the stream is one the servo loop sends unchanged, slowed if need
   be (`harvestd.streamable`), clear of the joint limits;
 - `prepare(scene)`: let the simulated camera render a changed scene ahead of the next read (ray
-  casting a new scene takes most of a second, a real camera none), while the arm carries the truss.
+  casting a new scene takes most of a second, a real camera none), while the arm carries the truss;
+- `place_configuration(q)`: the place pose the planner carries a truss to from `q` (for one found in the
+  gripper at start-up, which no plan carries).
 
 The daemon awaits each call through `asyncio`; the process keeps the last perception so a plan request
 names its target by index instead of sending the cloud back and forth.
@@ -390,6 +392,11 @@ def _plan(request: PlanRequest) -> PlanResult:
     return _loaded().plan(request)
 
 
+def _place_configuration(q_from: tuple[float, ...]) -> tuple[float, ...] | None:
+    q_place = _loaded().planner.place_configuration(q_from)
+    return None if q_place is None else tuple(float(v) for v in q_place)
+
+
 # --- the daemon's side ---------------------------------------------------------------------------------------
 
 
@@ -439,6 +446,10 @@ class PlanningWorker:
 
     async def plan(self, request: PlanRequest) -> PlanResult:
         return await self._call(_plan, request)
+
+    async def place_configuration(self, q_from: tuple[float, ...]) -> tuple[float, ...] | None:
+        """Where the planner's place pose puts the joints, reached from `q_from`; None if it has no pose."""
+        return await self._call(_place_configuration, q_from)
 
     def restart_if_broken(self) -> None:
         """After the process died (a crash in torch, the OOM killer): a fresh one, loading again."""

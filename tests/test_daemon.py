@@ -29,9 +29,11 @@ from harvestd.control.limiter import JointLimits
 from harvestd.control.time_parameterization import limit_violation
 from harvestd.daemon import Daemon
 from harvestd.drivers.aubo_sync import AuboSyncClient
-from harvestd.harvest_cycle import Lookahead, joint_move
+from harvestd.harvest_cycle import Lookahead, joint_move, resumed
 from harvestd.outcomes import MATCH_RADIUS_M, Outcome, Summary, TrussResult
+from harvestd.servo_loop import StreamTrajectory
 from harvestd.states import State
+from harvestd.streamable import TRACKING_TOLERANCE_RAD, tracking_deviation
 from harvestd.worker import STREAM_LIMIT_MARGIN_RAD, near_joint_limit
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.world import SimWorld, WorldEventKind
@@ -231,6 +233,35 @@ def test_a_joint_move_goes_from_rest_to_rest_within_the_limits_it_is_given():
     assert limit_violation(move.q, 0.008, slow) is None
     assert limit_violation(move.q, 0.008, dataclasses.replace(slow, max_velocity=(0.9,) * 6)) is not None
     assert np.allclose(move.qd[[0, -1]], 0.0, atol=1e-6)
+
+
+def pick_like_way() -> StreamTrajectory:
+    """A pick's stream from its cut on, at the planning limits: at rest on the pick pose, out, to the bin."""
+    plans = JointLimits.for_plans(Config())
+    pick = np.array(HOME) + np.array([0.3, -0.2, 0.1, 0.0, 0.2, 0.0])
+    out = pick + np.array([0.0, 0.2, -0.3, 0.1, 0.0, 0.0])
+    place = out + np.array([1.2, -0.3, 0.4, 0.0, -0.5, 0.3])
+    retract, to_bin = joint_move(pick, out, plans, 0.008, "retract"), joint_move(out, place, plans, 0.008, "place")
+    q = np.vstack([np.tile(pick, (60, 1)), retract.q[1:], to_bin.q[1:]])
+    return StreamTrajectory.from_samples(q, ("cut",) * 60 + retract.phase[1:] + to_bin.phase[1:], 0.008)
+
+
+@pytest.mark.parametrize("where", ["on the pick pose", "retracting", "placing", "over the bin"])
+def test_the_rest_of_a_way_out_goes_on_from_where_the_arm_stopped_as_the_servo_loop_sends_it(where):
+    way = pick_like_way()
+    stopped = {"on the pick pose": 30, "retracting": 95, "placing": 170, "over the bin": len(way) - 1}[where]
+    q_now = way.q[stopped] + 0.01  # braked past the last target
+    limits, plans = JointLimits.from_arm_config(Config().arm), JointLimits.for_plans(Config())
+    rest = resumed(way, 59, q_now, plans)
+    assert np.allclose(rest.q[0], q_now) and np.allclose(rest.q[-1], way.q[-1])
+    assert "cut" not in rest.phase and rest.phase[-1] == "place"
+    assert tracking_deviation(rest.q, rest.phase, 0.008, limits) <= TRACKING_TOLERANCE_RAD  # sent as it is
+    assert limit_violation(rest.q, 0.008, limits) is None
+    off_way = np.min(np.max(np.abs(rest.q[:, None, :] - way.q[None, 59:, :]), axis=2), axis=1)
+    assert np.max(off_way) <= 0.01 + np.max(np.abs(np.diff(way.q, axis=0)))  # along it, from where it stopped
+    jumped = np.vstack([joint_move(q_now, way.q[stopped], plans, 0.008, "x").q, way.q[stopped + 1 :]])
+    if where in ("retracting", "placing"):  # streamed from rest as it was planned, at speed, it would not be
+        assert tracking_deviation(jumped, ("x",) * len(jumped), 0.008, limits) > TRACKING_TOLERANCE_RAD
 
 
 def test_a_plan_made_ahead_fits_only_its_own_target_from_where_it_starts():

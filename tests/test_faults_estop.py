@@ -3,8 +3,9 @@
 Checked from the simulated controller's logs: the stream stops at once (no servo target accepted after
 the daemon saw the stop, at most the one target whose refusal revealed it refused), the stop is seen
 within a bound derived from the mode poll, the truss's attempt is recorded as a fault with the stop's
-reason, and nothing moves until a command: a protective stop is unlocked by `home`, an emergency stop
-must first be released at the controller (until then `home` fails and the fault is held again).
+reason (or, cut already, the truss waits in the gripper and `home` takes it to the bin first), and nothing
+moves until a command: a protective stop is unlocked by `home`, an emergency stop must first be released at
+the controller (until then `home` fails and the fault is held again).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ class Harvester:
     run: asyncio.Task[int]
     listener: Listener
     reasons: list[str] = field(default_factory=list)
+    notes: list[tuple[str, str]] = field(default_factory=list)  # how each truss's attempt was noted: start, end
 
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
@@ -51,6 +53,15 @@ async def harvester(tmp_path_factory):
 
 
 PROTECTIVE, EMERGENCY = "Sim.triggerProtectiveStop", "Sim.triggerEmergencyStop"
+
+
+def note_of(reason: str, in_gripper: bool) -> tuple[str, str]:
+    """How the daemon notes the truss a stop interrupted: a failed attempt, or a truss cut and in the gripper."""
+    if in_gripper:
+        return "fault with the truss of (", f" in the gripper: {reason}"
+    return "fault at (", f": {reason}; trying again"
+
+
 # Each phase under some stop, and each stop in more than one phase (the suite's time is shared).
 CASES = [
     (PROTECTIVE, State.APPROACHING),
@@ -82,9 +93,11 @@ async def test_a_stop_raised_by_the_controller_ends_the_stream_records_the_truss
     assert rig.counters()["servo_refused"] - refused_before <= 1, "the stream went on into a stopped controller"
     await wait_for(lambda: any(r == reason for _, r in listener.faults()), "the fault on zenoh", timeout=5.0)
 
-    outcome = f": {reason}; trying again"
-    await wait_for(lambda: any(line.endswith(outcome) for line in rig.log.lines[notes_before:]), "the outcome")
-    assert next(line for line in rig.log.lines[notes_before:] if line.endswith(outcome)).startswith("fault at (")
+    in_gripper = rig.world.held  # cut before the stop: it waits in the gripper, no failed attempt
+    start, end = note_of(reason, in_gripper is not None)
+    harvester.notes.append((start, end))
+    await wait_for(lambda: any(line.endswith(end) for line in rig.log.lines[notes_before:]), "the outcome")
+    assert next(line for line in rig.log.lines[notes_before:] if line.endswith(end)).startswith(start)
 
     held = rig.accepted_count()
     await asyncio.sleep(HELD_STILL_S)
@@ -102,6 +115,7 @@ async def test_a_stop_raised_by_the_controller_ends_the_stream_records_the_truss
     assert len(resumed) and resumed[0] > commanded
     state = rig.sim.state()
     assert state.safety == "Normal" and state.mode == "Running" and not any(state.tool_outputs)
+    assert rig.world.held is None and (in_gripper is None or in_gripper in rig.world.harvested)
 
 
 async def test_the_recording_holds_every_stop_and_its_truss(harvester):
@@ -110,4 +124,5 @@ async def test_the_recording_holds_every_stop_and_its_truss(harvester):
     events = harvester.rig.recorded_events()
     for reason in harvester.reasons:
         assert any(event.endswith(f"-> fault ({reason})") for event in events), (reason, events)
-        assert any(event.startswith("fault at (") and event.endswith(f": {reason}; trying again") for event in events)
+    for start, end in harvester.notes:
+        assert any(event.startswith(start) and event.endswith(end) for event in events), (start, end)

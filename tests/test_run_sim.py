@@ -159,7 +159,8 @@ def test_loop_statistics_come_about_once_a_second(run):
 
 def test_state_comes_at_1_hz_and_on_every_change(run):
     states = run["messages"]["state"]
-    assert all(set(m) == {"mode", "phase", "fault"} for _, m in states)
+    assert all(set(m) == {"mode", "phase", "fault", "held"} for _, m in states)  # `held` came after the first three
+    assert any(m["held"] for _, m in states) and all(not m["held"] for _, m in states if m["mode"] == "approaching")
     modes = [m["mode"] for _, m in states]
     for mode in ("perceiving", "planning", "approaching", "cutting", "retracting", "placing", "homing"):
         assert mode in modes, f"{mode} never published: {Counter(modes)}"
@@ -172,12 +173,13 @@ def test_state_comes_at_1_hz_and_on_every_change(run):
 def test_one_pick_message_per_truss(run):
     picks = [m for _, m in run["messages"]["pick"]]
     assert len(picks) == BUNCHES
-    assert all(set(m) == {"ok", "cycle_time_s", "plan_time_s", "reason"} for m in picks)
+    assert all(set(m) == {"ok", "outcome", "cycle_time_s", "plan_time_s", "reason"} for m in picks)
     for pick in picks:
         if pick["ok"]:
+            assert pick["outcome"] == "picked"
             assert pick["cycle_time_s"] > 0 and pick["plan_time_s"] > 0 and pick["reason"] is None
         else:
-            assert pick["reason"]
+            assert pick["outcome"] != "picked" and pick["reason"].startswith(f"{pick['outcome']}")
 
 
 def test_the_liveliness_token_lives_while_the_daemon_runs(run):

@@ -97,6 +97,43 @@ def test_only_real_changes_are_reported():
     assert changes[-1].phase == "approach"
 
 
+def test_a_held_truss_stays_in_the_snapshot_through_every_change_until_released():
+    changes: list[Snapshot] = []
+    machine = StateMachine(lambda old, new: changes.append(new))
+    machine._snapshot = Snapshot(State.APPROACHING, phase="approach")
+    machine.enter(State.CUTTING, phase="cut")
+    machine.set_held(True)
+    machine.enter(State.RETRACTING, phase="retract")
+    machine.enter(State.FAULT, fault="no_reply: silent")
+    machine.enter(State.HOMING, phase="recovery")
+    machine.enter(State.PLACING, phase="place")  # the recovery finishes its way out to the bin
+    machine.set_held(False)
+    machine.set_held(False)
+    assert [(c.state, c.held) for c in changes] == [
+        (State.CUTTING, False),
+        (State.CUTTING, True),
+        (State.RETRACTING, True),
+        (State.FAULT, True),
+        (State.HOMING, True),
+        (State.PLACING, True),
+        (State.PLACING, False),
+    ]
+    assert changes[1].phase == "cut" and changes[3].fault == "no_reply: silent"
+
+
+@pytest.mark.parametrize(
+    ("source", "target"),
+    [
+        (State.IDLE, State.PLACING),  # a truss found in the gripper at start-up: from home to the bin
+        (State.IDLE, State.RETRACTING),  # one a stop left in the gripper mid-recovery: the rest of its way out
+        (State.HOMING, State.RETRACTING),  # a recovery finishing the way out of the pick a fault stopped
+        (State.HOMING, State.PLACING),
+    ],
+)
+def test_a_held_truss_goes_to_the_bin_before_anything_else(source, target):
+    assert allowed(source, target)
+
+
 # --- commands -------------------------------------------------------------------------------------------
 
 
@@ -156,6 +193,24 @@ def test_home_while_harvesting_asks_to_stop_first():
     )
     assert decide(Verb.HOME, CommandContext(State.IDLE)).leads_to is State.HOMING
     assert decide(Verb.HOME, CommandContext(State.HOMING)).reason == "home: already homing"
+
+
+def test_start_and_home_with_a_truss_held_carry_it_to_the_bin_first():
+    for verb in (Verb.START, Verb.HOME):
+        assert decide(verb, CommandContext(State.IDLE, holding=True)).leads_to is State.PLACING
+    assert decide(Verb.HOME, CommandContext(State.PAUSED, holding=True)).leads_to is State.PLACING
+    back = CommandContext(State.FAULT, fault="no_reply: silent", holding=True)
+    for verb in (Verb.RESUME, Verb.HOME):  # the recovery comes first; its way out goes on from there
+        assert decide(verb, back).leads_to is State.HOMING
+
+
+def test_a_stop_that_waits_for_the_truss_in_hand_refuses_every_command_meanwhile():
+    for state in (State.RETRACTING, State.PLACING, State.PERCEIVING):
+        waiting = CommandContext(state, stop_pending=True, holding=state is not State.PERCEIVING)
+        for verb in Verb:
+            decision = decide(verb, waiting)
+            assert not decision.accepted
+            assert decision.reason == f"{verb}: stopping once the truss in the gripper is in the bin"
 
 
 # --- outcomes and retries -------------------------------------------------------------------------------
@@ -218,3 +273,27 @@ def test_the_summary_counts_picks_attempts_and_the_median_cycle_time():
     assert (summary.picked, summary.attempted, summary.faults) == (2, 3, 1)
     assert summary.median_cycle_time_s == pytest.approx(5.5)
     assert summary.line() == "summary: picked 2 / 3 attempted, median cycle time 5.5 s, faults 1"
+
+
+def test_a_held_truss_is_final_at_once_and_never_tried_again():
+    book = TargetBook(max_retries=3)
+    result = book.record(A, Outcome.HELD, cycle_time_s=3.1, plan_time_s=0.02, reason="in the gripper when stopped")
+    assert result is not None and not result.ok and result.attempts == 1
+    assert result.line() == "truss 1: held (in the gripper when stopped)"
+    assert book.is_closed(A_AGAIN)
+
+
+def test_a_truss_found_in_the_gripper_is_reported_without_a_pick_point_or_a_target():
+    book = TargetBook(max_retries=1)
+    found = book.record_unlocated(Outcome.PICKED, "found in the gripper at start-up, so no look can confirm it")
+    assert found.ok and found.point is None and found.number == 1
+    assert found.line() == "truss 1: picked; found in the gripper at start-up, so no look can confirm it"
+    assert book.open_targets([A]) == [0]  # it closes no perceived truss
+    assert Summary.of(book.results, faults=0).line().startswith("summary: picked 1 / 1 attempted")
+
+
+def test_a_pick_no_look_confirmed_says_why_after_its_timing():
+    book = TargetBook(max_retries=1)
+    result = book.record(A, Outcome.PICKED, cycle_time_s=5.4, plan_time_s=0.012, reason="not seen gone: stopped")
+    assert result is not None and result.ok
+    assert result.line() == "truss 1: picked in 5.4 s (plan 12 ms); not seen gone: stopped"

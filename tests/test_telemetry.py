@@ -185,25 +185,28 @@ def test_a_sample_that_is_not_json_is_dropped_and_the_stream_goes_on(telemetry, 
 def test_state_is_published_on_change_and_repeated_with_loop_statistics(telemetry, listener):
     telemetry.follow_servo(SampleRing(), lambda: stats(missed=3))
     telemetry.publish_state(DaemonState("harvesting", phase="approach"))
-    assert listener.next("state") == {"mode": "harvesting", "phase": "approach", "fault": None}
+    assert listener.next("state") == {"mode": "harvesting", "phase": "approach", "fault": None, "held": False}
 
     repeated = listener.next("state")  # with no further change: the 1 Hz repetition
     loop = listener.next("loop")
 
-    assert repeated == {"mode": "harvesting", "phase": "approach", "fault": None}
+    assert repeated == {"mode": "harvesting", "phase": "approach", "fault": None, "held": False}
     assert {"rate_hz", "period_p50_ms", "period_p99_ms", "period_max_ms", "missed"} <= set(loop)
     assert loop["rate_hz"] == 125.0 and loop["period_p99_ms"] == 8.6 and loop["missed"] == 3
-    telemetry.publish_state(DaemonState("faulted", fault="no_reply: controller silent"))
-    assert listener.next("state")["fault"] == "no_reply: controller silent"
+    telemetry.publish_state(DaemonState("faulted", fault="no_reply: controller silent", held=True))
+    faulted = listener.next("state")
+    assert faulted["fault"] == "no_reply: controller silent" and faulted["held"] is True
 
 
 def test_one_pick_message_per_truss(telemetry, listener):
-    telemetry.publish_pick(PickReport(True, 12.5, 0.85))
-    telemetry.publish_pick(PickReport(False, None, 0.31, "no feasible sub-space"))
+    telemetry.publish_pick(PickReport(True, "picked", 12.5, 0.85))
+    telemetry.publish_pick(PickReport(False, "no feasible sub-space", None, 0.31, "no feasible sub-space"))
 
-    assert listener.next("pick") == {"ok": True, "cycle_time_s": 12.5, "plan_time_s": 0.85, "reason": None}
+    picked = {"ok": True, "outcome": "picked", "cycle_time_s": 12.5, "plan_time_s": 0.85, "reason": None}
+    assert listener.next("pick") == picked
     assert listener.next("pick") == {
         "ok": False,
+        "outcome": "no feasible sub-space",
         "cycle_time_s": None,
         "plan_time_s": 0.31,
         "reason": "no feasible sub-space",
@@ -228,7 +231,8 @@ def test_the_liveliness_token_lives_as_long_as_the_telemetry(endpoint):
 
 def test_commands_reach_the_daemon_and_answer_with_the_new_state(daemon, listener):
     ok, reply = listener.command("start", b'{"bunches": 2}')
-    assert ok and reply == {"ok": True, "verb": "start", "state": {"mode": "harvesting", "phase": None, "fault": None}}
+    state = {"mode": "harvesting", "phase": None, "fault": None, "held": False}
+    assert ok and reply == {"ok": True, "verb": "start", "state": state}
     assert daemon.calls == [("start", {"bunches": 2})]
     ok, reply = listener.command("pause")
     assert ok and reply["state"]["mode"] == "idle" and daemon.calls[-1] == ("pause", {})
@@ -366,11 +370,13 @@ def test_harvestd_monitor_prints_state_loop_and_picks(endpoint, tmp_path: Path):
         try:
             publish_until(
                 lambda: any(" pick " in line for line in lines),
-                lambda i: telemetry.publish_pick(PickReport(False, None, 0.31, "no feasible sub-space")),
+                lambda i: telemetry.publish_pick(
+                    PickReport(False, "no feasible sub-space", None, 0.31, "no feasible sub-space")
+                ),
             )
             publish_until(
                 lambda: monitor.poll() is not None,
-                lambda i: telemetry.publish_state(DaemonState("harvesting", phase=f"step-{i}")),
+                lambda i: telemetry.publish_state(DaemonState("harvesting", phase=f"step-{i}", held=i % 2 == 1)),
             )
             reader.join(WAIT_S)
             _, err = monitor.communicate(timeout=WAIT_S)
@@ -382,7 +388,8 @@ def test_harvestd_monitor_prints_state_loop_and_picks(endpoint, tmp_path: Path):
     assert lines[0].startswith(f"watching harvestd/{ROBOT} via {endpoint}")
     states = [line for line in lines if " state " in line]
     assert len(states) == 3
-    assert any("mode=harvesting phase=step-" in line and "fault=-" in line for line in states)
+    assert any("mode=harvesting phase=step-" in line and "fault=-" in line and "held" not in line for line in states)
+    assert any("mode=harvesting phase=step-" in line and "fault=- held=truss" in line for line in states)
     assert any(" pick    failed  (no feasible sub-space)  plan 0.31 s" in line for line in lines)
     assert any(f"alive   {ROBOT} is up" in line for line in lines)
 

@@ -89,7 +89,8 @@ def describe(kind: str, payload: bytes, format_message: Callable[[dict[str, Any]
 
 def format_state(message: dict[str, Any]) -> str:
     fault = message["fault"]
-    return f"mode={message['mode']} phase={message['phase'] or '-'} fault={fault or '-'}"
+    held = " held=truss" if message.get("held") else ""  # a daemon before `held` sends none
+    return f"mode={message['mode']} phase={message['phase'] or '-'} fault={fault or '-'}{held}"
 
 
 def format_loop(message: dict[str, Any]) -> str:

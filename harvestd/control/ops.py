@@ -1276,6 +1276,13 @@ class OpsPlanner:
         detail = f"the place point {np.round(place, 3).tolist()} has no reachable horizontal pose"
         return Rejection(Filter.PLACE, Reason.PLACE_UNREACHABLE, detail)
 
+    def place_configuration(self, q_from: ArrayLike) -> FloatArray | None:
+        """The place pose's configuration a truss is carried to from `q_from`, None if the place point has none."""
+        place = np.asarray(self.params.place_point, dtype=float)
+        if self._unplaceable(place) is not None:
+            return None
+        return self._place_configuration(place, np.asarray(q_from, dtype=float))
+
     def _place_configuration(self, place: FloatArray, q_pick: FloatArray) -> FloatArray:
         """The best-scoring (eq. 5, from q_pick) horizontal-approach pose at the place point (which has some)."""
         solutions = self._place_solutions(_vec3(place))
