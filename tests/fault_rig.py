@@ -175,9 +175,11 @@ class DaemonLog(logging.Handler):
 class FaultRig:
     """The simulated controller with the world on its tool outputs, a control connection, and a daemon's config."""
 
-    def __init__(self, tmp: Path, *, max_retries: int = 5, relay: bool = False, **overrides: Any) -> None:
-        base = dataclasses.replace(Config().with_sim(), scene=dataclasses.replace(Config().scene, seed=SEED))
-        self.world = SimWorld.from_seed(SEED, base)
+    def __init__(
+        self, tmp: Path, *, max_retries: int = 5, relay: bool = False, seed: int = SEED, **overrides: Any
+    ) -> None:
+        base = dataclasses.replace(Config().with_sim(), scene=dataclasses.replace(Config().scene, seed=seed))
+        self.world = SimWorld.from_seed(seed, base)
         quick = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02, initial_q=HOME)
         self.sim = SimArcsThread(arm=quick, on_tool_output=self.world.on_tool_output)
         host, port = start_realtime(self.sim, SIMULATOR_PRIORITY)  # as `harvestd run --sim` does
