@@ -130,6 +130,13 @@ class OpsPlanner:
         plan = self._plan(tuple(stems), pick_point, q_init, place_point)
         return _replace(plan, plan_time_s=time.perf_counter() - start, plan_cpu_s=time.thread_time() - start_cpu)
 
+    def place_configuration(self, q_from: ArrayLike) -> FloatArray | None:
+        """The place pose's configuration a truss is carried to from `q_from`, None if the place point has none."""
+        place = np.asarray(self.params.place_point, dtype=float)
+        if self.poses.unplaceable(place) is not None:
+            return None
+        return self.poses.place_configuration(place, np.asarray(q_from, dtype=float))
+
     # The method
 
     def _plan(
