@@ -59,8 +59,8 @@ from harvestd.config import Config, HarvestConfig, RecordConfig, ZenohConfig
 from harvestd.daemon import Daemon
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.outcomes import Outcome
-from harvestd.realtime import make_current_thread_realtime
-from harvestd.servo_loop import LoopStats
+from harvestd.servo.realtime import make_current_thread_realtime
+from harvestd.servo.statistics import LoopStats
 from harvestd.states import State
 from harvestd.worker import SimScene
 from sim_drivers.arcs import SimArcsThread

@@ -5,9 +5,9 @@ and streams the same slow in-limit trajectory (through the same `JointLimiter`, 
 one getJointPositions per tick, absolute deadlines that skip whole late periods) for `--seconds`:
 
 - `asyncio`: a task on the daemon's asyncio client (`AuboRpcClient`), `asyncio.sleep` to each deadline;
-- `thread SCHED_OTHER` / `thread SCHED_FIFO`: `harvestd.servo_loop.ServoLoop` on its own blocking
+- `thread SCHED_OTHER` / `thread SCHED_FIFO`: `harvestd.servo.loop.ServoLoop` on its own blocking
   connection, at realtime priority 0 and at `servo.realtime_priority`;
-- `process`: the same loop in a process of its own (`harvestd.servo_process.ServoProcess`), as the
+- `process`: the same loop in a process of its own (`harvestd.servo.process.ServoProcess`), as the
   daemon runs it;
 
 each idle and with a thread beside it in this process running pure-Python work (as the daemon's
@@ -52,8 +52,10 @@ from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.drivers.aubo_rpc import AuboRpcClient
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.drivers.aubo_types import ServoMode
-from harvestd.servo_loop import ServoLoop, ServoSettings, StreamTrajectory
-from harvestd.servo_process import ServoProcess
+from harvestd.servo.loop import ServoLoop
+from harvestd.servo.process import ServoProcess
+from harvestd.servo.settings import ServoSettings
+from harvestd.servo.trajectory import StreamTrajectory
 
 CONFIG = Config()
 SETTINGS = ServoSettings.from_config(CONFIG)

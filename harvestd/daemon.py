@@ -18,8 +18,8 @@ with its reason, no motion, until `resume` or `home` brings the controller back 
 protective stop unlocked, powered), homes with moveJoint and re-arms the servo loop.
 
 Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, figures in its report):
-- the servo loop: a process of its own (`harvestd.servo_process`), its SCHED_FIFO thread on its own
-  blocking controller connection (`harvestd.servo_loop`); nothing in this process can hold its GIL.
+- the servo loop: a process of its own (`harvestd.servo.process`), its SCHED_FIFO thread on its own
+  blocking controller connection (`harvestd.servo.loop`); nothing in this process can hold its GIL.
   With the loop as a thread here, py-spy found the recorder and telemetry holding the GIL 5 % of the
   time, and the thread woke up as much as 33 ms late in a quiet 3-minute run;
 - this event loop: the state machine, commands, the asyncio arm driver (power, homing, tool outputs),
@@ -63,24 +63,24 @@ from harvestd.drivers.aubo_types import AuboConnectionError, AuboError, AuboStat
 from harvestd.errors import ConfigError, ControllerError
 from harvestd.harvest_cycle import CycleFault, HarvestCycle, joint_move
 from harvestd.outcomes import Summary, TrussResult
-from harvestd.realtime import configure_interpreter, set_process_threads
 from harvestd.recording import Recorder
 from harvestd.sd_notify import Notifier, WatchdogFeeder
-from harvestd.servo_loop import (
+from harvestd.servo.loop import ServoLoop
+from harvestd.servo.messages import (
     ArmStopped,
-    LoopStats,
     MotionFinished,
     PhaseEntered,
-    SampleRing,
     ServoEvent,
     ServoFault,
-    ServoLoop,
     ServoSample,
-    ServoSettings,
     ServoStateError,
-    StreamTrajectory,
 )
-from harvestd.servo_process import ServoProcess
+from harvestd.servo.process import ServoProcess
+from harvestd.servo.realtime import configure_interpreter, set_process_threads
+from harvestd.servo.samples import SampleRing
+from harvestd.servo.settings import ServoSettings
+from harvestd.servo.statistics import LoopStats
+from harvestd.servo.trajectory import StreamTrajectory
 from harvestd.states import CommandContext, Snapshot, State, StateMachine, Verb, decide
 from harvestd.telemetry import CommandReply, DaemonState, PickReport, Telemetry, from_asyncio
 from harvestd.vision.deproject import base_from_camera

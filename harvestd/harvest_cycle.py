@@ -44,7 +44,8 @@ from numpy.typing import NDArray
 from harvestd.config import Config
 from harvestd.control.limiter import JointLimiter, JointLimits
 from harvestd.outcomes import MATCH_RADIUS_M, Outcome, Point, TargetBook, TrussResult
-from harvestd.servo_loop import MotionFinished, StreamTrajectory
+from harvestd.servo.messages import MotionFinished
+from harvestd.servo.trajectory import StreamTrajectory
 from harvestd.states import State
 from harvestd.worker import (
     LookFailed,

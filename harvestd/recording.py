@@ -52,7 +52,7 @@ from harvestd.errors import HarvestdError
 from harvestd.vision.stems import StemCurve
 
 if TYPE_CHECKING:
-    from harvestd.servo_loop import ServoSample
+    from harvestd.servo.messages import ServoSample
 
 log = logging.getLogger(__name__)
 

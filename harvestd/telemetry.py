@@ -34,7 +34,9 @@ from harvestd.config import Config, ZenohConfig
 from harvestd.errors import HarvestdError
 
 if TYPE_CHECKING:  # the servo loop brings numpy, scipy and ruckig, which `harvestd monitor` does not need
-    from harvestd.servo_loop import LoopStats, SampleRing, ServoSample
+    from harvestd.servo.messages import ServoSample
+    from harvestd.servo.samples import SampleRing
+    from harvestd.servo.statistics import LoopStats
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ configuration, the detector and the camera once. Requests and results are plain 
   configuration) -> a `PlannedPick` (the 8 ms joint stream with its phase labels, the stems and the
   filtered cloud) or a typed `Refusal`. The target's obstacle cloud leaves out the other trusses seen
   (`harvestd.hanging_trusses`), and the stream is one the servo loop sends unchanged, slowed if need
-  be (`harvestd.streamable`), clear of the joint limits;
+  be (`harvestd.servo.stream_check`), clear of the joint limits;
 - `prepare(scene)`: let the simulated camera render a changed scene ahead of the next read (ray
   casting a new scene takes most of a second, a real camera none), while the arm carries the truss.
 
@@ -44,7 +44,7 @@ from harvestd.control.limiter import JointLimits
 from harvestd.control.rejections import Filter, Reason
 from harvestd.errors import HarvestdError
 from harvestd.outcomes import Outcome
-from harvestd.realtime import make_current_process_ordinary
+from harvestd.servo.realtime import make_current_process_ordinary
 from harvestd.vision.stems import StemCurve
 
 if TYPE_CHECKING:
@@ -280,7 +280,7 @@ class _WorkerState:
     def plan(self, request: PlanRequest) -> PlanResult:
         """OPS and the controller's rollout (`plan_pick_ops`, as `harvestd plan` runs them) for one target."""
         from harvestd.control.pick_plan import plan_pick_ops
-        from harvestd.streamable import TIME_SCALES, make_streamable
+        from harvestd.servo.stream_check import TIME_SCALES, make_streamable
 
         if request.perception != self.perceptions or not 0 <= request.target < len(self.targets):
             raise WorkerError(f"plan request for target {request.target} of perception {request.perception}: stale")

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from harvestd.config import Config
-from harvestd.realtime import make_current_process_ordinary
+from harvestd.servo.realtime import make_current_process_ordinary
 from sim_drivers.arcs.protocol import Kind, Method, method
 from sim_drivers.greenhouse import generate_greenhouse
 from sim_drivers.world import SimWorld, WorldEvent, WorldEventKind

@@ -29,7 +29,9 @@ from harvestd.drivers.aubo_rpc import AuboRpcClient
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.drivers.aubo_types import AuboError, AuboProtocolError, AuboTimeoutError
 from harvestd.drivers.json_stream import JsonStreamDecoder
-from harvestd.servo_loop import ArmStopped, FaultReason, ServoFault, ServoLoop, ServoSettings
+from harvestd.servo.loop import ServoLoop
+from harvestd.servo.messages import ArmStopped, FaultReason, ServoFault
+from harvestd.servo.settings import ServoSettings
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 JOINTS = [0.1, -0.2, 0.3, -0.4, 0.5, -0.6]

@@ -20,7 +20,7 @@ from harvestd.control.pick_plan import plan_pick_ops
 from harvestd.control.rollout import trajectory_clearance
 from harvestd.errors import SceneError
 from harvestd.plan_file import ROBOT_MODELS, parse_scene
-from harvestd.streamable import make_streamable
+from harvestd.servo.stream_check import make_streamable
 from sim_drivers.greenhouse import pick_scene
 
 CONFIG = Config()

@@ -25,7 +25,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from harvestd import foxglove
 from harvestd.config import RecordConfig, ToolConfig
 from harvestd.recording import TOPICS, Recorder, RecordingError
-from harvestd.servo_loop import ServoSample
+from harvestd.servo.messages import ServoSample
 from harvestd.vision.stems import StemCurve
 
 REPO = Path(__file__).resolve().parents[1]
@@ -247,7 +247,7 @@ KILLED_WRITER = textwrap.dedent(
     import numpy as np
     from harvestd.config import RecordConfig
     from harvestd.recording import Recorder
-    from harvestd.servo_loop import ServoSample
+    from harvestd.servo.messages import ServoSample
 
     recorder = Recorder(sys.argv[1], RecordConfig(chunk_size=4096, max_chunk_age_s=0.1)).open()
     for i in range(1000):
@@ -314,7 +314,7 @@ SIZE_LIMITED_WRITER = textwrap.dedent(
     import numpy as np
     from harvestd.config import RecordConfig
     from harvestd.recording import Recorder
-    from harvestd.servo_loop import ServoSample
+    from harvestd.servo.messages import ServoSample
 
     path, limit, chunk_size, count = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     # Python ignores SIGXFSZ: a write past the limit fails with EFBIG, as one fails with ENOSPC on a full disk.

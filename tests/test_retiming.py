@@ -16,7 +16,7 @@ from harvestd.control.ops import OpsPlanner
 from harvestd.control.pick_plan import plan_pick_ops
 from harvestd.control.retiming import RowFront, _simplify, retime
 from harvestd.control.time_parameterization import limit_violation
-from harvestd.streamable import make_streamable
+from harvestd.servo.stream_check import make_streamable
 from harvestd.vision.environment import CropBox
 from sim_drivers.greenhouse import pick_scene
 

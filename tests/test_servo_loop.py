@@ -27,23 +27,23 @@ from harvestd.config import ArmConfig, Config
 from harvestd.control.limiter import JointLimits
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.drivers.json_stream import JsonStreamDecoder
-from harvestd.servo_loop import (
+from harvestd.servo.loop import ServoLoop
+from harvestd.servo.messages import (
     Armed,
     ArmStopped,
     FaultReason,
     MotionFinished,
     PhaseEntered,
-    RollingTiming,
-    SampleRing,
     ServoEvent,
     ServoFault,
-    ServoLoop,
     ServoSample,
-    ServoSettings,
     ServoStateError,
-    StreamTrajectory,
 )
-from harvestd.servo_process import ServoProcess
+from harvestd.servo.process import ServoProcess
+from harvestd.servo.samples import SampleRing
+from harvestd.servo.settings import ServoSettings
+from harvestd.servo.statistics import RollingTiming
+from harvestd.servo.trajectory import StreamTrajectory
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 CONFIG = Config()

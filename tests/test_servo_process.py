@@ -13,6 +13,7 @@ import sys
 import textwrap
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,8 +32,10 @@ from test_servo_loop import (
 )
 
 from harvestd.drivers.aubo_types import AuboConnectionError
-from harvestd.servo_loop import FaultReason, PhaseEntered, ServoFault, ServoStateError
-from harvestd.servo_process import ServoProcess
+from harvestd.servo.messages import FaultReason, PhaseEntered, ServoFault, ServoStateError
+from harvestd.servo.process import ServoProcess
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -72,8 +75,9 @@ PARENT = textwrap.dedent(
     import numpy as np
     from harvestd.config import Config
     from harvestd.control.limiter import JointLimits
-    from harvestd.servo_loop import ServoSettings, StreamTrajectory
-    from harvestd.servo_process import ServoProcess
+    from harvestd.servo.settings import ServoSettings
+    from harvestd.servo.trajectory import StreamTrajectory
+    from harvestd.servo.process import ServoProcess
 
     if __name__ == "__main__":
         config = Config()
@@ -92,8 +96,9 @@ PARENT = textwrap.dedent(
 def test_the_daemon_killed_mid_motion_leaves_the_arm_stopped_and_out_of_servo_mode(controller, tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(PARENT)
-    parent = subprocess.Popen(
-        [sys.executable, str(script), controller.host, str(controller.port)], stdout=subprocess.PIPE, text=True
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    parent = subprocess.Popen(  # the script imports this checkout's harvestd, whichever one is installed
+        [sys.executable, str(script), controller.host, str(controller.port)], stdout=subprocess.PIPE, text=True, env=env
     )
     try:
         child = int(parent.stdout.readline())

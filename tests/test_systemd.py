@@ -137,7 +137,8 @@ def test_a_dead_servo_loop_stops_the_pets(systemd):
     from harvestd.config import Config
     from harvestd.control.limiter import JointLimits
     from harvestd.drivers.aubo_sync import AuboSyncClient
-    from harvestd.servo_loop import ServoLoop, ServoSettings
+    from harvestd.servo.loop import ServoLoop
+    from harvestd.servo.settings import ServoSettings
     from sim_drivers.arcs import SimArcsThread
 
     sim = SimArcsThread()

@@ -26,7 +26,9 @@ import pytest
 import zenoh
 
 from harvestd.config import Config, ZenohConfig
-from harvestd.servo_loop import LoopStats, SampleRing, ServoSample
+from harvestd.servo.messages import ServoSample
+from harvestd.servo.samples import SampleRing
+from harvestd.servo.statistics import LoopStats
 from harvestd.telemetry import (
     DEFAULT_ENDPOINT,
     CommandReply,

@@ -33,7 +33,7 @@ from harvestd.config import Config
 from harvestd.daemon import Daemon, SceneSource
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.errors import ControllerError
-from harvestd.realtime import make_current_thread_realtime
+from harvestd.servo.realtime import make_current_thread_realtime
 from harvestd.worker import SimScene
 from sim_drivers.arcs import SimArcsThread
 from sim_drivers.world import SimWorld

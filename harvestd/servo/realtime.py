@@ -1,10 +1,7 @@
-"""Real-time set-up in one place: scheduler policy of the servo thread, the GIL switch interval, BLAS threads.
+"""Real-time set-up in one place: thread scheduling, the GIL switch interval, BLAS threads, locked memory.
 
-The servo loop's timing depends on three process-wide facts (NOTES, "Timing a 125 Hz loop in Python"):
-another thread may hold the GIL for the whole switch interval (5 ms by default, 0.5 ms here); a
-SCHED_FIFO thread wakes on time while ordinary threads compete for the cores; numpy's BLAS threads
-would otherwise take both cores. Each step reports what it achieved instead of failing, so a daemon
-without the privilege still runs, and says so.
+Each step reports what it achieved instead of failing, so a daemon without the privilege still runs and
+says so; `docs/servo.md` says why the servo loop's timing depends on each.
 """
 
 from __future__ import annotations
@@ -40,11 +37,10 @@ class RealtimeStatus:
 
 
 def make_current_thread_realtime(priority: int) -> RealtimeStatus:
-    """SCHED_FIFO at `priority` for the calling thread only (Linux applies `pid 0` to the calling thread).
+    """SCHED_FIFO at `priority` for the calling thread only (priority 0: the default scheduler).
 
-    Priority 0 leaves the default scheduler. Without the privilege (root, CAP_SYS_NICE or RLIMIT_RTPRIO,
-    which the systemd unit grants with LimitRTPRIO) the thread stays SCHED_OTHER and the reason is returned.
-    Threads this thread starts inherit its policy, so it should start none.
+    Without the privilege (root, CAP_SYS_NICE or the unit's LimitRTPRIO) it stays SCHED_OTHER and says why.
+    Threads it starts inherit its policy, so it should start none.
     """
     if priority <= 0:
         return RealtimeStatus("SCHED_OTHER", 0, "servo.realtime_priority is 0")
@@ -62,10 +58,8 @@ def make_current_thread_realtime(priority: int) -> RealtimeStatus:
 def make_current_process_ordinary() -> None:
     """Back to SCHED_OTHER at the default nice value, for a process spawned from a real-time thread.
 
-    A child inherits its parent thread's SCHED_FIFO: a planner or a scene builder at real-time priority
-    would take a core from the threads it was meant to serve for as long as it computes (a greenhouse
-    builder at the simulator's priority stalled the controller's replies past the servo loop's bound).
-    A higher nice value would only make it lose the cores to every other process on the machine.
+    A child inherits its parent's SCHED_FIFO, and a planner at real-time priority would take a core from the
+    threads it serves for as long as it computes; a higher nice value would lose the cores to every process.
     """
     if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -86,11 +80,9 @@ def configure_interpreter(switch_interval_s: float) -> None:
 
 
 def lock_memory() -> str:
-    """mlockall(MCL_CURRENT | MCL_FUTURE) so the servo thread never waits on a page fault.
+    """mlockall(MCL_CURRENT | MCL_FUTURE) so the servo thread never waits on a page fault; "" or why not.
 
-    Only when the memory-lock limit is unlimited (the systemd unit sets LimitMEMLOCK=infinity) or the
-    process may exceed it, since with MCL_FUTURE every allocation beyond a finite limit would fail.
-    Returns "" on success, else why memory stays unlocked.
+    Only under an unlimited LimitMEMLOCK (or as root): with MCL_FUTURE, allocations past a finite limit fail.
     """
     import resource
 
@@ -110,9 +102,7 @@ def set_process_threads(
     policy_from: int, policy_to: int, priority: int, *, only_priority: int | None = None
 ) -> tuple[int, str]:
     """Every thread of this process scheduled `policy_from` (at `only_priority`, if given) to `policy_to` at
-    `priority`; threads started later inherit the policy of the thread that starts them. Returns how many
-    changed, and why none did ("" when they did): no real-time priority configured, or no permission (root,
-    CAP_SYS_NICE or systemd's LimitRTPRIO is needed)."""
+    `priority`; returns how many changed and why none did ("" when they did: no priority, or no permission)."""
     if policy_to == os.SCHED_FIFO and priority <= 0:
         return 0, "servo.realtime_priority is 0"
     changed = 0

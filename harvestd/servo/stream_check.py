@@ -1,15 +1,7 @@
-"""A planned joint stream made one the servo loop sends exactly as planned, slowed down where it must be.
+"""The stream check: a plan run through the servo loop's own limiter goes out unchanged, or is slowed until it does.
 
-The servo loop passes every sample through its own ruckig limiter (`JointLimiter.step_track`) at the
-arm's full limits, with the velocity and acceleration of the spline through the samples. A stream
-planned right at those limits is often in a state the limiter cannot reach in one period; a target it
-cannot reach becomes a braking step, after which it chases the stream from behind (on the simulated
-scenes the streamed joints left the checked path by up to 1.7 rad). Plans therefore keep a little
-inside the limits (`JointLimits.for_plans`, `planner.limit_shares`), and this module checks that they
-go out unchanged: the stream is run through the same limiter from the same start (the servo loop's is
-deterministic: this is what the controller would get), and when the limiter leaves the samples by more
-than `TRACKING_TOLERANCE_RAD`, the stream is resampled slower in time (the same path, every speed scaled
-by the factor, accelerations by its square) until it passes.
+A sample the limiter cannot reach in one period becomes a braking step, after which the stream is chased
+from behind, off the checked path; `docs/servo.md` says how plans keep clear of that.
 """
 
 from __future__ import annotations
@@ -21,7 +13,7 @@ from numpy.typing import NDArray
 from scipy.interpolate import CubicSpline
 
 from harvestd.control.limiter import JointLimiter, JointLimits
-from harvestd.servo_loop import StreamTrajectory
+from harvestd.servo.trajectory import StreamTrajectory
 
 FloatArray = NDArray[np.float64]
 TRACKING_TOLERANCE_RAD = 1e-4  # the limiter's output this near every sample: the stream goes out as planned
@@ -57,8 +49,7 @@ def tracking_deviation(
 def slowed(q: FloatArray, phase: tuple[str, ...], dt: float, scale: float) -> tuple[FloatArray, tuple[str, ...]]:
     """The same path in time stretched by 1 / `scale`: resampled every `dt` on the spline through the samples.
 
-    (Slowing only the stretches near the limits gained next to nothing on the simulated scenes: the rollout's
-    joint-space moves, most of a pick's time, run at the limits all along.)
+    The whole stream is slowed, not only its stretches near the limits (see `docs/servo.md`).
     """
     t = np.arange(len(q)) * dt
     spline = CubicSpline(t, q, axis=0, bc_type="clamped")

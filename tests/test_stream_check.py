@@ -6,7 +6,7 @@ import numpy as np
 
 from harvestd.config import Config
 from harvestd.control.limiter import JointLimiter, JointLimits
-from harvestd.streamable import TRACKING_TOLERANCE_RAD, make_streamable, slowed, tracking_deviation
+from harvestd.servo.stream_check import TRACKING_TOLERANCE_RAD, make_streamable, slowed, tracking_deviation
 
 LIMITS = JointLimits.from_arm_config(Config().arm)
 DT = 0.008

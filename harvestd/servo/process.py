@@ -1,25 +1,7 @@
-"""The servo loop in a process of its own, so no thread of the daemon can keep it from the GIL.
+"""The servo loop in a spawned process of its own, so that no thread of the daemon can hold its GIL.
 
-`ServoProcess` has the interface of `harvestd.servo_loop.ServoLoop` (commands answered by futures,
-samples to non-blocking sinks, events to a callback, statistics, `alive`) and runs the very same
-`ServoLoop` in a spawned child with its own controller connection. Why: in the daemon's process the
-servo thread, though SCHED_FIFO, has to take the GIL from whichever thread holds it (the event loop,
-telemetry, the recorder, zenoh's callbacks), and `benchmarks/bench_daemon_timing.py` measured it
-waking up as much as 33 ms late for that in a quiet 3-minute run while a bare SCHED_FIFO thread was at
-most 14.6 ms late, once; in its own process it competes only with the two forwarding threads below.
-
-The child, its memory locked when the limit allows (mlockall: no page fault in a tick): the servo
-thread (SCHED_FIFO `servo.realtime_priority`), its main thread reading commands from the pipe, and a
-sender thread that alone writes the pipe: events and replies in the order the
-servo thread produced them, samples in batches every `SEND_INTERVAL_S`, the loop's statistics at
-`STATS_INTERVAL_S`. Both forwarders run at SCHED_FIFO one below the servo thread when permitted: a
-GIL holder here preempted by another process holds the servo thread up for as long as that process
-computes, so nothing but the servo thread itself may preempt them (at half its priority they were
-below the simulated controller's and anything else a cell runs at real-time priority). When the pipe ends (the daemon
-exited or was killed; the child also gets SIGTERM when the daemon dies) the child brakes the arm to
-rest, leaves servo mode and exits. The daemon's side learns that the child died from the pipe's end:
-every pending future fails, a `ServoFault` event is delivered, `alive` turns false (the systemd watchdog
-is no longer fed) and `arm()` is refused.
+`ServoProcess` has `ServoLoop`'s interface, forwarded over a pipe; the child brakes the arm to rest and
+leaves servo mode when the pipe ends or the daemon dies. `docs/servo.md` describes the child's threads.
 """
 
 from __future__ import annotations
@@ -47,20 +29,13 @@ from numpy.typing import NDArray
 from harvestd.config import ArmConfig
 from harvestd.control.limiter import JointLimits
 from harvestd.drivers.aubo_sync import AuboSyncClient
-from harvestd.realtime import RealtimeStatus, lock_memory, name_current_thread, set_process_threads
-from harvestd.servo_loop import (
-    FaultReason,
-    LoopStats,
-    RollingTiming,
-    SampleFanout,
-    SampleRing,
-    ServoEvent,
-    ServoFault,
-    ServoLoop,
-    ServoSettings,
-    ServoStateError,
-    StreamTrajectory,
-)
+from harvestd.servo.loop import ServoLoop
+from harvestd.servo.messages import FaultReason, ServoEvent, ServoFault, ServoStateError
+from harvestd.servo.realtime import RealtimeStatus, lock_memory, name_current_thread, set_process_threads
+from harvestd.servo.samples import SampleFanout, SampleRing
+from harvestd.servo.settings import ServoSettings
+from harvestd.servo.statistics import LoopStats, RollingTiming
+from harvestd.servo.trajectory import StreamTrajectory
 
 log = logging.getLogger(__name__)
 
