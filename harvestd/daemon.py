@@ -17,23 +17,9 @@ stopped the arm, a tool output was refused, the camera or the worker failed) is 
 with its reason, no motion, until `resume` or `home` brings the controller back (reconnected,
 protective stop unlocked, powered), homes with moveJoint and re-arms the servo loop.
 
-Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, figures in its report):
-- the servo loop: a process of its own (`harvestd.servo.process`), its SCHED_FIFO thread on its own
-  blocking controller connection (`harvestd.servo.loop`); nothing in this process can hold its GIL.
-  With the loop as a thread here, py-spy found the recorder and telemetry holding the GIL 5 % of the
-  time, and the thread woke up as much as 33 ms late in a quiet 3-minute run;
-- this event loop: the state machine, commands, the asyncio arm driver (power, homing, tool outputs),
-  the harvest cycle's bookkeeping and the 10 Hz frame transforms for the recording;
-- the worker process (`harvestd.worker`): camera reads, the detector (torch), the environment model,
-  OPS and its rollout. In this process they would hold the GIL for tens of milliseconds at a time;
-- threads of the telemetry publisher, the recorder's writer, zenoh, the systemd watchdog and the servo
-  process's receiver, each draining bounded buffers or the pipe; once the servo loop runs they are
-  SCHED_FIFO `servo.realtime_priority // 2` (the worker process, started before, stays SCHED_OTHER), so
-  a GIL holder here is never preempted by the worker for long: the samples, events and replies of the
-  servo process reach the event loop on time;
-- the simulated controller (`--sim`): `harvestd sim-arm --world` in a process of its own at SCHED_FIFO
-  below the servo loop, as a real controller answers from its own real-time core (see
-  `harvestd.commands.run`).
+Where things run: the servo loop in a process of its own (`harvestd.servo.process`), perception and
+planning in the worker process (`harvestd.worker`), the rest on this event loop and its helper threads;
+`docs/servo.md` says why, with the figures.
 """
 
 from __future__ import annotations
