@@ -1,8 +1,7 @@
-"""The 125 Hz servo thread: `ServoCore`'s decisions on its own blocking controller connection.
+"""The 125 Hz servo thread: on an absolute deadline it sends `ServoCore`'s target and read-back in one write.
 
-Each tick, on an absolute deadline (a late tick is counted, never carried into the next), sends the core's
-target with its read-back in one write and hands the replies back to the core. Other threads talk to it
-through commands answered by futures; samples go to non-blocking sinks; events to a callback that must not block.
+Other threads talk to it by commands answered with futures; samples go to non-blocking sinks and events
+to a callback that must not block. `docs/servo.md` walks through a tick.
 """
 
 from __future__ import annotations
