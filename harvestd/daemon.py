@@ -24,23 +24,9 @@ where the arm stopped and finishes its way out to the bin before it homes or har
 with a truss found at start-up first carry it to the bin. A shutdown brakes at once and reports the truss
 held.
 
-Where things run, and why (measured with `benchmarks/bench_daemon_timing.py`, figures in its report):
-- the servo loop: a process of its own (`harvestd.servo_process`), its SCHED_FIFO thread on its own
-  blocking controller connection (`harvestd.servo_loop`); nothing in this process can hold its GIL.
-  With the loop as a thread here, py-spy found the recorder and telemetry holding the GIL 5 % of the
-  time, and the thread woke up as much as 33 ms late in a quiet 3-minute run;
-- this event loop: the state machine, commands, the asyncio arm driver (power, homing, tool outputs),
-  the harvest cycle's bookkeeping and the 10 Hz frame transforms for the recording;
-- the worker process (`harvestd.worker`): camera reads, the detector (torch), the environment model,
-  OPS and its rollout. In this process they would hold the GIL for tens of milliseconds at a time;
-- threads of the telemetry publisher, the recorder's writer, zenoh, the systemd watchdog and the servo
-  process's receiver, each draining bounded buffers or the pipe; once the servo loop runs they are
-  SCHED_FIFO `servo.realtime_priority // 2` (the worker process, started before, stays SCHED_OTHER), so
-  a GIL holder here is never preempted by the worker for long: the samples, events and replies of the
-  servo process reach the event loop on time;
-- the simulated controller (`--sim`): `harvestd sim-arm --world` in a process of its own at SCHED_FIFO
-  below the servo loop, as a real controller answers from its own real-time core (see
-  `harvestd.commands.run`).
+Where things run: the servo loop in a process of its own (`harvestd.servo.process`), perception and
+planning in the worker process (`harvestd.worker`), the rest on this event loop and its helper threads;
+`docs/servo.md` says why, with the figures.
 """
 
 from __future__ import annotations
@@ -86,24 +72,24 @@ from harvestd.harvest_cycle import (
     joint_move,
 )
 from harvestd.outcomes import Summary, TrussResult
-from harvestd.realtime import configure_interpreter, set_process_threads
 from harvestd.recording import Recorder
 from harvestd.sd_notify import Notifier, WatchdogFeeder
-from harvestd.servo_loop import (
+from harvestd.servo.loop import ServoLoop
+from harvestd.servo.messages import (
     ArmStopped,
-    LoopStats,
     MotionFinished,
     PhaseEntered,
-    SampleRing,
     ServoEvent,
     ServoFault,
-    ServoLoop,
     ServoSample,
-    ServoSettings,
     ServoStateError,
-    StreamTrajectory,
 )
-from harvestd.servo_process import ServoProcess
+from harvestd.servo.process import ServoProcess
+from harvestd.servo.realtime import configure_interpreter, set_process_threads
+from harvestd.servo.samples import SampleRing
+from harvestd.servo.settings import ServoSettings
+from harvestd.servo.statistics import LoopStats
+from harvestd.servo.trajectory import StreamTrajectory
 from harvestd.states import HARVESTING, CommandContext, Snapshot, State, StateMachine, Verb, decide
 from harvestd.telemetry import CommandReply, DaemonState, PickReport, Telemetry, from_asyncio
 from harvestd.vision.deproject import base_from_camera

@@ -32,9 +32,9 @@ from harvestd.daemon import Daemon
 from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.harvest_cycle import Lookahead, joint_move, resumed
 from harvestd.outcomes import MATCH_RADIUS_M, Outcome, Summary, TrussResult
-from harvestd.servo_loop import StreamTrajectory
+from harvestd.servo.stream_check import TRACKING_TOLERANCE_RAD, tracking_deviation
+from harvestd.servo.trajectory import StreamTrajectory
 from harvestd.states import State
-from harvestd.streamable import TRACKING_TOLERANCE_RAD, tracking_deviation
 from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.world import SimWorld, WorldEventKind
 

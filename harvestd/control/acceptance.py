@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from harvestd.control.limiter import JointLimits
 from harvestd.control.pick_plan import JointStream, PickPlan
-from harvestd.streamable import TIME_SCALES, Streamable, make_streamable
+from harvestd.servo.stream_check import TIME_SCALES, Streamable, make_streamable
 
 FloatArray = NDArray[np.float64]
 STREAM_LIMIT_MARGIN_RAD = math.radians(0.5)
