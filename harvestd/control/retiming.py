@@ -252,11 +252,9 @@ def _final_approach(
     configuration where the cut happens that is free and on that configuration's branch; None when there
     is none (the approach is then re-timed like the rest).
 
-    The controller converges onto the pick pose millimetres to centimetres off the approach axis in its
-    last centimetres, and a blend cut them further (9 mm median within 2 cm of the pick over 40 scenes),
-    where the open gripper has to slide straight onto the peduncle. Straight in joint space between ends
-    on the axis, the TCP keeps within 2 mm of it over 5 cm (30 scenes): exact limits, no curvature; where
-    those 2 mm are not free, a shorter line strays less.
+    The controller converges onto the pick pose off the approach axis in its last centimetres, and a
+    blend would cut them further, where the open gripper has to slide straight onto the peduncle; a
+    straight joint-space line between ends on the axis keeps the TCP near it, and a shorter one nearer.
     """
     q_cut = q[int(cut[-1])]
     pose = kinematics.fk(q_cut)

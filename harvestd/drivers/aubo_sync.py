@@ -4,9 +4,8 @@ The servo thread must not depend on an event loop that planning or telemetry can
 this client and its own socket (TCP_NODELAY: a 200-byte servoJoint must leave at once, not wait for
 Nagle). One exchange is in flight at a time: a batch of requests written back to back in one send (one
 TCP segment), whose replies are then taken by id, in whatever order they come, until one deadline. A
-servo tick asks up to four things (servoJoint, getJointPositions, the two modes): over Ethernet a round
-trip is 0.5-1 ms, so four in a row would take up to half the 8 ms period; as one batch they cost one
-(on loopback here: median 1.2 ms for the four against 2.9 ms one after another, `bench_driver_rtt.py`).
+servo tick asks up to four things (servoJoint, getJointPositions, the two modes): four round trips in
+a row would take a large share of the 8 ms period, one batch costs one (`bench_driver_rtt.py`).
 A single call is a batch of one. The wire rules, errors and result checks are those of `aubo_types`,
 shared with the asyncio client. There is no automatic reconnect: a servo stream that loses its
 controller must stop and say so, and the thread's owner decides when to `connect()` again.

@@ -436,8 +436,8 @@ def _enclosing_tube(points: FloatArray, limits: StemLimits, thin_residual: float
 
     Such a cluster is no one thin stem (stems crossing, or the fruit of a truss the detector missed), and
     beyond its points a tube goes on along its end tangents: a curve's tangent fitted to a blob of fruit
-    swept sideways through the neighbouring pick points' way out (over seeds 1-35, 4 of 7 refusals of
-    trusses feasible in truth); a vertical axis, as the plants hang, keeps such a tube to its column.
+    sweeps sideways through the neighbouring pick points' way out, while a vertical axis, as the plants
+    hang, keeps such a tube to its column.
     """
     z0, z1 = float(points[:, 2].min()), float(points[:, 2].max())
     mid, half = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
