@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from harvestd.control.dh_params import MODEL_LENGTHS
+from harvestd.control.robot_body import RobotBody
 from harvestd.errors import ConfigError
 
 
@@ -182,6 +184,9 @@ class PlannerConfig:
     floor_z: float = _opt(-0.80, -10.0, 10.0)
     max_transfer_distance: float = _opt(0.45, 0.0, 5.0)
     place_point: tuple[float, ...] = _opt((0.35, 0.15, 0.25), -10.0, 10.0, length=3)
+    base_radius: float = _opt(0.1, 0.0, 2.0)
+    cart_min: tuple[float, ...] = _opt((-0.35, -0.3, -0.8), -10.0, 10.0, length=3)
+    cart_max: tuple[float, ...] = _opt((0.35, 0.45, 0.0), -10.0, 10.0, length=3)
     timeout_s: float = _opt(5.0, POSITIVE, 600.0)
     search_moves: int = _opt(400, 0, 100000)
     fallback_moves: int = _opt(150, 0, 100000)
@@ -465,6 +470,15 @@ def _check_cross_field(config: Config, source: str) -> None:
     lo_yaw, hi_yaw = config.planner.yaw_range_deg
     if lo_yaw >= hi_yaw:
         raise ConfigError(f"{source}: planner.yaw_range_deg: the first value must be below the second")
+    if any(a >= b for a, b in zip(config.planner.cart_min, config.planner.cart_max, strict=True)):
+        raise ConfigError(f"{source}: planner.cart_min: must be below planner.cart_max in x, y and z")
+    body = RobotBody.from_config(config, MODEL_LENGTHS[config.arm.model][0])
+    inside = body.part_at(config.planner.place_point, config.planner.arm_clearance)
+    if inside is not None:
+        raise ConfigError(
+            f"{source}: planner.place_point: {_show(list(config.planner.place_point))} lies in {inside} "
+            f"(planner.base_radius, planner.cart_min/cart_max, planner.floor_z, less planner.arm_clearance)"
+        )
     names = config.detector.class_names
     for key in ("pick_point_class", "ripe_class"):
         if getattr(config.detector, key) not in names:

@@ -26,8 +26,10 @@ from typing import Any, Literal, TypeGuard
 import numpy as np
 from numpy.typing import NDArray
 
-from harvestd.config import ArmConfig
+from harvestd.config import ArmConfig, Config
+from harvestd.control.dh_params import MODEL_LENGTHS
 from harvestd.control.pick_plan import PickPlan
+from harvestd.control.robot_body import RobotBody
 from harvestd.errors import HarvestdError, SceneError
 
 FloatArray = NDArray[np.float64]
@@ -107,6 +109,17 @@ def check_start_pose(scene: Scene, arm: ArmConfig, source: str) -> None:
                 f"{source}: q_init: joint {joint} at {math.degrees(q):.1f} deg is outside its limits "
                 f"[{lo:g}, {hi:g}] deg (arm.joint_lower_limit_deg, arm.joint_upper_limit_deg)"
             )
+
+
+def check_points(scene: Scene, config: Config, source: str) -> None:
+    """The pick and place points clear of the robot's own body, or a SceneError naming the part."""
+    body = RobotBody.from_config(config, MODEL_LENGTHS[config.arm.model][0])
+    place = config.planner.place_point if scene.place_point is None else scene.place_point
+    for key, point in (("pick_point", scene.pick_point), ("place_point", place)):
+        inside = body.part_at(point, config.planner.arm_clearance)
+        if inside is not None:
+            where = [round(float(v), 4) for v in point]
+            raise SceneError(f"{source}: {key}: {where} lies in {inside}: no pick or place can be there")
 
 
 def _is_model(name: object) -> TypeGuard[ArmModel]:

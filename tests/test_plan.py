@@ -282,3 +282,29 @@ def test_the_last_5_cm_of_the_approach_run_along_the_approach_axis(rolled_out):
     assert np.all(along <= 1e-6)  # behind the pick, coming forward
     lateral = np.linalg.norm(tcp[final] - along[:, None] * at_cut[:3, 2], axis=1)
     assert lateral.max() < 0.002
+
+
+@pytest.mark.parametrize(
+    ("key", "point", "part"),
+    [
+        ("pick_point", [0.0, 0.0, 0.0], "the arm's base column"),
+        ("place_point", [0.3, 0.2, -0.3], "the cart under the arm"),
+        ("pick_point", [0.1, -0.5, -0.9], "the floor"),
+    ],
+)
+def test_a_pick_or_place_point_in_the_robots_own_body_is_refused_naming_it(tmp_path, capsys, key, point, part):
+    data = scene_json()
+    data[key] = point
+    path = write(tmp_path, data)
+    assert main(["plan", str(path), "-o", str(tmp_path / "plan.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"{path}: {key}: {point} lies in {part}") and err.count("\n") == 1
+    assert not (tmp_path / "plan.json").exists()
+
+
+def test_a_place_point_in_the_cart_is_a_configuration_error(tmp_path, capsys):
+    config = tmp_path / "config.toml"
+    config.write_text("[planner]\nplace_point = [0.3, 0.2, -0.3]\n")
+    assert main(["plan", "--config", str(config), str(write(tmp_path, scene_json()))]) == 2
+    err = capsys.readouterr().err
+    assert "planner.place_point: [0.3, 0.2, -0.3] lies in the cart under the arm" in err and err.count("\n") == 1

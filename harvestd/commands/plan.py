@@ -20,7 +20,7 @@ from harvestd.control.acceptance import accepted
 from harvestd.control.limiter import JointLimits
 from harvestd.control.pick_plan import PickPlan, plan_pick_ops
 from harvestd.errors import HarvestdError
-from harvestd.plan_file import Scene, check_start_pose, read_scene, write_plan
+from harvestd.plan_file import Scene, check_points, check_start_pose, read_scene, write_plan
 
 
 def main(args: argparse.Namespace, config: Config) -> int:
@@ -28,6 +28,7 @@ def main(args: argparse.Namespace, config: Config) -> int:
     if scene.robot is not None:
         config = dataclasses.replace(config, arm=dataclasses.replace(config.arm, model=scene.robot))
     check_start_pose(scene, config.arm, args.scene)
+    check_points(scene, config, args.scene)
     plan = plan_ops(scene, config) if args.planner == "ops" else plan_baseline(args.planner, scene, config)
     plan = accepted(plan, JointLimits.from_arm_config(config.arm))  # what the daemon would stream, or refuse
     text = write_plan(plan, args.output)
