@@ -87,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--epochs", type=_positive_int, default=30, metavar="N")
     train.add_argument("--seed", type=_non_negative_int, default=1000, metavar="S", help="first training scene seed")
     train.add_argument("-o", "--output", default=None, metavar="FILE", help="where the weights go")
+
+    export = command("export-detector", "export detector weights to the ONNX model the detector runs")
+    export.add_argument("--weights", default=None, metavar="FILE", help="harvestd weights (default: the shipped)")
+    export.add_argument("-o", "--output", default=None, metavar="FILE", help="default: beside the weights, .onnx")
     return parser
 
 

@@ -12,13 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harvestd.commands import train_detector
+from harvestd.commands import export_detector, train_detector
 from harvestd.commands.perceive import MATCH_RADIUS, match_points, visible_ripe_truths
 from harvestd.config import Config, DetectorConfig
 from harvestd.drivers.camera import RgbdFrame
-from harvestd.vision.detector import Detector, shipped_weights_path
+from harvestd.vision.boxes import Letterbox
+from harvestd.vision.detector import Detector, shipped_model_path, shipped_weights_path
 from harvestd.vision.model_io import export_onnx, export_torchscript, load_weights
+from harvestd.vision.onnx_runtime import onnx_model
 from harvestd.vision.perception import perceive_frame
+from harvestd.vision.torch_runtime import harvestd_model
 from harvestd.vision.training import TrainingClasses, labelled_frame
 from sim_drivers.d415 import SimulatedD415
 from sim_drivers.greenhouse import generate_greenhouse
@@ -30,6 +33,11 @@ CONFIG = Config()
 @pytest.fixture(scope="module")
 def detector() -> Detector:
     return Detector.from_config(CONFIG.detector)
+
+
+@pytest.fixture(scope="module")
+def torch_detector() -> Detector:
+    return Detector.from_config(dataclasses.replace(CONFIG.detector, weights=str(shipped_weights_path())))
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +54,48 @@ def frame(camera: SimulatedD415) -> RgbdFrame:
 
 def test_shipped_weights_are_small_and_match_the_default_classes() -> None:
     path = shipped_weights_path()
-    assert path.stat().st_size < 5_000_000
+    assert path.stat().st_size < 5_000_000 and shipped_model_path().stat().st_size < 5_000_000
     assert load_weights(path).class_names == CONFIG.detector.class_names
+
+
+def test_the_default_detector_runs_the_shipped_onnx_model_without_torch() -> None:
+    code = (
+        "import sys; from harvestd.config import Config; from harvestd.vision.detector import Detector; "
+        "d = Detector.from_config(Config().detector); print(d.source, 'torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split() == [str(shipped_model_path()), "False"]
+
+
+def _rendered_inputs(seeds: range) -> list[np.ndarray]:
+    """Letterboxed network inputs of rendered frames, as the detector feeds them to its model."""
+    inputs = []
+    for seed in seeds:
+        camera = SimulatedD415(generate_greenhouse(seed, CONFIG.scene.trusses, CONFIG), CONFIG.camera, seed)
+        camera.connect()
+        color = camera.read(timeout=1.0).color
+        inputs.append(Letterbox.fit(color.shape[1], color.shape[0], CONFIG.detector.input_size).apply(color))
+    return inputs
+
+
+def test_onnxruntime_outputs_match_torch_on_rendered_frames() -> None:
+    torch_run = harvestd_model(shipped_weights_path(), CONFIG.detector)
+    onnx_run = onnx_model(shipped_model_path(), threads=1)
+    for image in _rendered_inputs(range(20, 24)):
+        ours, theirs = torch_run(image)[0], onnx_run(image)[0]
+        assert ours.shape == theirs.shape == ((CONFIG.detector.input_size // 8) ** 2, 8)
+        np.testing.assert_allclose(theirs[:, :4], ours[:, :4], atol=0.02)  # box pixels
+        np.testing.assert_allclose(theirs[:, 4:], ours[:, 4:], atol=1e-3)  # probabilities
+        assert (ours[:, 4] > 0.5).sum() >= 3  # the frame has detections to compare
+
+
+def test_shipped_onnx_model_is_the_export_of_the_shipped_weights(tmp_path: Path) -> None:
+    fresh = tmp_path / "fresh.onnx"
+    args = argparse.Namespace(weights=None, output=str(fresh))
+    assert export_detector.main(args, CONFIG) == 0
+    shipped_run, fresh_run = onnx_model(shipped_model_path(), 1), onnx_model(fresh, 1)
+    for image in _rendered_inputs(range(24, 26)):
+        np.testing.assert_allclose(fresh_run(image), shipped_run(image), atol=1e-5)
 
 
 def test_shipped_weights_find_the_ripe_trusses_of_a_rendered_frame(
@@ -94,13 +142,13 @@ def test_frames_without_depth_or_detections_give_reasons_not_errors(detector: De
 
 @pytest.mark.parametrize("kind", ["torchscript", "onnx"])
 def test_exported_model_gives_the_same_detections(
-    kind: str, detector: Detector, frame: RgbdFrame, tmp_path: Path
+    kind: str, torch_detector: Detector, frame: RgbdFrame, tmp_path: Path
 ) -> None:
     weights = load_weights(shipped_weights_path())
     path = tmp_path / f"truss.{kind}"
     (export_torchscript if kind == "torchscript" else export_onnx)(weights.net, path, CONFIG.detector.input_size)
     exported = Detector.from_config(dataclasses.replace(CONFIG.detector, weights=str(path)))
-    ours, theirs = detector.detect(frame.color), exported.detect(frame.color)
+    ours, theirs = torch_detector.detect(frame.color), exported.detect(frame.color)
     assert len(ours) == len(theirs) >= 3
     for a, b in zip(ours, theirs, strict=True):
         assert a.class_name == b.class_name
@@ -127,7 +175,8 @@ def test_train_detector_command_writes_loadable_weights(tmp_path: Path) -> None:
     args = argparse.Namespace(frames=2, epochs=1, seed=1000, output=str(output))
     assert train_detector.main(args, CONFIG) == 0
     assert load_weights(output).class_names == CONFIG.detector.class_names
-    Detector.from_config(DetectorConfig(weights=str(output)))  # loads and passes the output check
+    for written in (output, output.with_suffix(".onnx")):
+        Detector.from_config(DetectorConfig(weights=str(written)))  # loads and passes the output check
 
 
 def test_perceive_json_is_the_documented_object_with_small_errors() -> None:

@@ -2,9 +2,9 @@
 
 Renders N frames of simulated greenhouses (seeds S, S + 1, ...; two frames each: as generated and part
 harvested) through the simulated D415, trains the network from scratch with augmentation, and writes
-harvestd weights (load them with `detector.weights = "FILE"`), after every epoch too, so an interrupted
-run leaves the latest weights behind. The shipped weights were made with
-`--seed 1000`; benchmarks use seeds below that.
+harvestd weights, after every epoch too, so an interrupted run leaves the latest weights behind, and at the
+end their ONNX export beside them (`FILE` with `.onnx`, what the detector runs). The shipped weights were
+made with `--seed 1000`; benchmarks use seeds below that.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from harvestd.commands.export_detector import export_weights
 from harvestd.config import Config
 from harvestd.errors import HarvestdError
 from harvestd.vision.detector import SHIPPED_WEIGHTS
@@ -44,7 +45,9 @@ def main(args: argparse.Namespace, config: Config) -> int:
 
     net = train_network(samples, len(config.detector.class_names), settings, log=_log, on_epoch_end=checkpoint)
     save_weights(net, output, config.detector.class_names, config.detector.input_size)
-    _log(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB) in {time.monotonic() - started:.0f} s")
+    export_weights(output, output.with_suffix(".onnx"), config.detector.input_size)
+    elapsed = time.monotonic() - started
+    _log(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB) and its ONNX export in {elapsed:.0f} s")
     return 0
 
 

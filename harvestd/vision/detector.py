@@ -1,9 +1,10 @@
 """The truss and pick-point detector: colour image -> `Detection`s in image pixels.
 
-Weights come from `detector.weights` (empty: the ones shipped in `harvestd/vision/weights/`) in the format
-`detector.format`: "harvestd" (this package's own `.pt`), "torchscript" (`torch.jit.load`), "onnx" (OpenCV's
-DNN module) or "auto" (by file name: `.onnx` is ONNX; `.torchscript`, `.ts`, `.jit` are TorchScript; `.pt` and
-`.pth` are TorchScript when the archive holds code, else harvestd).
+Weights come from `detector.weights` (empty: the model shipped in `harvestd/vision/weights/`, an ONNX export of
+the harvestd weights beside it) in the format `detector.format`: "onnx" (run by onnxruntime), "harvestd" (this
+package's own `.pt`, run by torch), "torchscript" (`torch.jit.load`) or "auto" (by file name: `.onnx` is ONNX;
+`.torchscript`, `.ts`, `.jit` are TorchScript; `.pt` and `.pth` are TorchScript when the archive holds code,
+else harvestd). torch is imported only for the torch formats.
 
 An exported model (TorchScript or ONNX) takes one letterboxed RGB image `[1, 3, S, S]`, float32 in [0, 1],
 padded with grey 114 (as YOLOv5/v8 train), `S = detector.input_size`, and returns one tensor in either
@@ -22,27 +23,23 @@ letterbox.
 from __future__ import annotations
 
 import importlib.resources
-from collections.abc import Callable
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
 from harvestd.config import DetectorConfig
 from harvestd.errors import HarvestdError
 from harvestd.vision.boxes import Letterbox, batched_nms, cxcywh_to_xyxy
-from harvestd.vision.model_io import error_summary, is_torchscript_archive, load_onnx, load_torchscript, load_weights
-from harvestd.vision.yolo import YoloExport, fuse_batchnorm, with_memory_format
+from harvestd.vision.onnx_runtime import onnx_model
+from harvestd.vision.raw_model import RawModel, error_summary
 
 SHIPPED_WEIGHTS = "truss_yolo.pt"
+SHIPPED_MODEL = "truss_yolo.onnx"
 TORCHSCRIPT_SUFFIXES = (".torchscript", ".ts", ".jit")
 MAX_CANDIDATES = 300  # best-scoring boxes that go into NMS: bounds its cost on a noisy frame
-
-RawModel = Callable[[NDArray[np.uint8]], NDArray[np.float32]]
-"""A letterboxed RGB image S x S x 3 uint8 -> the model's raw output tensor."""
 
 
 @dataclass(frozen=True)
@@ -65,7 +62,13 @@ class Detection:
 
 
 def shipped_weights_path() -> Path:
+    """The shipped harvestd weights: what training writes and the ONNX model is exported from."""
     return Path(str(importlib.resources.files("harvestd.vision") / "weights" / SHIPPED_WEIGHTS))
+
+
+def shipped_model_path() -> Path:
+    """The shipped ONNX export of `shipped_weights_path()`: what the detector runs by default."""
+    return shipped_weights_path().with_name(SHIPPED_MODEL)
 
 
 class Detector:
@@ -80,26 +83,15 @@ class Detector:
 
     @classmethod
     def from_config(cls, config: DetectorConfig) -> Detector:
-        path = Path(config.weights) if config.weights else shipped_weights_path()
+        path = Path(config.weights) if config.weights else shipped_model_path()
         kind = _resolve_format(path, config.format)
-        torch.set_num_threads(config.threads)
-        cv2.setNumThreads(config.threads)
         if kind == "onnx":
-            return cls(_onnx_model(load_onnx(path)), config, str(path))
+            return cls(onnx_model(path, config.threads), config, str(path))
+        from harvestd.vision import torch_runtime  # torch loads only for a model that needs it
+
         if kind == "torchscript":
-            return cls(_torch_model(load_torchscript(path)), config, str(path))
-        weights = load_weights(path)
-        if len(weights.class_names) != len(config.class_names):
-            raise HarvestdError(
-                f"detector weights {path}: the model has {len(weights.class_names)} classes "
-                f"{list(weights.class_names)}, detector.class_names names {len(config.class_names)}"
-            )
-        if config.input_size % 32:
-            raise HarvestdError(
-                f"detector.input_size: {config.input_size} is not a multiple of 32 (the network's stride)"
-            )
-        module = YoloExport(fuse_batchnorm(weights.net), config.input_size).eval()
-        return cls(_torch_model(with_memory_format(module, torch.channels_last)), config, str(path))
+            return cls(torch_runtime.torchscript_model(path, config.threads), config, str(path))
+        return cls(torch_runtime.harvestd_model(path, config), config, str(path))
 
     def detect(self, color: NDArray[np.uint8]) -> tuple[Detection, ...]:
         """All detections above `score_threshold` in an RGB image, best first within each class."""
@@ -159,7 +151,7 @@ class Detector:
         try:
             raw = self._model(np.zeros((size, size, 3), dtype=np.uint8))
             parse_output(raw, len(self.config.class_names))
-        except (RuntimeError, ValueError, cv2.error) as exc:
+        except (RuntimeError, ValueError) as exc:
             raise HarvestdError(f"detector weights {self.source}: {error_summary(exc)}") from None
 
 
@@ -197,31 +189,17 @@ def _resolve_format(path: Path, fmt: str) -> str:
     if suffix in TORCHSCRIPT_SUFFIXES:
         return "torchscript"
     if suffix in (".pt", ".pth"):
-        return "torchscript" if is_torchscript_archive(path) else "harvestd"
+        return "torchscript" if _is_torchscript_archive(path) else "harvestd"
     raise HarvestdError(
         f"detector weights {path}: cannot tell the format from the file name; set detector.format "
         f'("harvestd", "torchscript" or "onnx")'
     )
 
 
-def _torch_model(module: torch.nn.Module) -> RawModel:
-    def run(image: NDArray[np.uint8]) -> NDArray[np.float32]:
-        # HWC -> NCHW as a view: the strides are channels-last, which the fused network is laid out for.
-        batch = torch.from_numpy(image).permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
-        with torch.inference_mode():
-            out = module(batch)
-        if isinstance(out, tuple | list):
-            out = out[0]
-        if not isinstance(out, torch.Tensor):
-            raise ValueError(f"model returned {type(out).__name__}, expected a tensor")
-        return out.numpy()
-
-    return run
-
-
-def _onnx_model(net: cv2.dnn.Net) -> RawModel:
-    def run(image: NDArray[np.uint8]) -> NDArray[np.float32]:
-        net.setInput(cv2.dnn.blobFromImage(image, scalefactor=1.0 / 255.0))
-        return np.asarray(net.forward(), dtype=np.float32)
-
-    return run
+def _is_torchscript_archive(path: Path) -> bool:
+    """TorchScript archives carry a `code/` folder; `torch.save` zips do not."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any("/code/" in name for name in archive.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False

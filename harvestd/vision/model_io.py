@@ -1,4 +1,4 @@
-"""Reading and writing detector weights: the harvestd format, TorchScript and ONNX.
+"""Reading and writing detector weights: the harvestd format and TorchScript; exporting to ONNX.
 
 The harvestd format is a `torch.save` dictionary (read back with `weights_only=True`, so a weight file
 cannot run code): `{"format": "harvestd-yolo", "version": 1, "arch": {...}, "class_names": [...],
@@ -11,16 +11,15 @@ from __future__ import annotations
 
 import contextlib
 import warnings
-import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import torch
 
 from harvestd.errors import HarvestdError
-from harvestd.vision.yolo import YoloArch, YoloExport, YoloNet
+from harvestd.vision.raw_model import error_summary, require_file
+from harvestd.vision.yolo import YoloArch, YoloExport, YoloNet, fuse_batchnorm
 
 FORMAT_TAG = "harvestd-yolo"
 FORMAT_VERSION = 1
@@ -53,7 +52,7 @@ def save_weights(net: YoloNet, path: str | Path, class_names: tuple[str, ...], i
 def load_weights(path: str | Path) -> HarvestdWeights:
     """A harvestd weight file -> the network in eval mode; any problem is a `HarvestdError` naming the file."""
     path = Path(path)
-    _require_file(path)
+    require_file(path)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types (pickle, zip, runtime) for a corrupt file
@@ -74,18 +73,9 @@ def load_weights(path: str | Path) -> HarvestdWeights:
     return HarvestdWeights(net=net.eval(), class_names=class_names, input_size=input_size)
 
 
-def is_torchscript_archive(path: Path) -> bool:
-    """TorchScript archives carry a `code/` folder; `torch.save` zips do not."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            return any("/code/" in name for name in archive.namelist())
-    except (OSError, zipfile.BadZipFile):
-        return False
-
-
 def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
     path = Path(path)
-    _require_file(path)
+    require_file(path)
     try:
         with _quiet_torchscript_deprecation():
             return torch.jit.load(str(path), map_location="cpu").eval()
@@ -93,18 +83,6 @@ def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
         raise HarvestdError(
             f"detector weights {path}: not a readable TorchScript model ({error_summary(exc)})"
         ) from None
-
-
-def load_onnx(path: str | Path) -> cv2.dnn.Net:
-    path = Path(path)
-    _require_file(path)
-    try:
-        net = cv2.dnn.readNetFromONNX(str(path))
-    except cv2.error as exc:
-        raise HarvestdError(f"detector weights {path}: not a readable ONNX model ({error_summary(exc)})") from None
-    if net.empty():
-        raise HarvestdError(f"detector weights {path}: OpenCV read an empty ONNX network")
-    return net
 
 
 def export_torchscript(net: YoloNet, path: str | Path, input_size: int) -> None:
@@ -117,8 +95,9 @@ def export_torchscript(net: YoloNet, path: str | Path, input_size: int) -> None:
 
 
 def export_onnx(net: YoloNet, path: str | Path, input_size: int) -> None:
-    """Export through torch's TorchScript-based ONNX exporter (OpenCV's DNN reads opset 13)."""
-    module = YoloExport(net.eval(), input_size).eval()
+    """Export the BatchNorm-fused network through torch's TorchScript-based exporter (opset 13, which
+    onnxruntime and OpenCV's DNN module both read)."""
+    module = YoloExport(fuse_batchnorm(net.eval()), input_size).eval()
     example = torch.zeros(1, 3, input_size, input_size)
     with torch.no_grad():
         torch.onnx.export(
@@ -138,16 +117,3 @@ def _quiet_torchscript_deprecation() -> Iterator[None]:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r".*torch\.jit.* is deprecated", category=DeprecationWarning)
         yield
-
-
-def _require_file(path: Path) -> None:
-    if not path.is_file():
-        raise HarvestdError(f"detector weights {path}: no such file")
-
-
-def error_summary(exc: BaseException) -> str:
-    text = str(exc).strip()
-    for line in text.splitlines():
-        if line.strip():
-            return line.strip()[:200]
-    return type(exc).__name__
