@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 from pathlib import Path
 
 import cv2
@@ -13,16 +14,9 @@ from harvestd.config import DetectorConfig
 from harvestd.errors import HarvestdError
 from harvestd.vision.boxes import Letterbox, batched_nms, box_iou, nms
 from harvestd.vision.detector import Detection, Detector, RawModel, parse_output
+from harvestd.vision.labelled import LabelledImage, letterbox_sample
 from harvestd.vision.model_io import save_weights
-from harvestd.vision.training import (
-    Augmentation,
-    LabelledImage,
-    assign_targets,
-    augment,
-    letterbox_sample,
-    to_batch,
-    yolo_loss,
-)
+from harvestd.vision.training import Augmentation, assign_targets, augment, to_batch, yolo_loss
 from harvestd.vision.yolo import STRIDE, YoloArch, YoloExport, YoloNet, decode_grid, fuse_batchnorm
 
 CLASSES = ("ripe_truss", "unripe_truss", "pick_point")
@@ -307,3 +301,13 @@ def test_pick_points_a_few_pixels_apart_are_one_cutting_point() -> None:
     detections = Detector(model, DetectorConfig(), source="hand-made").detect(np.zeros((320, 320, 3), np.uint8))
     assert box_iou(np.array([[95, 95, 105, 105]]), np.array([[99, 95, 109, 105]]))[0, 0] < 0.5  # NMS keeps both
     assert [d.centre for d in detections] == [(100.0, 100.0), (130.0, 100.0)]
+
+
+def test_vision_takes_labelled_images_and_never_imports_the_simulator() -> None:
+    vision = Path(__file__).parents[1] / "harvestd" / "vision"
+    for module in vision.glob("*.py"):
+        for node in ast.walk(ast.parse(module.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            assert not any(n.split(".")[0] == "sim_drivers" for n in names), f"{module.name} imports {names}"

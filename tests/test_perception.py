@@ -18,13 +18,14 @@ from harvestd.config import Config, DetectorConfig
 from harvestd.drivers.camera import RgbdFrame
 from harvestd.vision.boxes import Letterbox
 from harvestd.vision.detector import Detector, shipped_model_path, shipped_weights_path
+from harvestd.vision.labelled import TrainingClasses
 from harvestd.vision.model_io import export_onnx, export_torchscript, load_weights
 from harvestd.vision.onnx_runtime import onnx_model
 from harvestd.vision.perception import perceive_frame
 from harvestd.vision.torch_runtime import harvestd_model
-from harvestd.vision.training import TrainingClasses, labelled_frame
 from sim_drivers.d415 import SimulatedD415
 from sim_drivers.greenhouse import generate_greenhouse
+from sim_drivers.training_set import MIN_TRUSS_PIXELS, labelled_frame
 
 SEED = 7  # a benchmark seed: training uses 1000 and up
 CONFIG = Config()
@@ -165,9 +166,11 @@ def test_training_labels_centre_pick_boxes_on_the_visible_peduncle() -> None:
     labels = camera.truth()
     sample = labelled_frame(frame, labels, classes)
     picks = sample.boxes[sample.classes == classes.pick_point]
-    expected = [lb.pick_pixel for lb in labels if lb.pick_visible and lb.visible_pixels >= 40]
+    expected = [lb.pick_pixel for lb in labels if lb.pick_visible and lb.visible_pixels >= MIN_TRUSS_PIXELS]
     np.testing.assert_allclose((picks[:, :2] + picks[:, 2:]) / 2, expected)
-    assert (sample.classes == classes.ripe).sum() == sum(lb.ripe and lb.visible_pixels >= 40 for lb in labels)
+    assert (sample.classes == classes.ripe).sum() == sum(
+        lb.ripe and lb.visible_pixels >= MIN_TRUSS_PIXELS for lb in labels
+    )
 
 
 def test_train_detector_command_writes_loadable_weights(tmp_path: Path) -> None:

@@ -18,10 +18,12 @@ import torch
 
 from harvestd.commands.export_detector import export_weights
 from harvestd.config import Config
+from harvestd.drivers.training_frames import simulated_training_frames
 from harvestd.errors import HarvestdError
 from harvestd.vision.detector import SHIPPED_WEIGHTS
+from harvestd.vision.labelled import TrainingClasses
 from harvestd.vision.model_io import save_weights
-from harvestd.vision.training import TrainingClasses, TrainingSettings, render_training_set, train_network
+from harvestd.vision.training import TrainingSettings, train_network
 from harvestd.vision.yolo import YoloNet
 
 
@@ -35,7 +37,7 @@ def main(args: argparse.Namespace, config: Config) -> int:
     torch.set_num_threads(cores)
     started = time.monotonic()
     _log(f"rendering {args.frames} frames from greenhouse seeds {args.seed} up, {workers} worker(s)")
-    samples = render_training_set(args.seed, args.frames, config, workers=workers, log=_log)
+    samples = simulated_training_frames(args.seed, args.frames, config, workers=workers, log=_log)
     boxes = sum(len(s.boxes) for s in samples)
     _log(f"training on {len(samples)} frames, {boxes} boxes, {args.epochs} epochs")
     settings = TrainingSettings(epochs=args.epochs, seed=args.seed)

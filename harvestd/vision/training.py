@@ -1,4 +1,4 @@
-"""Training the detector: labelled images, augmentation, grid targets, the loss and the loop.
+"""Training the detector on labelled images: augmentation, grid targets, the loss and the loop.
 
 Frames are letterboxed once (the same `cv2.resize` as at inference) and kept small in memory; every epoch
 sees them through a fresh random affine (scale, shift, horizontal flip: trusses hang, so never a vertical
@@ -14,12 +14,9 @@ a box centre, and its pixel becomes a 3-D point.
 
 from __future__ import annotations
 
-import functools
 import math
-import multiprocessing
 import time
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -29,50 +26,9 @@ import torch.nn.functional as F
 from numpy.typing import NDArray
 from torch.optim.swa_utils import AveragedModel
 
-from harvestd.config import Config
-from harvestd.drivers.camera import RgbdFrame
-from harvestd.errors import HarvestdError
-from harvestd.vision.boxes import PAD_VALUE, Letterbox
+from harvestd.vision.boxes import PAD_VALUE
+from harvestd.vision.labelled import FloatArray, IntArray, LabelledImage
 from harvestd.vision.yolo import STRIDE, YoloNet, decode_boxes, with_memory_format
-from sim_drivers.d415 import SimulatedD415, TrussLabel
-from sim_drivers.greenhouse import generate_greenhouse
-
-IntArray = NDArray[np.int64]
-FloatArray = NDArray[np.float64]
-
-PICK_BOX_M = 0.025  # side of the pick-point box at the peduncle's range
-MIN_TRUSS_PIXELS = 40  # a truss showing fewer pixels is too little to learn from (nor to be asked of the net)
-
-
-@dataclass(frozen=True)
-class TrainingClasses:
-    """Indices of the three classes that simulated labels produce, in `detector.class_names`."""
-
-    ripe: int
-    unripe: int
-    pick_point: int
-
-    @classmethod
-    def from_config(cls, config: Config) -> TrainingClasses:
-        detector = config.detector
-        names = detector.class_names
-        others = [n for n in names if n not in (detector.ripe_class, detector.pick_point_class)]
-        if len(names) != 3 or len(others) != 1:
-            raise HarvestdError(
-                "detector.class_names: training on simulated frames needs exactly three classes: "
-                f"detector.ripe_class, one class for unripe trusses and detector.pick_point_class, got {list(names)}"
-            )
-        return cls(names.index(detector.ripe_class), names.index(others[0]), names.index(detector.pick_point_class))
-
-
-@dataclass(frozen=True)
-class LabelledImage:
-    image: NDArray[np.uint8]
-    """H x W x 3 RGB."""
-    boxes: FloatArray
-    """(n, 4) x0, y0, x1, y1 in pixels (pixel centres at integers)."""
-    classes: IntArray
-    """(n,) class indices."""
 
 
 @dataclass(frozen=True)
@@ -114,97 +70,6 @@ class GridTargets:
     col: torch.Tensor
     boxes: torch.Tensor
     classes: torch.Tensor
-
-
-def pick_box_side_px(depth_m: float, focal_px: float) -> float:
-    """The pick-point box: `PICK_BOX_M` across at the peduncle's range, so its size tells the network nothing
-    the image does not, and NMS keeps neighbouring trusses' pick points apart."""
-    return PICK_BOX_M * focal_px / max(depth_m, 0.05)
-
-
-def labelled_frame(frame: RgbdFrame, labels: Sequence[TrussLabel], class_names: TrainingClasses) -> LabelledImage:
-    """Boxes of one simulated frame: every truss with enough visible pixels (its class by ripeness), and a
-    pick-point box centred on the pick pixel wherever the peduncle itself shows there."""
-    boxes: list[tuple[float, ...]] = []
-    classes: list[int] = []
-    for label in labels:
-        if label.box is None or label.visible_pixels < MIN_TRUSS_PIXELS:
-            continue
-        boxes.append(label.box)
-        classes.append(class_names.ripe if label.ripe else class_names.unripe)
-        if label.pick_visible:
-            u, v = label.pick_pixel
-            half = pick_box_side_px(label.pick_point_camera[2], frame.intrinsics.fx) / 2.0
-            boxes.append((u - half, v - half, u + half, v + half))
-            classes.append(class_names.pick_point)
-    return LabelledImage(frame.color, np.array(boxes, dtype=float).reshape(-1, 4), np.array(classes, dtype=np.int64))
-
-
-def greenhouse_samples(seed: int, config: Config, class_names: TrainingClasses) -> list[LabelledImage]:
-    """Two letterboxed training frames of greenhouse `seed`: as generated, and with some trusses already
-    picked (what the camera sees mid-harvest, with pick points that were hidden now in view)."""
-    greenhouse = generate_greenhouse(seed, config.scene.trusses, config)
-    camera = SimulatedD415(greenhouse, config.camera, seed)
-    camera.connect()
-    rng = np.random.default_rng(seed)
-    samples = [_capture_sample(camera, class_names, config)]
-    present = [i for i, _ in greenhouse.present()]
-    for index in rng.choice(present, size=int(rng.integers(1, len(present))), replace=False):
-        camera.remove_truss(int(index))
-    samples.append(_capture_sample(camera, class_names, config))
-    camera.disconnect()
-    return samples
-
-
-def _capture_sample(camera: SimulatedD415, class_names: TrainingClasses, config: Config) -> LabelledImage:
-    frame = camera.read(timeout=1.0)
-    return letterbox_sample(labelled_frame(frame, camera.truth(), class_names), config.detector.input_size)
-
-
-def render_training_set(
-    first_seed: int, frames: int, config: Config, workers: int = 1, log: Callable[[str], None] | None = None
-) -> list[LabelledImage]:
-    """`frames` letterboxed frames from greenhouses `first_seed`, `first_seed + 1`, ..., two per greenhouse."""
-    class_names = TrainingClasses.from_config(config)
-    seeds = range(first_seed, first_seed + (frames + 1) // 2)
-    render = functools.partial(greenhouse_samples, config=config, class_names=class_names)
-    samples: list[LabelledImage] = []
-    started = time.monotonic()
-    if workers <= 1:
-        batches: Iterable[list[LabelledImage]] = map(render, seeds)
-        samples = _collect(batches, frames, started, log)
-    else:
-        context = multiprocessing.get_context("spawn")  # torch's threads do not survive a fork
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_quiet_worker) as pool:
-            samples = _collect(pool.map(render, seeds, chunksize=4), frames, started, log)
-    return samples[:frames]
-
-
-def _collect(
-    batches: Iterable[list[LabelledImage]], frames: int, started: float, log: Callable[[str], None] | None
-) -> list[LabelledImage]:
-    samples: list[LabelledImage] = []
-    for batch in batches:
-        samples += batch
-        if log and len(samples) % 100 < len(batch):
-            log(f"rendered {min(len(samples), frames)}/{frames} frames ({time.monotonic() - started:.0f} s)")
-    return samples
-
-
-def _quiet_worker() -> None:
-    torch.set_num_threads(1)
-
-
-def letterbox_sample(sample: LabelledImage, input_size: int) -> LabelledImage:
-    """Resize as the detector does (no padding kept: the augmentation places the image on its canvas)."""
-    height, width = sample.image.shape[:2]
-    letterbox = Letterbox.fit(width, height, input_size)
-    resized = letterbox.apply(sample.image)[
-        letterbox.pad_y : letterbox.pad_y + letterbox.resized_size[1],
-        letterbox.pad_x : letterbox.pad_x + letterbox.resized_size[0],
-    ]
-    boxes = letterbox.to_input(sample.boxes) - [letterbox.pad_x, letterbox.pad_y] * 2
-    return LabelledImage(np.ascontiguousarray(resized), boxes, sample.classes)
 
 
 def augment(
@@ -414,7 +279,3 @@ def _lr_factor(step: int, total: int, warmup: int) -> float:
         return (step + 1) / warmup
     progress = (step - warmup) / max(total - warmup, 1)
     return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
-
-
-def _round_up(value: int, multiple: int) -> int:
-    return -(-value // multiple) * multiple
