@@ -86,6 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--frames", type=_positive_int, default=600, metavar="N", help="training frames to render")
     train.add_argument("--epochs", type=_positive_int, default=30, metavar="N")
     train.add_argument("--seed", type=_non_negative_int, default=1000, metavar="S", help="first training scene seed")
+    train.add_argument("--harder", type=_share, default=0.0, metavar="F", help="share of greenhouses made harder (0-1)")
     train.add_argument("-o", "--output", default=None, metavar="FILE", help="where the weights go")
 
     export = command("export-detector", "export detector weights to the ONNX model the detector runs")
@@ -118,6 +119,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return value
+
+
+def _share(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share 0-1, got {text}")
     return value
 
 

@@ -459,17 +459,18 @@ def _leaves(rng: np.random.Generator, stems: tuple[StemCurve, ...], trusses: tup
     for index, stem in enumerate(stems):
         for _ in range(int(rng.integers(1, 3))):
             z = rng.uniform(0.75, 1.5)
-            leaves.append(_leaf(rng, index, stem, z))
+            leaves.append(leaf(rng, index, stem, z))
         if rng.random() < 0.35:
             z = rng.uniform(0.45, 0.7)
             base = stem.centre(z)
             near = np.hypot(ripe_points[:, 0] - base[0], ripe_points[:, 1] - base[1]) < 0.45
             if not np.any(near & (ripe_points[:, 2] > z - 0.6)):
-                leaves.append(_leaf(rng, index, stem, z))
+                leaves.append(leaf(rng, index, stem, z))
     return tuple(leaves)
 
 
-def _leaf(rng: np.random.Generator, stem_index: int, stem: StemCurve, z: float) -> Leaf:
+def leaf(rng: np.random.Generator, stem_index: int, stem: StemCurve, z: float) -> Leaf:
+    """A compound leaf leaving `stem` at height `z` in a random direction, drooping."""
     heading = rng.uniform(-math.pi, math.pi)
     out = np.array([math.cos(heading), math.sin(heading), 0.0])
     side = np.array([-out[1], out[0], 0.0])

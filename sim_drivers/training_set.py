@@ -1,8 +1,8 @@
 """The detector's training set, rendered by the simulated D415: labelled images of seeded greenhouses.
 
-Each greenhouse gives two frames: as generated, and with some trusses already picked (what the camera sees
-mid-harvest, with pick points that were hidden now in view). Frames are letterboxed here, as the detector
-resizes them, so that a training set stays small in memory.
+Each greenhouse gives two frames: as generated (or made harder, for a share of the seeds), and with some
+trusses already picked (what the camera sees mid-harvest, with pick points that were hidden now in view).
+Frames are letterboxed here, as the detector resizes them, so that a training set stays small in memory.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from harvestd.drivers.camera import RgbdFrame
 from harvestd.vision.labelled import LabelledImage, TrainingClasses, letterbox_sample
 from sim_drivers.d415 import SimulatedD415, TrussLabel
 from sim_drivers.greenhouse import generate_greenhouse
+from sim_drivers.harder_greenhouses import harder_greenhouse
 
 PICK_BOX_M = 0.025  # side of the pick-point box at the peduncle's range
 MIN_TRUSS_PIXELS = 40  # a truss showing fewer pixels is too little to learn from (nor to be asked of the net)
@@ -49,12 +50,18 @@ def labelled_frame(frame: RgbdFrame, labels: Sequence[TrussLabel], class_names: 
     return LabelledImage(frame.color, np.array(boxes, dtype=float).reshape(-1, 4), np.array(classes, dtype=np.int64))
 
 
-def greenhouse_samples(seed: int, config: Config, class_names: TrainingClasses) -> list[LabelledImage]:
-    """The two letterboxed training frames of greenhouse `seed`."""
-    greenhouse = generate_greenhouse(seed, config.scene.trusses, config)
-    camera = SimulatedD415(greenhouse, config.camera, seed)
-    camera.connect()
+def greenhouse_samples(
+    seed: int, config: Config, class_names: TrainingClasses, harder_share: float = 0.0
+) -> list[LabelledImage]:
+    """The two letterboxed training frames of greenhouse `seed`, made harder (`harder_greenhouses`) for a
+    share `harder_share` of the seeds."""
     rng = np.random.default_rng(seed)
+    if np.random.default_rng([seed, 1]).random() < harder_share:  # its own stream: rng's draws stay the same
+        greenhouse, camera_config = harder_greenhouse(seed, config)
+    else:
+        greenhouse, camera_config = generate_greenhouse(seed, config.scene.trusses, config), config.camera
+    camera = SimulatedD415(greenhouse, camera_config, seed)
+    camera.connect()
     samples = [_capture_sample(camera, class_names, config)]
     present = [i for i, _ in greenhouse.present()]
     for index in rng.choice(present, size=int(rng.integers(1, len(present))), replace=False):
@@ -70,12 +77,17 @@ def _capture_sample(camera: SimulatedD415, class_names: TrainingClasses, config:
 
 
 def render_training_set(
-    first_seed: int, frames: int, config: Config, workers: int = 1, log: Callable[[str], None] | None = None
+    first_seed: int,
+    frames: int,
+    config: Config,
+    harder_share: float = 0.0,
+    workers: int = 1,
+    log: Callable[[str], None] | None = None,
 ) -> list[LabelledImage]:
     """`frames` letterboxed frames from greenhouses `first_seed`, `first_seed + 1`, ..., two per greenhouse."""
     class_names = TrainingClasses.from_config(config)
     seeds = range(first_seed, first_seed + (frames + 1) // 2)
-    render = functools.partial(greenhouse_samples, config=config, class_names=class_names)
+    render = functools.partial(greenhouse_samples, config=config, class_names=class_names, harder_share=harder_share)
     samples: list[LabelledImage] = []
     started = time.monotonic()
     if workers <= 1:

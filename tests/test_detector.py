@@ -218,7 +218,7 @@ def test_missing_and_malformed_weight_files_name_the_file(tmp_path: Path) -> Non
 def test_weights_with_other_classes_or_output_are_refused(tmp_path: Path) -> None:
     small = YoloArch(widths=(4, 4, 4, 4, 4), neck=4)
     two_classes = tmp_path / "two.pt"
-    save_weights(YoloNet(2, small), two_classes, ("a", "b"), 64)
+    save_weights(YoloNet(2, small), two_classes, ("a", "b"), 64, recipe={})
     with pytest.raises(HarvestdError, match=r"two\.pt: the model has 2 classes"):
         Detector.from_config(DetectorConfig(weights=str(two_classes), input_size=64))
     wrong_output = tmp_path / "wrong.torchscript"
@@ -226,7 +226,7 @@ def test_weights_with_other_classes_or_output_are_refused(tmp_path: Path) -> Non
     with pytest.raises(HarvestdError, match=r"wrong\.torchscript: model output has shape \[1, 2, 64, 64\]"):
         Detector.from_config(DetectorConfig(weights=str(wrong_output), input_size=64))
     three = tmp_path / "three.pt"
-    save_weights(YoloNet(3, small), three, CLASSES, 64)
+    save_weights(YoloNet(3, small), three, CLASSES, 64, recipe={})
     with pytest.raises(HarvestdError, match=r"detector.input_size: 80 is not a multiple of 32"):
         Detector.from_config(DetectorConfig(weights=str(three), input_size=80))
 

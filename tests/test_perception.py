@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harvestd.cli import build_parser
 from harvestd.commands import export_detector, train_detector
 from harvestd.commands.perceive import MATCH_RADIUS, match_points, visible_ripe_truths
 from harvestd.config import Config, DetectorConfig
@@ -173,11 +174,17 @@ def test_training_labels_centre_pick_boxes_on_the_visible_peduncle() -> None:
     )
 
 
+def test_train_detector_defaults_are_the_recipe_of_the_shipped_weights() -> None:
+    args = build_parser().parse_args(["train-detector"])
+    assert train_detector.recipe_of(args) == load_weights(shipped_weights_path()).recipe
+
+
 def test_train_detector_command_writes_loadable_weights(tmp_path: Path) -> None:
     output = tmp_path / "tiny.pt"
-    args = argparse.Namespace(frames=2, epochs=1, seed=1000, output=str(output))
+    args = argparse.Namespace(frames=2, epochs=1, seed=1000, harder=0.0, output=str(output))
     assert train_detector.main(args, CONFIG) == 0
     assert load_weights(output).class_names == CONFIG.detector.class_names
+    assert load_weights(output).recipe == {"frames": 2, "epochs": 1, "seed": 1000, "harder": 0.0}
     for written in (output, output.with_suffix(".onnx")):
         Detector.from_config(DetectorConfig(weights=str(written)))  # loads and passes the output check
 

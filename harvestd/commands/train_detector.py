@@ -37,16 +37,17 @@ def main(args: argparse.Namespace, config: Config) -> int:
     torch.set_num_threads(cores)
     started = time.monotonic()
     _log(f"rendering {args.frames} frames from greenhouse seeds {args.seed} up, {workers} worker(s)")
-    samples = simulated_training_frames(args.seed, args.frames, config, workers=workers, log=_log)
+    samples = simulated_training_frames(args.seed, args.frames, config, args.harder, workers=workers, log=_log)
     boxes = sum(len(s.boxes) for s in samples)
     _log(f"training on {len(samples)} frames, {boxes} boxes, {args.epochs} epochs")
     settings = TrainingSettings(epochs=args.epochs, seed=args.seed)
+    recipe = recipe_of(args)
 
     def checkpoint(epoch: int, net: YoloNet) -> None:
-        save_weights(net, output, config.detector.class_names, config.detector.input_size)
+        save_weights(net, output, config.detector.class_names, config.detector.input_size, recipe)
 
     net = train_network(samples, len(config.detector.class_names), settings, log=_log, on_epoch_end=checkpoint)
-    save_weights(net, output, config.detector.class_names, config.detector.input_size)
+    save_weights(net, output, config.detector.class_names, config.detector.input_size, recipe)
     export_weights(output, output.with_suffix(".onnx"), config.detector.input_size)
     elapsed = time.monotonic() - started
     _log(f"wrote {output} ({output.stat().st_size / 1e6:.1f} MB) and its ONNX export in {elapsed:.0f} s")
@@ -55,3 +56,8 @@ def main(args: argparse.Namespace, config: Config) -> int:
 
 def _log(message: str) -> None:
     print(message, flush=True)
+
+
+def recipe_of(args: argparse.Namespace) -> dict[str, object]:
+    """The arguments that decide the weights, as stored with them."""
+    return {"frames": args.frames, "epochs": args.epochs, "seed": args.seed, "harder": args.harder}

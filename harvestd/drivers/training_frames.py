@@ -13,7 +13,13 @@ from sim_drivers.training_set import render_training_set
 
 
 def simulated_training_frames(
-    first_seed: int, frames: int, config: Config, workers: int = 1, log: Callable[[str], None] | None = None
+    first_seed: int,
+    frames: int,
+    config: Config,
+    harder_share: float = 0.0,
+    workers: int = 1,
+    log: Callable[[str], None] | None = None,
 ) -> list[LabelledImage]:
-    """`frames` letterboxed labelled frames of greenhouses `first_seed`, `first_seed + 1`, ..."""
-    return render_training_set(first_seed, frames, config, workers, log)
+    """`frames` letterboxed labelled frames of greenhouses `first_seed`, `first_seed + 1`, ..., a share
+    `harder_share` of them made harder (occluding leaves, crowding, light, trusses at the frame's edge)."""
+    return render_training_set(first_seed, frames, config, harder_share, workers, log)

@@ -2,7 +2,8 @@
 
 The harvestd format is a `torch.save` dictionary (read back with `weights_only=True`, so a weight file
 cannot run code): `{"format": "harvestd-yolo", "version": 1, "arch": {...}, "class_names": [...],
-"input_size": S, "state_dict": {...}}`. TorchScript and ONNX files are the network *with* its grid
+"input_size": S, "state_dict": {...}, "recipe": {...}}`, the recipe being the `train-detector` arguments
+that made the weights (empty when unknown). TorchScript and ONNX files are the network *with* its grid
 decoding (`YoloExport`), emitting the exported-YOLO layout `[1, N, 5 + C]` that `detector.parse_output`
 reads, the same as a user's YOLOv5-style export.
 """
@@ -31,9 +32,12 @@ class HarvestdWeights:
     net: YoloNet
     class_names: tuple[str, ...]
     input_size: int
+    recipe: dict[str, object]
 
 
-def save_weights(net: YoloNet, path: str | Path, class_names: tuple[str, ...], input_size: int) -> None:
+def save_weights(
+    net: YoloNet, path: str | Path, class_names: tuple[str, ...], input_size: int, recipe: dict[str, object]
+) -> None:
     # Half precision halves the file; the network is evaluated in float32 after loading.
     state = {k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}
     torch.save(
@@ -44,6 +48,7 @@ def save_weights(net: YoloNet, path: str | Path, class_names: tuple[str, ...], i
             "class_names": list(class_names),
             "input_size": int(input_size),
             "state_dict": state,
+            "recipe": dict(recipe),
         },
         Path(path),
     )
@@ -68,9 +73,10 @@ def load_weights(path: str | Path) -> HarvestdWeights:
         net = YoloNet(len(class_names), YoloArch.from_json(data["arch"]))
         net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in data["state_dict"].items()})
         input_size = int(data["input_size"])
+        recipe = dict(data.get("recipe", {}))
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise HarvestdError(f"detector weights {path}: malformed harvestd weight file ({error_summary(exc)})") from None
-    return HarvestdWeights(net=net.eval(), class_names=class_names, input_size=input_size)
+    return HarvestdWeights(net=net.eval(), class_names=class_names, input_size=input_size, recipe=recipe)
 
 
 def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
