@@ -27,6 +27,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -85,6 +86,7 @@ class Detector:
     def from_config(cls, config: DetectorConfig) -> Detector:
         path = Path(config.weights) if config.weights else shipped_model_path()
         kind = _resolve_format(path, config.format)
+        cv2.setNumThreads(config.threads)  # the letterbox's resize, within the same thread budget
         if kind == "onnx":
             return cls(onnx_model(path, config.threads), config, str(path))
         from harvestd.vision import torch_runtime  # torch loads only for a model that needs it
