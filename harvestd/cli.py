@@ -99,7 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--frames", type=_positive_int, default=600, metavar="N", help="training frames to render")
     train.add_argument("--epochs", type=_positive_int, default=30, metavar="N")
     train.add_argument("--seed", type=_non_negative_int, default=1000, metavar="S", help="first training scene seed")
+    train.add_argument("--harder", type=_share, default=0.0, metavar="F", help="share of greenhouses made harder (0-1)")
     train.add_argument("-o", "--output", default=None, metavar="FILE", help="where the weights go")
+
+    export = command("export-detector", "export detector weights to the ONNX model the detector runs")
+    export.add_argument("--weights", default=None, metavar="FILE", help="harvestd weights (default: the shipped)")
+    export.add_argument("-o", "--output", default=None, metavar="FILE", help="default: beside the weights, .onnx")
     return parser
 
 
@@ -127,6 +132,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return value
+
+
+def _share(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share 0-1, got {text}")
     return value
 
 

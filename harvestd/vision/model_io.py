@@ -1,8 +1,9 @@
-"""Reading and writing detector weights: the harvestd format, TorchScript and ONNX.
+"""Reading and writing detector weights: the harvestd format and TorchScript; exporting to ONNX.
 
 The harvestd format is a `torch.save` dictionary (read back with `weights_only=True`, so a weight file
 cannot run code): `{"format": "harvestd-yolo", "version": 1, "arch": {...}, "class_names": [...],
-"input_size": S, "state_dict": {...}}`. TorchScript and ONNX files are the network *with* its grid
+"input_size": S, "state_dict": {...}, "recipe": {...}}`, the recipe being the `train-detector` arguments
+that made the weights (empty when unknown). TorchScript and ONNX files are the network *with* its grid
 decoding (`YoloExport`), emitting the exported-YOLO layout `[1, N, 5 + C]` that `detector.parse_output`
 reads, the same as a user's YOLOv5-style export.
 """
@@ -11,16 +12,15 @@ from __future__ import annotations
 
 import contextlib
 import warnings
-import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import torch
 
 from harvestd.errors import HarvestdError
-from harvestd.vision.yolo import YoloArch, YoloExport, YoloNet
+from harvestd.vision.raw_model import error_summary, require_file
+from harvestd.vision.yolo import YoloArch, YoloExport, YoloNet, fuse_batchnorm
 
 FORMAT_TAG = "harvestd-yolo"
 FORMAT_VERSION = 1
@@ -32,9 +32,12 @@ class HarvestdWeights:
     net: YoloNet
     class_names: tuple[str, ...]
     input_size: int
+    recipe: dict[str, object]
 
 
-def save_weights(net: YoloNet, path: str | Path, class_names: tuple[str, ...], input_size: int) -> None:
+def save_weights(
+    net: YoloNet, path: str | Path, class_names: tuple[str, ...], input_size: int, recipe: dict[str, object]
+) -> None:
     # Half precision halves the file; the network is evaluated in float32 after loading.
     state = {k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}
     torch.save(
@@ -45,6 +48,7 @@ def save_weights(net: YoloNet, path: str | Path, class_names: tuple[str, ...], i
             "class_names": list(class_names),
             "input_size": int(input_size),
             "state_dict": state,
+            "recipe": dict(recipe),
         },
         Path(path),
     )
@@ -53,7 +57,7 @@ def save_weights(net: YoloNet, path: str | Path, class_names: tuple[str, ...], i
 def load_weights(path: str | Path) -> HarvestdWeights:
     """A harvestd weight file -> the network in eval mode; any problem is a `HarvestdError` naming the file."""
     path = Path(path)
-    _require_file(path)
+    require_file(path)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types (pickle, zip, runtime) for a corrupt file
@@ -69,23 +73,15 @@ def load_weights(path: str | Path) -> HarvestdWeights:
         net = YoloNet(len(class_names), YoloArch.from_json(data["arch"]))
         net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in data["state_dict"].items()})
         input_size = int(data["input_size"])
+        recipe = dict(data.get("recipe", {}))
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise HarvestdError(f"detector weights {path}: malformed harvestd weight file ({error_summary(exc)})") from None
-    return HarvestdWeights(net=net.eval(), class_names=class_names, input_size=input_size)
-
-
-def is_torchscript_archive(path: Path) -> bool:
-    """TorchScript archives carry a `code/` folder; `torch.save` zips do not."""
-    try:
-        with zipfile.ZipFile(path) as archive:
-            return any("/code/" in name for name in archive.namelist())
-    except (OSError, zipfile.BadZipFile):
-        return False
+    return HarvestdWeights(net=net.eval(), class_names=class_names, input_size=input_size, recipe=recipe)
 
 
 def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
     path = Path(path)
-    _require_file(path)
+    require_file(path)
     try:
         with _quiet_torchscript_deprecation():
             return torch.jit.load(str(path), map_location="cpu").eval()
@@ -93,18 +89,6 @@ def load_torchscript(path: str | Path) -> torch.jit.ScriptModule:
         raise HarvestdError(
             f"detector weights {path}: not a readable TorchScript model ({error_summary(exc)})"
         ) from None
-
-
-def load_onnx(path: str | Path) -> cv2.dnn.Net:
-    path = Path(path)
-    _require_file(path)
-    try:
-        net = cv2.dnn.readNetFromONNX(str(path))
-    except cv2.error as exc:
-        raise HarvestdError(f"detector weights {path}: not a readable ONNX model ({error_summary(exc)})") from None
-    if net.empty():
-        raise HarvestdError(f"detector weights {path}: OpenCV read an empty ONNX network")
-    return net
 
 
 def export_torchscript(net: YoloNet, path: str | Path, input_size: int) -> None:
@@ -117,8 +101,9 @@ def export_torchscript(net: YoloNet, path: str | Path, input_size: int) -> None:
 
 
 def export_onnx(net: YoloNet, path: str | Path, input_size: int) -> None:
-    """Export through torch's TorchScript-based ONNX exporter (OpenCV's DNN reads opset 13)."""
-    module = YoloExport(net.eval(), input_size).eval()
+    """Export the BatchNorm-fused network through torch's TorchScript-based exporter (opset 13, which
+    onnxruntime and OpenCV's DNN module both read)."""
+    module = YoloExport(fuse_batchnorm(net.eval()), input_size).eval()
     example = torch.zeros(1, 3, input_size, input_size)
     with torch.no_grad():
         torch.onnx.export(
@@ -138,16 +123,3 @@ def _quiet_torchscript_deprecation() -> Iterator[None]:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r".*torch\.jit.* is deprecated", category=DeprecationWarning)
         yield
-
-
-def _require_file(path: Path) -> None:
-    if not path.is_file():
-        raise HarvestdError(f"detector weights {path}: no such file")
-
-
-def error_summary(exc: BaseException) -> str:
-    text = str(exc).strip()
-    for line in text.splitlines():
-        if line.strip():
-            return line.strip()[:200]
-    return type(exc).__name__
