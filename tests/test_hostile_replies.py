@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sim_controller import PoweredController
 
 from harvestd.config import Config
 from harvestd.control.limiter import JointLimits
@@ -32,7 +33,6 @@ from harvestd.drivers.json_stream import JsonStreamDecoder
 from harvestd.servo.loop import ServoLoop
 from harvestd.servo.messages import ArmStopped, FaultReason, ServoFault
 from harvestd.servo.settings import ServoSettings
-from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 JOINTS = [0.1, -0.2, 0.3, -0.4, 0.5, -0.6]
 BOUND = 64 * 1024  # the clients' message bound in these tests
@@ -382,26 +382,15 @@ class EventQueue:
 
 
 @pytest.fixture(scope="module")
-def controller() -> Iterator[tuple[SimArcsThread, AuboSyncClient]]:
-    quick = SimArmParams(poweron_s=0.01, brake_release_s=0.01, poweroff_s=0.01, initial_q=tuple(HOME))
-    sim = SimArcsThread(arm=quick)
-    host, port = sim.start()
-    control = AuboSyncClient(host, port, timeout=WAIT_S)
-    control.connect()
-    control.call("rob1.RobotManage.poweron")
-    deadline = time.monotonic() + WAIT_S
-    while control.call("rob1.RobotState.getRobotModeType") != "Running" and time.monotonic() < deadline:
-        if control.call("rob1.RobotState.getRobotModeType") == "Idle":
-            control.call("rob1.RobotManage.startup")
-        time.sleep(0.01)
-    yield sim, control
-    control.close()
-    sim.stop()
+def powered() -> Iterator[PoweredController]:
+    c = PoweredController(HOME)
+    yield c
+    c.close()
 
 
 @pytest.mark.parametrize("kind", ["wrong_id", "wrong_type", "huge", "nan", "garbage"])
-def test_a_hostile_reply_in_the_servo_stream_is_a_fault_and_no_target_follows_it(controller, kind):
-    sim, control = controller
+def test_a_hostile_reply_in_the_servo_stream_is_a_fault_and_no_target_follows_it(powered, kind):
+    sim, control = powered.sim, powered.control
     events = EventQueue()
     limits = JointLimits.from_arm_config(CONFIG.arm)
     loop = ServoLoop(

@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from sim_controller import PoweredController
 
 from harvestd.cli import build_parser
 from harvestd.config import Config, ZenohConfig, parse_config
-from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.errors import ConfigError
 from harvestd.telemetry import (
     CommandReply,
@@ -36,7 +36,6 @@ from harvestd.telemetry import (
     open_session,
     session_config,
 )
-from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 WAIT_S = 10.0  # an upper bound for waits, never a timing assertion
 ROBOT = "sec-bot"
@@ -162,45 +161,23 @@ def test_a_monitor_session_listens_nowhere():
 # --- commands against an arm ----------------------------------------------------------------------------------
 
 
-class Arm:
-    """The simulated controller, powered up, with a control connection."""
-
-    def __init__(self) -> None:
-        quick = SimArmParams(poweron_s=0.01, brake_release_s=0.01, poweroff_s=0.01, initial_q=HOME)
-        self.sim = SimArcsThread(arm=quick)
-        host, port = self.sim.start()
-        self.client = AuboSyncClient(host, port, timeout=WAIT_S)
-        self.client.connect()
-        self.client.call("rob1.RobotManage.poweron")
-        wait_until(lambda: self.client.call("rob1.RobotState.getRobotModeType") == "Idle", "Idle")
-        self.client.call("rob1.RobotManage.startup")
-        wait_until(lambda: self.client.call("rob1.RobotState.getRobotModeType") == "Running", "Running")
-
-    def q(self) -> np.ndarray:
-        return np.array(self.sim.state().q)
-
-    def close(self) -> None:
-        self.client.close()
-        self.sim.stop()
-
-
 class MovingDaemon:
     """A command handler that moves the arm on every command it is given (as `start` and `home` would)."""
 
-    def __init__(self, arm: Arm) -> None:
+    def __init__(self, arm: PoweredController) -> None:
         self.arm = arm
         self.calls: list[tuple[str, Mapping[str, Any]]] = []
 
     def __call__(self, verb: str, args: Mapping[str, Any]) -> CommandReply:
         self.calls.append((verb, dict(args)))
         target = [q + 0.2 for q in HOME]
-        self.arm.client.call("rob1.MotionControl.moveJoint", [target, 2.0, 1.0, 0.0, 0.0])
+        self.arm.control.call("rob1.MotionControl.moveJoint", [target, 2.0, 1.0, 0.0, 0.0])
         return CommandReply.accept(DaemonState("homing"))
 
 
 @pytest.fixture(scope="module")
-def arm() -> Iterator[Arm]:
-    arm = Arm()
+def arm() -> Iterator[PoweredController]:
+    arm = PoweredController(HOME)
     yield arm
     arm.close()
 
@@ -236,7 +213,7 @@ class Operator:
 
 
 @contextlib.contextmanager
-def daemon_and_operator(arm: Arm, **zenoh_settings: Any) -> Iterator[tuple[Operator, MovingDaemon]]:
+def daemon_and_operator(arm: PoweredController, **zenoh_settings: Any) -> Iterator[tuple[Operator, MovingDaemon]]:
     """A daemon's telemetry with these `[zenoh]` settings on a free loopback port, and an operator connected to it."""
     endpoint = free_endpoint()
     settings = ZenohConfig(listen=(endpoint,), **zenoh_settings)
@@ -247,23 +224,23 @@ def daemon_and_operator(arm: Arm, **zenoh_settings: Any) -> Iterator[tuple[Opera
             yield operator, daemon
         finally:
             operator.close()
-    arm.client.call("rob1.MotionControl.stopMove", [True, True])
+    arm.control.call("rob1.MotionControl.stopMove", [True, True])
     wait_until(lambda: arm.sim.state().steady, "the arm at rest")
 
 
 @pytest.fixture
-def commands_disabled(arm: Arm) -> Iterator[tuple[Operator, MovingDaemon]]:
+def commands_disabled(arm: PoweredController) -> Iterator[tuple[Operator, MovingDaemon]]:
     with daemon_and_operator(arm) as pair:
         yield pair
 
 
 @pytest.fixture
-def commands_allowed(arm: Arm) -> Iterator[tuple[Operator, MovingDaemon]]:
+def commands_allowed(arm: PoweredController) -> Iterator[tuple[Operator, MovingDaemon]]:
     with daemon_and_operator(arm, allow_commands=True) as pair:
         yield pair
 
 
-def assert_no_motion(arm: Arm, q_before: np.ndarray) -> None:
+def assert_no_motion(arm: PoweredController, q_before: np.ndarray) -> None:
     time.sleep(0.3)  # a moveJoint that got through would have moved the arm visibly by now
     np.testing.assert_allclose(arm.q(), q_before, atol=1e-9)
     assert arm.sim.state().steady
@@ -422,7 +399,7 @@ def test_the_documented_access_control_lets_telemetry_out_and_commands_in_only_f
     if commands_pass:
         assert daemon.calls == [("home", {})]
         wait_until(lambda: np.max(np.abs(arm.q() - q_before)) > 0.01, "the arm moving")
-        arm.client.call("rob1.MotionControl.stopMove", [True, True])
+        arm.control.call("rob1.MotionControl.stopMove", [True, True])
         wait_until(lambda: arm.sim.state().steady, "the arm at rest")
     else:
         assert daemon.calls == []

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sim_controller import PoweredController
 
 from harvestd.config import ArmConfig, Config
 from harvestd.control.limiter import JointLimits
@@ -44,37 +45,12 @@ from harvestd.servo.samples import SampleRing
 from harvestd.servo.settings import ServoSettings
 from harvestd.servo.statistics import RollingTiming
 from harvestd.servo.trajectory import StreamTrajectory
-from sim_drivers.arcs import SimArcsThread, SimArmParams
 
 CONFIG = Config()
 HOME = np.radians(CONFIG.arm.home_deg)
 LIMITS = JointLimits.from_arm_config(CONFIG.arm)
 SETTINGS = ServoSettings.from_config(CONFIG)
 WAIT_S = 5.0  # an upper bound for waits, never a timing assertion
-
-
-class Controller:
-    """The simulated controller in a thread, plus a plain control connection for set-up and faults."""
-
-    def __init__(self) -> None:
-        quick = SimArmParams(poweron_s=0.01, brake_release_s=0.01, poweroff_s=0.01, initial_q=tuple(HOME))
-        self.sim = SimArcsThread(arm=quick)
-        self.host, self.port = self.sim.start()
-        self.control = AuboSyncClient(self.host, self.port, timeout=WAIT_S)
-        self.control.connect()
-
-    def power_up(self) -> None:
-        self.control.call("rob1.RobotManage.poweron")
-        _wait_for(lambda: self.control.call("rob1.RobotState.getRobotModeType") == "Idle")
-        self.control.call("rob1.RobotManage.startup")
-        _wait_for(lambda: self.control.call("rob1.RobotState.getRobotModeType") == "Running")
-
-    def servo_log(self) -> np.ndarray:
-        return self.sim.servo_log(0)[1]
-
-    def close(self) -> None:
-        self.control.close()
-        self.sim.stop()
 
 
 class EventLog:
@@ -101,21 +77,13 @@ class EventLog:
 
 
 @pytest.fixture
-def controller() -> Iterator[Controller]:
-    c = Controller()
-    c.power_up()
-    yield c
-    c.close()
-
-
-@pytest.fixture
 def events() -> EventLog:
     return EventLog()
 
 
 @pytest.fixture(params=["thread", "process"])
 def loop(
-    request: pytest.FixtureRequest, controller: Controller, events: EventLog
+    request: pytest.FixtureRequest, controller: PoweredController, events: EventLog
 ) -> Iterator[ServoLoop | ServoProcess]:
     servo: ServoLoop | ServoProcess
     if request.param == "thread":
@@ -127,7 +95,7 @@ def loop(
     servo.stop()
 
 
-def arm_at(controller: Controller) -> ArmConfig:
+def arm_at(controller: PoweredController) -> ArmConfig:
     return replace(CONFIG.arm, host=controller.host, port=controller.port)
 
 

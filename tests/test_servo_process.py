@@ -24,7 +24,6 @@ from test_servo_loop import (
     OFFSET,
     SETTINGS,
     WAIT_S,
-    Controller,
     EventLog,
     _wait_for,
     arm_at,
@@ -36,14 +35,6 @@ from harvestd.servo.messages import FaultReason, PhaseEntered, ServoFault, Servo
 from harvestd.servo.process import ServoProcess
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def controller():
-    c = Controller()
-    c.power_up()
-    yield c
-    c.close()
 
 
 def test_the_servo_process_dying_mid_motion_is_a_fault_and_refuses_to_arm(controller):
