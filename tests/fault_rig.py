@@ -28,22 +28,19 @@ from typing import Any
 import numpy as np
 import zenoh
 from mcap.reader import make_reader
+from sim_controller import WorldController
 
-from harvestd.commands.run import SIMULATOR_PRIORITY, WorldScene, start_realtime
+from harvestd.commands.run import WorldScene
 from harvestd.config import Config, ServoConfig, ZenohConfig
 from harvestd.daemon import Daemon
-from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.drivers.aubo_types import AuboConnectionError, AuboTimeoutError
 from harvestd.states import State
 from harvestd.telemetry import open_session
 from harvestd.worker import WorkerPlacement
-from sim_drivers.arcs import SimArcsThread, SimArmParams
-from sim_drivers.world import SimWorld
 
 WAIT_S = 60.0
 START_WAIT_S = 180.0  # start-up (the worker loads torch and renders the first scene) on a machine others load too
 SEED = 8  # a greenhouse whose best-scored ripe trusses the planner accepts
-HOME = tuple(np.radians(Config().arm.home_deg))
 # This VM's host stalls its cores now and then for tens of milliseconds: the stream tolerates longer silences
 # than the defaults before it calls the controller lost (as in test_daemon), and the bounds below follow.
 FAULT_SERVO = ServoConfig(reply_timeout_s=0.25, max_missed_replies=4)
@@ -172,19 +169,15 @@ class DaemonLog(logging.Handler):
         self.lines.append(record.getMessage())
 
 
-class FaultRig:
-    """The simulated controller with the world on its tool outputs, a control connection, and a daemon's config."""
+class FaultRig(WorldController):
+    """The simulated controller with the world on its tool outputs, a control connection (the test's own,
+    never through the relay), and a daemon's config."""
 
     def __init__(
         self, tmp: Path, *, max_retries: int = 5, relay: bool = False, seed: int = SEED, **overrides: Any
     ) -> None:
-        base = dataclasses.replace(Config().with_sim(), scene=dataclasses.replace(Config().scene, seed=seed))
-        self.world = SimWorld.from_seed(seed, base)
-        quick = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02, initial_q=HOME)
-        self.sim = SimArcsThread(arm=quick, on_tool_output=self.world.on_tool_output)
-        host, port = start_realtime(self.sim, SIMULATOR_PRIORITY)  # as `harvestd run --sim` does
-        self._control = AuboSyncClient(host, port, timeout=5.0)  # the test's own, never through the relay
-        self._control.connect()
+        super().__init__(seed)
+        base, host, port = self.base, self.host, self.port
         self.relay = Relay(host, port) if relay else None
         if self.relay is not None:
             port = self.relay.port
@@ -222,17 +215,17 @@ class FaultRig:
         """A Sim.* call on the test's own connection, reconnecting once if a fault closed it."""
         for attempt in (1, 2):
             try:
-                return self._control.call(method, params)
+                return self.control.call(method, params)
             except (AuboConnectionError, AuboTimeoutError):
                 if attempt == 2:
                     raise
-                self._control.close()
-                self._control.connect()
+                self.control.close()
+                self.control.connect()
         raise AssertionError("unreachable")
 
     def call_quickly(self, method: str, *params: Any) -> Any:
         """A Sim.* call whose reply may never come (dropped replies): AuboTimeoutError after half a second."""
-        return self._control.call(method, params, timeout=0.5)
+        return self.control.call(method, params, timeout=0.5)
 
     def accepted(self, start: int = 0) -> np.ndarray:
         """Rows `[t_arrival, q1..q6]` of the servo targets the controller accepted, from index `start`."""
@@ -255,8 +248,7 @@ class FaultRig:
         logger.setLevel(self._log_level)
         if self.relay is not None:
             self.relay.close()
-        self._control.close()
-        self.sim.stop()
+        super().close()
 
     # --- the recording, read back --------------------------------------------------------------------------
 

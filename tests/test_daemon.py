@@ -22,21 +22,20 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
+from sim_controller import WorldController
 
-from harvestd.commands.run import SIMULATOR_PRIORITY, WorldScene, start_realtime
+from harvestd.commands.run import WorldScene
 from harvestd.config import Config, ServoConfig, ZenohConfig
 from harvestd.control.acceptance import STREAM_LIMIT_MARGIN_RAD, near_joint_limit
 from harvestd.control.limiter import JointLimits
 from harvestd.control.time_parameterization import limit_violation
 from harvestd.daemon import Daemon
-from harvestd.drivers.aubo_sync import AuboSyncClient
 from harvestd.harvest_cycle import Lookahead, joint_move, resumed
 from harvestd.outcomes import MATCH_RADIUS_M, Outcome, Summary, TrussResult
 from harvestd.servo.stream_check import TRACKING_TOLERANCE_RAD, tracking_deviation
 from harvestd.servo.trajectory import StreamTrajectory
 from harvestd.states import State
-from sim_drivers.arcs import SimArcsThread, SimArmParams
-from sim_drivers.world import SimWorld, WorldEventKind
+from sim_drivers.world import WorldEventKind
 
 WAIT_S = 60.0
 HOME = tuple(np.radians(Config().arm.home_deg))
@@ -52,20 +51,15 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-class Rig:
+class Rig(WorldController):
     """The simulated controller with the world on its tool outputs, a control connection, and a daemon's config."""
 
     def __init__(self) -> None:
-        base = dataclasses.replace(Config().with_sim(), scene=dataclasses.replace(Config().scene, seed=SEED))
-        self.world = SimWorld.from_seed(SEED, base)
-        quick = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02, initial_q=HOME)
-        self.sim = SimArcsThread(arm=quick, on_tool_output=self.world.on_tool_output)
-        host, port = start_realtime(self.sim, SIMULATOR_PRIORITY)  # as `harvestd run --sim` does
-        self.control = AuboSyncClient(host, port, timeout=5.0)
-        self.control.connect()
+        super().__init__(SEED)
+        base = self.base
         self.config = dataclasses.replace(
             base,
-            arm=dataclasses.replace(base.arm, host=host, port=port, reconnect_backoff_max_s=0.5),
+            arm=dataclasses.replace(base.arm, host=self.host, port=self.port, reconnect_backoff_max_s=0.5),
             zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)),
             servo=LENIENT_SERVO,
         )
@@ -76,10 +70,6 @@ class Rig:
 
     def servo_targets(self) -> int:
         return int(self.control.call("Sim.getState")["servo_log_next"])
-
-    def close(self) -> None:
-        self.control.close()
-        self.sim.stop()
 
 
 @pytest.fixture

@@ -35,22 +35,20 @@ import pytest
 import pytest_asyncio
 import zenoh
 from fault_rig import FaultRig, command_until_accepted, started, wait_for
+from sim_controller import WorldController
 from test_kill_restart import children, wait_gone
 
-from harvestd.commands.run import SIMULATOR_PRIORITY, start_realtime
 from harvestd.config import Config, ZenohConfig
 from harvestd.daemon import Daemon
 from harvestd.harvest_cycle import FOUND_REASON
 from harvestd.outcomes import MATCH_RADIUS_M, Outcome, TrussResult
 from harvestd.states import State
 from harvestd.telemetry import open_session
-from sim_drivers.arcs import SimArcsThread, SimArmParams
 from sim_drivers.arcs.protocol import method
 from sim_drivers.world import SimWorld, WorldEventKind
 from sim_drivers.world_rpc import world_report
 
 SEED = 7  # a greenhouse with four ripe trusses the planner accepts and the world sees cut
-HOME = tuple(np.radians(Config().arm.home_deg))
 CUT_DWELL_S = 1.5  # long enough to interrupt a pick between the cut and the retract
 WAIT_S = 90.0
 START_WAIT_S = 180.0
@@ -352,17 +350,13 @@ class DaemonProcess:
             self.process.wait()
 
 
-class Cell:
+class Cell(WorldController):
     """A controller in this process with the world on its tool outputs (`Sim.getWorld` for the daemon's camera),
     and a zenoh session the daemons connect to, restart after restart."""
 
     def __init__(self, tmp: Path) -> None:
-        config = dataclasses.replace(Config().with_sim(), scene=dataclasses.replace(Config().scene, seed=SEED))
-        self.world = SimWorld.from_seed(SEED, config)
-        quick = SimArmParams(poweron_s=0.02, brake_release_s=0.02, poweroff_s=0.02, initial_q=HOME)
-        world_methods = {"Sim.getWorld": method(lambda: world_report(self.world))}
-        self.sim = SimArcsThread(arm=quick, on_tool_output=self.world.on_tool_output, extra_methods=world_methods)
-        host, port = start_realtime(self.sim, SIMULATOR_PRIORITY)
+        super().__init__(SEED, extra_methods={"Sim.getWorld": method(lambda: world_report(self.world))})
+        host, port = self.host, self.port
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.robot_id = "held-truss"
         self.witness = Witness(self.world, self.robot_id, listen=(endpoint,))
@@ -396,7 +390,7 @@ class Cell:
         for daemon in self.daemons:
             daemon.close()
         self.witness.close()
-        self.sim.stop()
+        super().close()
 
 
 def until(condition: Callable[[], bool], what: str, timeout: float = WAIT_S) -> None:
