@@ -110,11 +110,7 @@ class PickPoses:
         joint more than `_BRANCH_STEP` away, and the elbow (q3) on the same side of its singularity at
         zero. The wrist singularity (q5 = 0) lies across many approaches of this arm and the controller's
         damped least squares crosses it, so only the ends' conditioning (`conditioned`) is asked."""
-        solutions = self.within_margin(self.kinematics.ik(approach_poses(point, theta, y_up), q_ref))
-        if not len(solutions):
-            return None
-        q: FloatArray = solutions[0]
-        return q if self._same_branch(q, q_ref) else None
+        return self.on_branch_batch(np.asarray(point, dtype=float)[None], theta, y_up, q_ref)[0]
 
     def on_branch_batch(
         self, points: FloatArray, theta: float, y_up: bool, q_ref: FloatArray
