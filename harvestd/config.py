@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from harvestd.control.dh_params import MODEL_LENGTHS
 from harvestd.control.robot_body import RobotBody
 from harvestd.errors import ConfigError
 
@@ -472,7 +471,7 @@ def _check_cross_field(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: planner.yaw_range_deg: the first value must be below the second")
     if any(a >= b for a, b in zip(config.planner.cart_min, config.planner.cart_max, strict=True)):
         raise ConfigError(f"{source}: planner.cart_min: must be below planner.cart_max in x, y and z")
-    body = RobotBody.from_config(config, MODEL_LENGTHS[config.arm.model][0])
+    body = RobotBody.from_config(config)
     inside = body.part_at(config.planner.place_point, config.planner.arm_clearance)
     if inside is not None:
         raise ConfigError(

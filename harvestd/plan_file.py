@@ -27,7 +27,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from harvestd.config import ArmConfig, Config
-from harvestd.control.dh_params import MODEL_LENGTHS
 from harvestd.control.pick_plan import PickPlan
 from harvestd.control.robot_body import RobotBody
 from harvestd.errors import HarvestdError, SceneError
@@ -113,7 +112,7 @@ def check_start_pose(scene: Scene, arm: ArmConfig, source: str) -> None:
 
 def check_points(scene: Scene, config: Config, source: str) -> None:
     """The pick and place points clear of the robot's own body, or a SceneError naming the part."""
-    body = RobotBody.from_config(config, MODEL_LENGTHS[config.arm.model][0])
+    body = RobotBody.from_config(config)
     place = config.planner.place_point if scene.place_point is None else scene.place_point
     for key, point in (("pick_point", scene.pick_point), ("place_point", place)):
         inside = body.part_at(point, config.planner.arm_clearance)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from sim_controller import PoweredController
+from sim_controller import PoweredController, wait_for
 
 from harvestd.cli import build_parser
 from harvestd.config import Config, ZenohConfig, parse_config
@@ -98,14 +98,6 @@ def non_loopback_address() -> str | None:
             return None
         address = probe.getsockname()[0]
     return None if ipaddress.ip_address(address).is_loopback else address
-
-
-def wait_until(condition: Any, what: str) -> None:
-    deadline = time.monotonic() + WAIT_S
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} within {WAIT_S} s")
-        time.sleep(0.02)
 
 
 # --- the simulated controller -------------------------------------------------------------------------------
@@ -225,7 +217,7 @@ def daemon_and_operator(arm: PoweredController, **zenoh_settings: Any) -> Iterat
         finally:
             operator.close()
     arm.control.call("rob1.MotionControl.stopMove", [True, True])
-    wait_until(lambda: arm.sim.state().steady, "the arm at rest")
+    wait_for(lambda: arm.sim.state().steady, "the arm at rest")
 
 
 @pytest.fixture
@@ -300,7 +292,7 @@ def test_an_allowed_command_of_exactly_the_size_bound_gets_through_and_moves(arm
     ok, reply = operator.ask("home", payload)
     assert ok and reply["state"]["mode"] == "homing"
     assert daemon.calls == [("home", {"pad": "x" * (4096 - 11)})]
-    wait_until(lambda: np.max(np.abs(arm.q() - q_before)) > 0.01, "the arm moving")  # this is what the rest guard
+    wait_for(lambda: np.max(np.abs(arm.q() - q_before)) > 0.01, "the arm moving")  # this is what the rest guard
 
 
 # --- zenoh.config_file ------------------------------------------------------------------------------------------
@@ -386,7 +378,7 @@ def test_the_documented_access_control_lets_telemetry_out_and_commands_in_only_f
         try:
             client.session.declare_subscriber(f"harvestd/{ROBOT}/state", lambda sample: states.append(b"state"))
             telemetry.publish_state(DaemonState("idle"))
-            wait_until(lambda: states, "telemetry reaching the operator")  # the "telemetry" rule lets it out
+            wait_for(lambda: states, "telemetry reaching the operator")  # the "telemetry" rule lets it out
             if commands_pass:
                 ok, reply = client.ask("home", b"{}")
                 assert ok and reply["state"]["mode"] == "homing"
@@ -398,9 +390,9 @@ def test_the_documented_access_control_lets_telemetry_out_and_commands_in_only_f
             client.close()
     if commands_pass:
         assert daemon.calls == [("home", {})]
-        wait_until(lambda: np.max(np.abs(arm.q() - q_before)) > 0.01, "the arm moving")
+        wait_for(lambda: np.max(np.abs(arm.q() - q_before)) > 0.01, "the arm moving")
         arm.control.call("rob1.MotionControl.stopMove", [True, True])
-        wait_until(lambda: arm.sim.state().steady, "the arm at rest")
+        wait_for(lambda: arm.sim.state().steady, "the arm at rest")
     else:
         assert daemon.calls == []
         assert_no_motion(arm, q_before)

@@ -237,7 +237,7 @@ def _plan_ops(config: Config, ops: OpsPlanner, scene: BenchScene, limits: JointL
             "ops", False, reason, plan_time, 0, None, None, math.nan, math.nan, environment, rollout_time, cpu
         )
     trajectory = pick.trajectory
-    duration = (len(trajectory.q) - 1) * trajectory.dt
+    duration = _duration(trajectory)
     cycle = environment + plan_time + duration
     return plan, PlannedPick(
         "ops",

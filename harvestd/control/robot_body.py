@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import ArrayLike
 
+from harvestd.control.dh_params import MODEL_LENGTHS
+
 if TYPE_CHECKING:
     from harvestd.config import Config
 
@@ -32,10 +34,11 @@ class RobotBody:
     floor_z: float
 
     @classmethod
-    def from_config(cls, config: Config, shoulder_height: float) -> RobotBody:
+    def from_config(cls, config: Config) -> RobotBody:
         p = config.planner
         lo, hi = p.cart_min, p.cart_max
-        return cls(p.base_radius, shoulder_height, (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2]), p.floor_z)
+        shoulder = MODEL_LENGTHS[config.arm.model][0]  # d1
+        return cls(p.base_radius, shoulder, (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2]), p.floor_z)
 
     def part_at(self, point: ArrayLike, margin: float) -> BodyPart | None:
         """The part of the body (grown by `margin`) a point lies in, None if it is clear of them all."""
